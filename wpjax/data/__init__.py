@@ -1,0 +1,26 @@
+"""Datasets on disk: the one format (``meta.json`` + one ``.npy`` per field), and windows.
+
+See :mod:`wpjax.data.format` for the layout and :mod:`wpjax.data.windows` for sampling
+training windows that never cross an episode boundary.
+"""
+
+from wpjax.data.format import (
+    FORMAT_VERSION,
+    Dataset,
+    DatasetError,
+    load_dataset,
+)
+from wpjax.data.windows import sample_windows, train_test_split_episodes, valid_window_starts
+from wpjax.data.writer import DatasetWriter, write_dataset
+
+__all__ = [
+    "FORMAT_VERSION",
+    "Dataset",
+    "DatasetError",
+    "DatasetWriter",
+    "load_dataset",
+    "sample_windows",
+    "train_test_split_episodes",
+    "valid_window_starts",
+    "write_dataset",
+]

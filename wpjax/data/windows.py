@@ -1,0 +1,149 @@
+"""Fixed-length windows of consecutive steps, for training sequence models on a dataset.
+
+A window ``[s, s + window)`` is a run of global step indices (into the ``[N, ...]`` arrays of a
+:class:`~wpjax.data.format.Dataset`) that lies inside one episode, so it never spans the seam
+between two episodes. The usual pipeline::
+
+    train_eps, test_eps = train_test_split_episodes(ds.num_episodes, 0.1, seed=0)
+    starts = valid_window_starts(ds.episode_lengths, window=h + 1, episodes=train_eps)
+    batch = sample_windows(ds, starts, rng, batch=64, window=h + 1, fields=("frames", "actions"))
+    # batch["frames"]: uint8 [64, h + 1, H, W, C]; batch["actions"]: float32 [64, h + 1, A]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from wpjax.data.format import Dataset
+
+
+def valid_window_starts(
+    episode_lengths: Sequence[int] | np.ndarray,
+    window: int,
+    episodes: Sequence[int] | np.ndarray | None = None,
+) -> np.ndarray:
+    """Every global start index ``s`` such that ``[s, s + window)`` lies inside one episode.
+
+    Args:
+        episode_lengths: steps per episode, [E].
+        window: window length in steps, >= 1.
+        episodes: if given, only windows inside these episodes (e.g. the training split).
+
+    Returns:
+        int64 [M], sorted ascending; episode ``e`` contributes ``max(T_e - window + 1, 0)``.
+
+    Raises:
+        ValueError: ``window < 1``, a bad episode index, or no selected episode is at least
+            ``window`` steps long.
+    """
+    lengths = np.asarray(episode_lengths, dtype=np.int64)  # [E]
+    if lengths.ndim != 1 or lengths.size == 0 or (lengths < 0).any():
+        raise ValueError(f"episode_lengths must be a non-empty 1-D list of counts, got {lengths}")
+    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
+        raise ValueError(f"window must be an int >= 1, got {window!r}")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)  # [E]
+    if episodes is None:
+        chosen = np.arange(lengths.size)
+    else:
+        chosen = np.unique(np.asarray(episodes, dtype=np.int64))  # sorted, no repeats
+        if chosen.size and (chosen[0] < 0 or chosen[-1] >= lengths.size):
+            raise ValueError(f"episodes must lie in [0, {lengths.size}), got {chosen.tolist()}")
+    counts = np.maximum(lengths[chosen] - window + 1, 0)  # [E'] windows per chosen episode
+    total = int(counts.sum())
+    if total == 0:
+        longest = int(lengths[chosen].max()) if chosen.size else 0
+        raise ValueError(
+            f"window of {window} steps is longer than every selected episode "
+            f"({chosen.size} episodes, longest {longest} steps)"
+        )
+    # Start of each chosen episode, repeated once per window, plus the offset within it.
+    first = np.repeat(starts[chosen], counts)  # [M]
+    offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)  # [M]
+    return first + offset
+
+
+def sample_windows(
+    dataset_or_arrays: Dataset | Mapping[str, Any],
+    starts: np.ndarray,
+    rng: np.random.Generator,
+    batch: int,
+    window: int,
+    fields: Sequence[str],
+) -> dict[str, np.ndarray]:
+    """Samples ``batch`` windows uniformly (with replacement) from ``starts`` and gathers them.
+
+    Each field is read once with sorted, de-duplicated indices (overlapping windows share reads),
+    which keeps memmapped access close to sequential, then expanded to the batch order.
+
+    Args:
+        dataset_or_arrays: a :class:`Dataset` or a mapping ``{field: array [N, ...]}``.
+        starts: int [M] global window starts, typically from :func:`valid_window_starts`.
+        rng: numpy generator; the only source of randomness.
+        batch: number of windows B, >= 1.
+        window: steps per window W, >= 1 (the length ``starts`` were computed for).
+        fields: which fields to gather.
+
+    Returns:
+        ``{field: array [B, W, ...]}`` in memory (not memmaps), in the sampled order.
+
+    Raises:
+        ValueError: empty ``starts``, bad sizes, or a window running past the arrays' end.
+        KeyError: a field the source does not hold.
+    """
+    starts = np.asarray(starts, dtype=np.int64)  # [M]
+    if starts.ndim != 1 or starts.size == 0:
+        raise ValueError(f"starts must be a non-empty 1-D array, got shape {starts.shape}")
+    if batch < 1 or window < 1:
+        raise ValueError(f"batch and window must be >= 1, got batch={batch}, window={window}")
+    if not fields:
+        raise ValueError("fields must name at least one field")
+    chosen = starts[rng.integers(0, starts.size, size=batch)]  # [B]
+    index = chosen[:, None] + np.arange(window, dtype=np.int64)  # [B, W]
+    unique, inverse = np.unique(index, return_inverse=True)  # [U] sorted, [B * W]
+    inverse = inverse.reshape(batch, window)  # [B, W]
+    out: dict[str, np.ndarray] = {}
+    for name in fields:
+        array = dataset_or_arrays[name]  # [N, ...]
+        if unique[0] < 0 or unique[-1] >= len(array):
+            raise ValueError(
+                f"field {name!r}: windows reach steps [{unique[0]}, {unique[-1]}], "
+                f"outside the field's {len(array)} steps"
+            )
+        rows = np.take(array, unique, axis=0)  # [U, ...]
+        out[name] = rows[inverse]  # [B, W, ...]
+    return out
+
+
+def train_test_split_episodes(
+    num_episodes: int, test_fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Splits episode indices into disjoint train and test sets, deterministically from ``seed``.
+
+    Splitting by whole episodes keeps held-out trajectories unseen: no training window overlaps
+    a test episode. The test set has ``test_fraction * num_episodes`` episodes rounded half up,
+    at least one when ``test_fraction > 0`` and at most ``num_episodes - 1``.
+
+    Args:
+        num_episodes: E, >= 1.
+        test_fraction: in [0, 1).
+        seed: seed of the permutation (same seed, same split, on every machine).
+
+    Returns:
+        (train, test): sorted int64 arrays that partition ``range(num_episodes)``.
+    """
+    if isinstance(num_episodes, bool) or not isinstance(num_episodes, int | np.integer):
+        raise ValueError(f"num_episodes must be an int, got {num_episodes!r}")
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if not 0.0 <= test_fraction < 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
+    num_test = int(np.floor(test_fraction * num_episodes + 0.5))
+    if test_fraction > 0:
+        if num_episodes < 2:
+            raise ValueError("a non-empty test split needs at least 2 episodes, got 1")
+        num_test = min(max(num_test, 1), num_episodes - 1)
+    order = np.random.default_rng(seed).permutation(num_episodes)  # [E]
+    return np.sort(order[num_test:]).astype(np.int64), np.sort(order[:num_test]).astype(np.int64)
