@@ -92,6 +92,7 @@ class DatasetWriter:
         self._check_target()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
+        os.chmod(self.tmp, 0o777 & ~_umask())
         self._cleanup = weakref.finalize(self, shutil.rmtree, self.tmp, True)
         self._closed = False
         self._arrays: dict[str, np.memmap] = {}
@@ -302,3 +303,9 @@ def write_dataset(
         for e, ep in enumerate(episodes):
             writer.write(e, 0, **ep)
     return Path(path)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -1,0 +1,157 @@
+"""A play policy that imitates a person exploring a scene with a teleoperated pusher.
+
+The "operator" repeats: pick an object (for a chain, a link) and a place on the board to move
+it towards; pick a point inside the object; approach the point from behind along the push
+direction; push through it for a while at a steady speed; then either plan the next push or,
+now and then, wander freely for a few steps. Commands are smoothed by a first-order filter and
+carry small jitter, so actions are smooth, contact is frequent and purposeful, and there are
+no resets. It reads the true state (the operator sees the scene); everything is jit-able and
+batched with ``vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wpjax.sim.geometry import object_sdf, rot2, shape_world_poses
+from wpjax.sim.scene import Scene, SimState
+
+FREE, APPROACH, PUSH = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayConfig:
+    """Play-policy settings (speeds in m/s, durations in control steps).
+
+    Attributes:
+        approach_speed: pusher speed while moving to a pre-push point.
+        push_speed: range of pushing speeds.
+        push_steps: bounds of a push's duration (otherwise set by the distance to the target).
+        free_prob: probability of a free-motion episode after a push.
+        free_steps: range of free-motion durations.
+        approach_steps: give up approaching after this many steps.
+        goal_margin: object targets are drawn this far inside the walls.
+        direction_noise: std of the angle added to the object-to-target direction (rad).
+        smoothing: weight of the new command in the first-order filter (1 = no filter).
+        jitter: std of the velocity jitter (m/s).
+        standoff: clearance of the pre-push point from the object's surface (m).
+    """
+
+    approach_speed: float = 0.18
+    push_speed: tuple[float, float] = (0.05, 0.16)
+    push_steps: tuple[int, int] = (4, 18)
+    free_prob: float = 0.12
+    free_steps: tuple[int, int] = (2, 8)
+    approach_steps: int = 25
+    goal_margin: float = 0.06
+    direction_noise: float = 0.5
+    smoothing: float = 0.6
+    jitter: float = 0.01
+    standoff: float = 0.008
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlayState:
+    mode: jax.Array  # [] int32: FREE, APPROACH or PUSH
+    target: jax.Array  # [2] waypoint (free) or pre-push point (approach)
+    direction: jax.Array  # [2] unit push direction
+    speed: jax.Array  # [] push or free speed
+    timer: jax.Array  # [] int32 steps left in the current mode
+    velocity: jax.Array  # [2] last command
+
+
+def init_play_state(scene: Scene) -> PlayState:
+    del scene
+    return PlayState(jnp.int32(FREE), jnp.zeros(2), jnp.array([1.0, 0.0]), jnp.float32(0.1),
+                     jnp.int32(0), jnp.zeros(2))
+
+
+def _clip_norm(v, m):
+    n = jnp.linalg.norm(v)
+    return v * jnp.minimum(1.0, m / (n + 1e-9))
+
+
+def _plan_push(scene: Scene, cfg: PlayConfig, sim: SimState, key):
+    """Choose an object point, push direction and pre-push point."""
+    k_shape, k_uv, k_goal, k_dir = jax.random.split(key, 4)
+    table = scene.table
+    obj_shapes = np.nonzero(table.obj >= 0)[0]
+    # Shapes are drawn uniformly, then objects are fair because each object's shapes are equal
+    # in number (1 per cube, 2 for the T, n_links for the single chain object).
+    s = jnp.asarray(obj_shapes)[jax.random.randint(k_shape, (), 0, len(obj_shapes))]
+    poses = scene.poses(sim)
+    pusher = scene.pusher(sim)
+    centres, yaws = shape_world_poses(table, poses, pusher)
+    uv = jax.random.uniform(k_uv, (2,), minval=-0.7, maxval=0.7)
+    half = jnp.asarray(table.half)[s]
+    point = centres[s] + rot2(yaws[s]) @ (uv * half)
+    obj = jnp.asarray(table.obj)[s]
+    lim = scene.config.board_half - cfg.goal_margin
+    goal = jax.random.uniform(k_goal, (2,), minval=-lim, maxval=lim)
+    body = jnp.asarray(table.body)[s]
+    d = goal - poses[body, :2]
+    ang = jnp.arctan2(d[1], d[0]) + cfg.direction_noise * jax.random.normal(k_dir)
+    direction = jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    # March back from the point against the push direction until clear of the object.
+    ts = jnp.linspace(0.0, 0.3, 61)
+    pts = point[None] - ts[:, None] * direction[None]
+    d_obj, _ = object_sdf(table, scene.n_objects, pts, poses, pusher)
+    clear = d_obj[obj] > scene.config.pusher_radius + cfg.standoff
+    pre = pts[jnp.argmax(clear)]
+    wall = scene.config.board_half - scene.config.pusher_radius - 0.002
+    dist = jnp.linalg.norm(d)
+    return jnp.clip(pre, -wall, wall), direction, dist
+
+
+def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
+    """One operator decision.
+
+    Returns:
+        ``(action [2], new_play_state)``.
+    """
+    k_plan, k_speed, k_steps, k_free, k_wp, k_fs, k_jit = jax.random.split(key, 7)
+    pos = scene.pusher(sim)
+    lim = scene.config.board_half - scene.config.pusher_radius - 0.005
+
+    # Transitions (computed for every case, selected with where).
+    approach_done = (ps.mode == APPROACH) & (
+        (jnp.linalg.norm(ps.target - pos) < 0.006) | (ps.timer <= 0))
+    free_done = (ps.mode == FREE) & (
+        (jnp.linalg.norm(ps.target - pos) < 0.01) | (ps.timer <= 0))
+    push_done = (ps.mode == PUSH) & (ps.timer <= 0)
+    go_free = push_done & (jax.random.uniform(k_free) < cfg.free_prob)
+    new_plan = free_done | (push_done & ~go_free)
+
+    pre, direction, dist = _plan_push(scene, cfg, sim, k_plan)
+    push_speed = jax.random.uniform(k_speed, (), minval=cfg.push_speed[0], maxval=cfg.push_speed[1])
+    # Push for about as long as it takes to bring the object to its target, with slack.
+    scale = jax.random.uniform(k_steps, (), minval=0.5, maxval=1.2)
+    push_steps = jnp.clip(jnp.round(scale * dist / (push_speed * scene.dt)),
+                          cfg.push_steps[0], cfg.push_steps[1]).astype(jnp.int32)
+    waypoint = jax.random.uniform(k_wp, (2,), minval=-lim, maxval=lim)
+    free_steps = jax.random.randint(k_fs, (), cfg.free_steps[0], cfg.free_steps[1] + 1)
+
+    mode = jnp.where(new_plan, APPROACH, jnp.where(go_free, FREE,
+                     jnp.where(approach_done, PUSH, ps.mode)))
+    target = jnp.where(new_plan, pre, jnp.where(go_free, waypoint, ps.target))
+    dirn = jnp.where(new_plan, direction, ps.direction)
+    speed = jnp.where(new_plan, push_speed,
+                      jnp.where(go_free, push_speed, ps.speed))
+    timer = jnp.where(new_plan, cfg.approach_steps,
+                      jnp.where(go_free, free_steps,
+                                jnp.where(approach_done, push_steps, ps.timer - 1)))
+
+    # Commands per mode.
+    v_goto = _clip_norm((target - pos) / scene.dt, jnp.where(mode == FREE, speed,
+                                                             cfg.approach_speed))
+    v_push = dirn * speed
+    v_target = jnp.where(mode == PUSH, v_push, v_goto)
+    v = ps.velocity + cfg.smoothing * (v_target - ps.velocity)
+    v = v + cfg.jitter * jax.random.normal(k_jit, (2,))
+    v = jnp.clip(v, -scene.action_limit, scene.action_limit)
+    return v, PlayState(mode.astype(jnp.int32), target, dirn, speed, timer.astype(jnp.int32), v)
