@@ -91,7 +91,7 @@ def generate_play(scene_name: str, out: str | Path, hours: float = 4.0, seed: in
         raise ValueError(f"hours, envs and chunk must be positive (got {hours}, {envs}, {chunk})")
     scene = make_scene(scene_name, **(scene_overrides or {}))
     play_cfg = play_config or PlayConfig()
-    steps = max(1, math.ceil(hours * 3600.0 / scene.dt / envs))
+    steps = max(1, math.ceil(hours * 3600.0 / scene.dt / envs - 1e-6))
     chunk = min(chunk, steps)
     fields = {
         "frames": (scene.image_shape, np.uint8),
