@@ -36,6 +36,8 @@ class PlayConfig:
         approach_steps: give up approaching after this many steps.
         goal_margin: object targets are drawn this far inside the walls.
         direction_noise: std of the angle added to the object-to-target direction (rad).
+        rotate_prob: probability that a push aims to turn the object instead: the push runs
+            perpendicular to the lever arm from the object's centre to the contact point.
         smoothing: weight of the new command in the first-order filter (1 = no filter).
         jitter: std of the velocity jitter (m/s).
         standoff: clearance of the pre-push point from the object's surface (m).
@@ -47,8 +49,9 @@ class PlayConfig:
     free_prob: float = 0.12
     free_steps: tuple[int, int] = (2, 8)
     approach_steps: int = 25
-    goal_margin: float = 0.06
+    goal_margin: float = 0.09
     direction_noise: float = 0.5
+    rotate_prob: float = 0.3
     smoothing: float = 0.6
     jitter: float = 0.01
     standoff: float = 0.008
@@ -78,7 +81,7 @@ def _clip_norm(v, m):
 
 def _plan_push(scene: Scene, cfg: PlayConfig, sim: SimState, key):
     """Choose an object point, push direction and pre-push point."""
-    k_shape, k_uv, k_goal, k_dir = jax.random.split(key, 4)
+    k_shape, k_uv, k_goal, k_dir, k_rot, k_sign = jax.random.split(key, 6)
     table = scene.table
     obj_shapes = np.nonzero(table.obj >= 0)[0]
     # Shapes are drawn uniformly, then objects are fair because each object's shapes are equal
@@ -97,6 +100,15 @@ def _plan_push(scene: Scene, cfg: PlayConfig, sim: SimState, key):
     d = goal - poses[body, :2]
     ang = jnp.arctan2(d[1], d[0]) + cfg.direction_noise * jax.random.normal(k_dir)
     direction = jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    # A turning push: perpendicular to the lever arm, contact point far from the centre.
+    uv_far = uv.at[0].set(jnp.where(uv[0] >= 0, 0.85, -0.85))
+    point_far = centres[s] + rot2(yaws[s]) @ (uv_far * half)
+    arm = point_far - poses[body, :2]
+    sign = jnp.where(jax.random.uniform(k_sign) < 0.5, -1.0, 1.0)
+    perp = sign * jnp.stack([-arm[1], arm[0]]) / (jnp.linalg.norm(arm) + 1e-6)
+    rotate = jax.random.uniform(k_rot) < cfg.rotate_prob
+    direction = jnp.where(rotate, perp, direction)
+    point = jnp.where(rotate, point_far, point)
     # March back from the point against the push direction until clear of the object.
     ts = jnp.linspace(0.0, 0.3, 61)
     pts = point[None] - ts[:, None] * direction[None]
@@ -104,8 +116,38 @@ def _plan_push(scene: Scene, cfg: PlayConfig, sim: SimState, key):
     clear = d_obj[obj] > scene.config.pusher_radius + cfg.standoff
     pre = pts[jnp.argmax(clear)]
     wall = scene.config.board_half - scene.config.pusher_radius - 0.002
-    dist = jnp.linalg.norm(d)
-    return jnp.clip(pre, -wall, wall), direction, dist
+    # A turning push lasts about as long as moving the contact point a lever arm's length.
+    dist = jnp.where(rotate, jnp.linalg.norm(arm), jnp.linalg.norm(d))
+    feasible = jnp.all(jnp.abs(pre) <= wall) & jnp.any(clear)
+    return jnp.clip(pre, -wall, wall), direction, dist, feasible
+
+
+def _plan_feasible_push(scene: Scene, cfg: PlayConfig, sim: SimState, key, tries: int = 8):
+    """Draw candidate pushes and keep the first whose pre-push point the pusher can reach
+    (an object against a wall cannot be pushed from the wall's side)."""
+    pre, direction, dist, ok = jax.vmap(lambda k: _plan_push(scene, cfg, sim, k))(
+        jax.random.split(key, tries))
+    i = jnp.argmax(ok)
+    return pre[i], direction[i], dist[i]
+
+
+def _avoid_objects(scene: Scene, sim: SimState, pos, v, clearance: float):
+    """Slide around objects instead of bulldozing them: near an object, drop the velocity
+    component that points into it (the operator moves around objects on the way to a push)."""
+    poses = scene.poses(sim)
+
+    def gap(p):
+        d_obj, _ = object_sdf(scene.table, scene.n_objects, p[None], poses, p)
+        return jnp.min(d_obj) - scene.config.pusher_radius
+
+    g, n = jax.value_and_grad(gap)(pos)
+    n = n / (jnp.linalg.norm(n) + 1e-9)  # outward normal of the nearest object
+    inward = jnp.minimum(jnp.dot(v, n), 0.0)
+    near = g < clearance + 0.01
+    speed = jnp.linalg.norm(v)
+    slid = v - inward * n
+    slid = slid * speed / (jnp.linalg.norm(slid) + 1e-9) + 0.02 * n * (g < clearance)
+    return jnp.where(near, slid, v)
 
 
 def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
@@ -127,10 +169,10 @@ def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
     go_free = push_done & (jax.random.uniform(k_free) < cfg.free_prob)
     new_plan = free_done | (push_done & ~go_free)
 
-    pre, direction, dist = _plan_push(scene, cfg, sim, k_plan)
+    pre, direction, dist = _plan_feasible_push(scene, cfg, sim, k_plan)
     push_speed = jax.random.uniform(k_speed, (), minval=cfg.push_speed[0], maxval=cfg.push_speed[1])
     # Push for about as long as it takes to bring the object to its target, with slack.
-    scale = jax.random.uniform(k_steps, (), minval=0.5, maxval=1.2)
+    scale = jax.random.uniform(k_steps, (), minval=0.4, maxval=1.0)
     push_steps = jnp.clip(jnp.round(scale * dist / (push_speed * scene.dt)),
                           cfg.push_steps[0], cfg.push_steps[1]).astype(jnp.int32)
     waypoint = jax.random.uniform(k_wp, (2,), minval=-lim, maxval=lim)
@@ -149,6 +191,7 @@ def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
     # Commands per mode.
     v_goto = _clip_norm((target - pos) / scene.dt, jnp.where(mode == FREE, speed,
                                                              cfg.approach_speed))
+    v_goto = _avoid_objects(scene, sim, pos, v_goto, cfg.standoff)
     v_push = dirn * speed
     v_target = jnp.where(mode == PUSH, v_push, v_goto)
     v = ps.velocity + cfg.smoothing * (v_target - ps.velocity)

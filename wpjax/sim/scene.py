@@ -240,4 +240,5 @@ def make_scene(name: str, **overrides) -> Scene:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown scene option(s) {unknown}; valid options: {sorted(fields)}")
-    return Scene(name, dataclasses.replace(scenes.SceneConfig(), **overrides))
+    base = dataclasses.replace(scenes.SceneConfig(), **scenes.SCENE_DEFAULTS.get(name, {}))
+    return Scene(name, dataclasses.replace(base, **overrides))

@@ -163,6 +163,12 @@ def push_chain_spec(cfg: SceneConfig) -> SceneSpec:
     return SceneSpec("push_chain", tuple(bodies), tuple(shapes), ("chain",), goal)
 
 
+# Per-scene departures from the SceneConfig defaults (a cube is small and light, so it turns
+# more easily than the T).
+SCENE_DEFAULTS = {
+    "push_cubes": {"slide_friction": 0.3, "hinge_friction": 0.004, "hinge_damping": 0.004},
+}
+
 SCENE_SPECS = {"push_t": push_t_spec, "push_cubes": push_cubes_spec, "push_chain": push_chain_spec}
 
 

@@ -1,0 +1,96 @@
+"""Measured results as files: ``{"provenance": {...}, "rows": [flat records]}`` JSON + a table.
+
+Every ``eval/`` script writes its numbers through :func:`write_results`, so all result files
+share one shape (DESIGN §5): provenance names the command, git commit, device, JAX version and
+date; rows are flat records whose field names carry units (``steps_per_s``, ``err_cm``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def git_commit() -> str:
+    """The checkout's commit (with ``+dirty`` if it has uncommitted changes), or ``unknown``."""
+    try:
+        here = Path(__file__).resolve().parent
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True, check=True).stdout
+        return sha + ("+dirty" if dirty.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def device_description() -> str:
+    """E.g. ``gpu: NVIDIA H100 80GB HBM3 x1`` or ``cpu: 2 cores``."""
+    import jax
+
+    devs = jax.devices()
+    kind = devs[0].platform
+    if kind == "cpu":
+        return f"cpu: {os.cpu_count()} cores"
+    return f"{kind}: {devs[0].device_kind} x{len(devs)}"
+
+
+def provenance(command: str | None = None) -> dict[str, str]:
+    import jax
+
+    return {
+        "command": command or " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
+        "git_commit": git_commit(),
+        "device": device_description(),
+        "jax": jax.__version__,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
+    """A markdown table of flat records (floats to 4 significant digits)."""
+    if not rows:
+        return "(no rows)"
+    cols = list(columns or dict.fromkeys(k for r in rows for k in r))
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
+                  command: str | None = None, extra: dict[str, Any] | None = None) -> Path:
+    """Write rows with provenance to ``path`` atomically and print them as a table."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc: dict[str, Any] = {"provenance": provenance(command), "rows": rows}
+    if extra:
+        doc.update(extra)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2, allow_nan=False)
+            f.write("\n")
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    print(format_table(rows))
+    print(f"wrote {path}")
+    return path
