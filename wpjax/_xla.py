@@ -1,8 +1,9 @@
 """XLA flags wpjax needs, applied before JAX initialises its backends.
 
 On the CPU, MJX compiled with XLA's fusion emitters runs up to ~1000x slower (jax 0.10.x), so
-``--xla_cpu_use_fusion_emitters=false`` is appended to ``XLA_FLAGS`` when wpjax is imported.
-The flag only affects CPU compilation. Set ``WPJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS``
+``--xla_cpu_use_fusion_emitters=false`` is appended to ``XLA_FLAGS`` when wpjax is imported
+with a jaxlib older than 0.11 (jaxlib 0.11 no longer knows the flag and aborts on it). The
+flag only affects CPU compilation. Set ``WPJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS``
 untouched. If JAX has already initialised a backend the flag cannot take effect; a warning says
 so when the CPU is the default backend.
 """
@@ -24,9 +25,20 @@ def _backends_initialised() -> bool:
     return bool(backends)
 
 
+def flag_supported() -> bool:
+    """Whether the installed jaxlib knows the CPU fusion-emitter flag (it is gone in 0.11)."""
+    try:
+        from importlib.metadata import version
+
+        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+    except Exception:  # noqa: BLE001  (unknown or unparsable version: leave flags alone)
+        return False
+    return (major, minor) < (0, 11)
+
+
 def configure() -> None:
     """Append the CPU flag to ``XLA_FLAGS`` unless the user opted out or set it already."""
-    if os.environ.get("WPJAX_KEEP_XLA_FLAGS"):
+    if os.environ.get("WPJAX_KEEP_XLA_FLAGS") or not flag_supported():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" in flags:
