@@ -1,0 +1,265 @@
+"""The diffusion world model: DIAMOND's denoiser wrapped for autoregressive frame generation.
+
+Conventions (one example; ``vmap`` for batches):
+
+- Frames are uint8 ``[H, W, C]`` (``C = 3·n_views``); the network sees them as float32 in
+  [−1, 1] (:func:`frames_to_float`, :func:`float_to_frames`).
+- A dataset episode pairs ``frames[t]`` with ``actions[t]``, the action taken *after* observing
+  ``frames[t]`` (it leads to ``frames[t + 1]``).
+- Frame ``t`` is predicted from frames ``t−h .. t−1`` and actions ``t−h .. t−1``.
+- :class:`WorldModelState` holds the last ``h`` frames and, aligned with them, the action that
+  *led to* each frame: ``state.actions[i]`` was taken after the frame before ``state.frames[i]``.
+  ``step(params, state, a, key)`` conditions on ``state.frames`` and
+  ``[state.actions[1:], a]``; ``state.actions[0]`` (the action before the oldest frame) does not
+  influence the next frame and may be zeros. From an episode window starting at ``s``:
+  ``init_state(frames[s:s+h], actions[s-1:s+h-1])`` (zeros for ``actions[-1]``).
+
+Parameters follow the NNX split discipline: :meth:`WorldModel.create` returns a static holder
+(graph definition, configs and the fixed Fourier frequencies) and ``params``, the ``nnx.Param``
+state (the only thing to train, optimise and checkpoint). All methods are pure functions of
+``(params, ..., key)`` that can be passed to ``jax.jit`` / ``jax.vmap`` / planners.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from wpjax import diffusion
+from wpjax.diffusion import EDMConfig
+from wpjax.nn import Denoiser, DenoiserConfig
+
+
+def frames_to_float(frames: jax.Array) -> jax.Array:
+    """uint8 frames (any shape) → float32 in [−1, 1]."""
+    return jnp.asarray(frames).astype(jnp.float32) / 127.5 - 1.0
+
+
+def float_to_frames(x: jax.Array) -> jax.Array:
+    """Float images in [−1, 1] (clamped) → uint8, rounding to the nearest of 256 levels."""
+    return jnp.round((jnp.clip(x, -1.0, 1.0) + 1.0) * 127.5).astype(jnp.uint8)
+
+
+def quantize(x: jax.Array) -> jax.Array:
+    """Clamp to [−1, 1] and snap to the 8-bit grid, staying in float32 (no gradient)."""
+    return jax.lax.stop_gradient(frames_to_float(float_to_frames(x)))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WorldModelState:
+    """Fixed-size history of the world model (a pytree; batch it with ``vmap``).
+
+    Attributes:
+        frames: the last ``h`` frames, oldest first, uint8 ``[h, H, W, C]``.
+        actions: the action that led to each of those frames, float32 ``[h, A]``.
+    """
+
+    frames: jax.Array  # [h, H, W, C] uint8
+    actions: jax.Array  # [h, A] float32
+
+
+def init_state(frames: jax.Array, actions: jax.Array) -> WorldModelState:
+    """Build a :class:`WorldModelState`, checking shapes and dtypes.
+
+    Args:
+        frames: uint8 ``[h, H, W, C]``, oldest first.
+        actions: ``[h, A]``; ``actions[i]`` led to ``frames[i]`` (see the module docstring).
+
+    Returns:
+        The state, with actions cast to float32.
+
+    Raises:
+        ValueError: on a wrong rank, dtype or mismatched history length.
+    """
+    frames, actions = jnp.asarray(frames), jnp.asarray(actions)
+    if frames.ndim != 4 or frames.dtype != jnp.uint8:
+        raise ValueError(
+            f"init_state: frames must be uint8 [h, H, W, C], got {frames.dtype} {frames.shape}"
+        )
+    if actions.ndim != 2 or actions.shape[0] != frames.shape[0]:
+        raise ValueError(
+            f"init_state: actions must be [h={frames.shape[0]}, A], got {actions.shape}"
+        )
+    return WorldModelState(frames=frames, actions=actions.astype(jnp.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """The denoiser sizes and the EDM settings (sampling: 3 Euler steps by default)."""
+
+    denoiser: DenoiserConfig = DenoiserConfig()
+    edm: EDMConfig = EDMConfig()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class WorldModel:
+    """Static half of the world model; pair it with ``params`` from :meth:`create`.
+
+    Attributes:
+        config: sizes and EDM settings.
+        graphdef: NNX graph definition of the :class:`~wpjax.nn.Denoiser`.
+        buffers: its fixed non-trainable arrays (Fourier frequencies, set by the config's
+            ``fourier_seed``, so rebuilding from the config reproduces them).
+    """
+
+    config: WorldModelConfig
+    graphdef: nnx.GraphDef
+    buffers: nnx.State
+
+    @classmethod
+    def create(cls, config: WorldModelConfig, key: jax.Array) -> tuple[WorldModel, nnx.State]:
+        """Initialise a denoiser; returns ``(world_model, params)``."""
+        model = Denoiser(config.denoiser, rngs=nnx.Rngs(params=key))
+        graphdef, params, buffers = nnx.split(model, nnx.Param, ...)
+        return cls(config, graphdef, buffers), params
+
+    @property
+    def history(self) -> int:
+        """Number h of past frames and actions conditioned on."""
+        return self.config.denoiser.history
+
+    def network(self, params: nnx.State) -> Denoiser:
+        """The denoiser module with ``params`` (merge; cheap under ``jit``)."""
+        return nnx.merge(self.graphdef, params, self.buffers)
+
+    def net_fn(self, params: nnx.State) -> diffusion.NetFn:
+        """Raw network F for one frame: ``F(x_in [H, W, C], c_noise [], cond) -> [H, W, C]``
+        with ``cond = (past frames [h, H, W, C] in [−1, 1], past actions [h, A])``."""
+        model = self.network(params)
+        sigma_data = self.config.edm.sigma_data
+
+        def net_fn(x_in, c_noise, cond):
+            past, actions = cond
+            out = model(x_in[None], c_noise[None], past[None] / sigma_data, actions[None])
+            return out[0]
+
+        return net_fn
+
+    def _check_state(self, state: WorldModelState, action: jax.Array | None = None) -> None:
+        c = self.config.denoiser
+        shape = state.frames.shape
+        if (
+            len(shape) != 4
+            or shape[0] != c.history
+            or shape[-1] != c.frame_channels
+            or state.frames.dtype != jnp.uint8
+        ):
+            raise ValueError(
+                f"state.frames must be uint8 [{c.history}, H, W, {c.frame_channels}] (vmap for "
+                f"batches), got {state.frames.dtype} {shape}"
+            )
+        if state.actions.shape != (c.history, c.action_dim):
+            raise ValueError(
+                f"state.actions must be [{c.history}, {c.action_dim}], got {state.actions.shape}"
+            )
+        if action is not None and jnp.shape(action) != (c.action_dim,):
+            raise ValueError(f"action must be [{c.action_dim}], got {jnp.shape(action)}")
+
+    def step(
+        self, params: nnx.State, state: WorldModelState, action: jax.Array, key: jax.Array
+    ) -> tuple[WorldModelState, jax.Array]:
+        """Generate the next frame after taking ``action`` and shift the history.
+
+        Args:
+            params: denoiser parameters.
+            state: current history (one example).
+            action: the action taken now, ``[A]``.
+            key: PRNG key of the sampler's starting noise.
+
+        Returns:
+            ``(new_state, frame)`` with the generated frame uint8 ``[H, W, C]`` (sampled with
+            ``config.edm``, clamped to [−1, 1] and quantised to 8 bits).
+        """
+        self._check_state(state, action)
+        actions = jnp.concatenate([state.actions[1:], jnp.asarray(action, jnp.float32)[None]])
+        cond = (frames_to_float(state.frames), actions)  # [h, H, W, C], [h, A]
+        shape = state.frames.shape[1:]
+        x = diffusion.sample(self.net_fn(params), key, shape, cond, self.config.edm)
+        frame = float_to_frames(x)  # [H, W, C] uint8
+        frames = jnp.concatenate([state.frames[1:], frame[None]])
+        return WorldModelState(frames=frames, actions=actions), frame
+
+    def rollout(
+        self, params: nnx.State, state: WorldModelState, actions: jax.Array, key: jax.Array
+    ) -> tuple[WorldModelState, jax.Array]:
+        """Apply :meth:`step` for each of ``actions`` ``[T, A]`` with ``lax.scan``.
+
+        Step ``t`` uses ``jax.random.split(key, T)[t]``.
+
+        Returns:
+            ``(final_state, frames)`` with the generated frames uint8 ``[T, H, W, C]``.
+        """
+        actions = jnp.asarray(actions, jnp.float32)
+        if actions.ndim != 2:
+            raise ValueError(f"rollout: actions must be [T, A], got {actions.shape}")
+        keys = jax.random.split(key, actions.shape[0])
+
+        def body(s, inputs):
+            return self.step(params, s, *inputs)
+
+        return jax.lax.scan(body, state, (actions, keys))
+
+    def _check_batch(self, frames: jax.Array, actions: jax.Array) -> None:
+        c, h = self.config.denoiser, self.history
+        if frames.ndim != 5 or frames.dtype != jnp.uint8 or frames.shape[-1] != c.frame_channels:
+            raise ValueError(
+                f"batch['frames'] must be uint8 [B, T, H, W, {c.frame_channels}], got "
+                f"{frames.dtype} {frames.shape}"
+            )
+        b, t = frames.shape[:2]
+        if t < h + 1:
+            raise ValueError(f"batch['frames'] needs T >= h + 1 = {h + 1} frames, got {t}")
+        if actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < t - 1:
+            raise ValueError(
+                f"batch['actions'] must be [{b}, >= {t - 1}, {c.action_dim}], got {actions.shape}"
+            )
+        if actions.shape[2] != c.action_dim:
+            raise ValueError(f"batch['actions'] must have A = {c.action_dim}: {actions.shape}")
+
+    def example_loss(
+        self, params: nnx.State, frames: jax.Array, actions: jax.Array, key: jax.Array
+    ) -> jax.Array:
+        """Denoising loss of one training window (see :meth:`loss`); frames ``[T, H, W, C]``."""
+        h = self.history
+        x = frames_to_float(frames)  # [T, H, W, C]
+        actions = jnp.asarray(actions, jnp.float32)
+        n = x.shape[0] - h  # 1 prediction, plus self-fed ones if T > h + 1 (static)
+        keys = jax.random.split(key, n)
+        net_fn = self.net_fn(params)
+        past, losses = x[:h], []
+        for i in range(n):
+            cond = (past, actions[i : i + h])
+            loss, denoised = diffusion.loss_and_denoised(
+                net_fn, keys[i], x[h + i], cond, self.config.edm
+            )
+            losses.append(loss)
+            if i + 1 < n:  # condition the next step on the model's own 8-bit estimate
+                past = jnp.concatenate([past[1:], quantize(denoised)[None]])
+        return jnp.mean(jnp.stack(losses))
+
+    def loss(self, params: nnx.State, batch: Mapping[str, jax.Array], key: jax.Array) -> jax.Array:
+        """Mean denoising loss of a batch of episode windows.
+
+        Args:
+            params: denoiser parameters.
+            batch: ``{"frames": uint8 [B, T, H, W, C], "actions": [B, T (or T − 1), A]}`` with
+                ``T = h + 1`` (frame h is predicted from frames 0..h−1 and actions 0..h−1) or
+                ``T = h + 2`` (one more, self-fed step: frame h + 1 is predicted from frames
+                1..h−1, the model's clamped, 8-bit estimate of frame h, and actions 1..h; its
+                loss is averaged with the first). Larger T adds more self-fed steps. Actions
+                past index T − 2 are unused.
+            key: PRNG key (split per example, then per step into σ and noise).
+
+        Returns:
+            The scalar loss (MSE of F against the EDM target, averaged over steps and batch).
+        """
+        frames, actions = jnp.asarray(batch["frames"]), jnp.asarray(batch["actions"])
+        self._check_batch(frames, actions)
+        keys = jax.random.split(key, frames.shape[0])
+        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, actions, keys)
+        return jnp.mean(losses)
