@@ -20,7 +20,12 @@ from typing import Any
 
 
 def git_commit() -> str:
-    """The checkout's commit (with ``+dirty`` if it has uncommitted changes), or ``unknown``."""
+    """The checkout's commit (with ``+dirty`` if it has uncommitted changes), or ``unknown``.
+
+    ``WPJAX_GIT_COMMIT`` overrides it, for copies of a checkout without ``.git`` (a GPU box).
+    """
+    if os.environ.get("WPJAX_GIT_COMMIT"):
+        return os.environ["WPJAX_GIT_COMMIT"]
     try:
         here = Path(__file__).resolve().parent
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,

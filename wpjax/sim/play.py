@@ -43,9 +43,9 @@ class PlayConfig:
         standoff: clearance of the pre-push point from the object's surface (m).
     """
 
-    approach_speed: float = 0.18
+    approach_speed: float = 0.2
     push_speed: tuple[float, float] = (0.05, 0.16)
-    push_steps: tuple[int, int] = (4, 18)
+    push_steps: tuple[int, int] = (6, 24)
     free_prob: float = 0.12
     free_steps: tuple[int, int] = (2, 8)
     approach_steps: int = 25
@@ -66,12 +66,13 @@ class PlayState:
     speed: jax.Array  # [] push or free speed
     timer: jax.Array  # [] int32 steps left in the current mode
     velocity: jax.Array  # [2] last command
+    body: jax.Array  # [] int32 body being approached / pushed
 
 
 def init_play_state(scene: Scene) -> PlayState:
     del scene
     return PlayState(jnp.int32(FREE), jnp.zeros(2), jnp.array([1.0, 0.0]), jnp.float32(0.1),
-                     jnp.int32(0), jnp.zeros(2))
+                     jnp.int32(0), jnp.zeros(2), jnp.int32(0))
 
 
 def _clip_norm(v, m):
@@ -119,35 +120,46 @@ def _plan_push(scene: Scene, cfg: PlayConfig, sim: SimState, key):
     # A turning push lasts about as long as moving the contact point a lever arm's length.
     dist = jnp.where(rotate, jnp.linalg.norm(arm), jnp.linalg.norm(d))
     feasible = jnp.all(jnp.abs(pre) <= wall) & jnp.any(clear)
-    return jnp.clip(pre, -wall, wall), direction, dist, feasible
+    return jnp.clip(pre, -wall, wall), direction, dist, feasible, body
 
 
 def _plan_feasible_push(scene: Scene, cfg: PlayConfig, sim: SimState, key, tries: int = 8):
     """Draw candidate pushes and keep the first whose pre-push point the pusher can reach
     (an object against a wall cannot be pushed from the wall's side)."""
-    pre, direction, dist, ok = jax.vmap(lambda k: _plan_push(scene, cfg, sim, k))(
+    pre, direction, dist, ok, body = jax.vmap(lambda k: _plan_push(scene, cfg, sim, k))(
         jax.random.split(key, tries))
     i = jnp.argmax(ok)
-    return pre[i], direction[i], dist[i]
+    return pre[i], direction[i], dist[i], body[i]
 
 
-def _avoid_objects(scene: Scene, sim: SimState, pos, v, clearance: float):
-    """Slide around objects instead of bulldozing them: near an object, drop the velocity
-    component that points into it (the operator moves around objects on the way to a push)."""
+def _bounding_radii(scene: Scene) -> np.ndarray:
+    """Per body, the radius around its frame origin that contains its shapes, ``[n_bodies]``."""
+    t = scene.table
+    r = np.zeros(scene.n_bodies, np.float32)
+    for i in range(len(t)):
+        if t.body[i] >= 0:
+            reach = np.linalg.norm(t.pos[i]) + np.linalg.norm(t.half[i]) + t.radius[i]
+            r[t.body[i]] = max(r[t.body[i]], reach)
+    return r
+
+
+def _detour(scene: Scene, sim: SimState, pos, target, body, clearance: float):
+    """Where to head for on the way to ``target``: straight there if the path is clear of
+    every object, else around the body being approached, along a circle that clears it,
+    turning at most 0.8 rad around it per step (the operator moves around objects)."""
     poses = scene.poses(sim)
-
-    def gap(p):
-        d_obj, _ = object_sdf(scene.table, scene.n_objects, p[None], poses, p)
-        return jnp.min(d_obj) - scene.config.pusher_radius
-
-    g, n = jax.value_and_grad(gap)(pos)
-    n = n / (jnp.linalg.norm(n) + 1e-9)  # outward normal of the nearest object
-    inward = jnp.minimum(jnp.dot(v, n), 0.0)
-    near = g < clearance + 0.01
-    speed = jnp.linalg.norm(v)
-    slid = v - inward * n
-    slid = slid * speed / (jnp.linalg.norm(slid) + 1e-9) + 0.02 * n * (g < clearance)
-    return jnp.where(near, slid, v)
+    s = jnp.linspace(0.0, 1.0, 9)[1:]
+    path = pos[None] + s[:, None] * (target - pos)[None]
+    d_obj, _ = object_sdf(scene.table, scene.n_objects, path, poses, pos)
+    blocked = jnp.min(d_obj) - scene.config.pusher_radius < 0.5 * clearance
+    c = poses[body, :2]
+    radius = jnp.asarray(_bounding_radii(scene))[body] + scene.config.pusher_radius + clearance
+    a_p = jnp.arctan2(pos[1] - c[1], pos[0] - c[0])
+    a_t = jnp.arctan2(target[1] - c[1], target[0] - c[0])
+    da = jnp.clip((a_t - a_p + jnp.pi) % (2 * jnp.pi) - jnp.pi, -0.8, 0.8)
+    rr = jnp.maximum(jnp.linalg.norm(pos - c), radius)
+    waypoint = c + rr * jnp.stack([jnp.cos(a_p + da), jnp.sin(a_p + da)])
+    return jnp.where(blocked, waypoint, target)
 
 
 def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
@@ -169,10 +181,10 @@ def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
     go_free = push_done & (jax.random.uniform(k_free) < cfg.free_prob)
     new_plan = free_done | (push_done & ~go_free)
 
-    pre, direction, dist = _plan_feasible_push(scene, cfg, sim, k_plan)
+    pre, direction, dist, new_body = _plan_feasible_push(scene, cfg, sim, k_plan)
     push_speed = jax.random.uniform(k_speed, (), minval=cfg.push_speed[0], maxval=cfg.push_speed[1])
     # Push for about as long as it takes to bring the object to its target, with slack.
-    scale = jax.random.uniform(k_steps, (), minval=0.4, maxval=1.0)
+    scale = jax.random.uniform(k_steps, (), minval=0.6, maxval=1.2)
     push_steps = jnp.clip(jnp.round(scale * dist / (push_speed * scene.dt)),
                           cfg.push_steps[0], cfg.push_steps[1]).astype(jnp.int32)
     waypoint = jax.random.uniform(k_wp, (2,), minval=-lim, maxval=lim)
@@ -182,6 +194,7 @@ def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
                      jnp.where(approach_done, PUSH, ps.mode)))
     target = jnp.where(new_plan, pre, jnp.where(go_free, waypoint, ps.target))
     dirn = jnp.where(new_plan, direction, ps.direction)
+    body = jnp.where(new_plan, new_body, ps.body).astype(jnp.int32)
     speed = jnp.where(new_plan, push_speed,
                       jnp.where(go_free, push_speed, ps.speed))
     timer = jnp.where(new_plan, cfg.approach_steps,
@@ -189,12 +202,14 @@ def play_step(scene: Scene, cfg: PlayConfig, ps: PlayState, sim: SimState, key):
                                 jnp.where(approach_done, push_steps, ps.timer - 1)))
 
     # Commands per mode.
-    v_goto = _clip_norm((target - pos) / scene.dt, jnp.where(mode == FREE, speed,
-                                                             cfg.approach_speed))
-    v_goto = _avoid_objects(scene, sim, pos, v_goto, cfg.standoff)
+    heading = jnp.where(mode == APPROACH,
+                        _detour(scene, sim, pos, target, body, cfg.standoff), target)
+    v_goto = _clip_norm((heading - pos) / (2.0 * scene.dt),
+                        jnp.where(mode == FREE, speed, cfg.approach_speed))
     v_push = dirn * speed
     v_target = jnp.where(mode == PUSH, v_push, v_goto)
     v = ps.velocity + cfg.smoothing * (v_target - ps.velocity)
     v = v + cfg.jitter * jax.random.normal(k_jit, (2,))
     v = jnp.clip(v, -scene.action_limit, scene.action_limit)
-    return v, PlayState(mode.astype(jnp.int32), target, dirn, speed, timer.astype(jnp.int32), v)
+    return v, PlayState(mode.astype(jnp.int32), target, dirn, speed, timer.astype(jnp.int32), v,
+                        body)
