@@ -13,10 +13,11 @@ import os
 import shlex
 import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from wpjax.fileio import atomic_path
 
 
 def git_commit() -> str:
@@ -84,18 +85,9 @@ def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
     doc: dict[str, Any] = {"provenance": provenance(command), "rows": rows}
     if extra:
         doc.update(extra)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2, allow_nan=False)
-            f.write("\n")
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(doc, f, indent=2, allow_nan=False)
+        f.write("\n")
     print(format_table(rows))
     print(f"wrote {path}")
     return path

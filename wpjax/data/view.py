@@ -13,14 +13,13 @@ side by side. Multi-view frames are shown with the views side by side.
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from wpjax.data.format import load_dataset
+from wpjax.fileio import atomic_path
 
 
 def _views_side_by_side(frames: np.ndarray) -> np.ndarray:
@@ -30,21 +29,11 @@ def _views_side_by_side(frames: np.ndarray) -> np.ndarray:
 
 
 def _atomic_save(img_or_frames, path: Path, **kw) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         if isinstance(img_or_frames, list):
             img_or_frames[0].save(tmp, save_all=True, append_images=img_or_frames[1:], **kw)
         else:
             img_or_frames.save(tmp, **kw)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def contact_sheet(frames_by_episode: list[np.ndarray], cols: int, stride: int,

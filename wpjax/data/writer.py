@@ -27,6 +27,7 @@ from wpjax.data.format import (
     locate,
     sha256_file,
 )
+from wpjax.fileio import umask
 
 
 class DatasetWriter:
@@ -92,7 +93,7 @@ class DatasetWriter:
         self._check_target()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
-        os.chmod(self.tmp, 0o777 & ~_umask())
+        os.chmod(self.tmp, 0o777 & ~umask())
         self._cleanup = weakref.finalize(self, shutil.rmtree, self.tmp, True)
         self._closed = False
         self._arrays: dict[str, np.memmap] = {}
@@ -304,8 +305,3 @@ def write_dataset(
             writer.write(e, 0, **ep)
     return Path(path)
 
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
