@@ -58,6 +58,7 @@ import argparse
 import dataclasses
 import functools
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -373,6 +374,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     s = Settings(
@@ -403,52 +408,60 @@ def main(argv: list[str] | None = None) -> None:
         common["fast_compile"] = True
     key = jax.random.PRNGKey(args.seed)
     gflop_by_dtype, cpu_count = {}, {}
-    for dtype in args.dtypes:
-        # Same key for every dtype: identical float32 parameters, only the compute dtype differs.
-        wm, params = WorldModel.create(make_config(args, dtype), jax.random.PRNGKey(args.seed))
-        fl = flop_counts(wm, params, s, xla_cpu=not cpu_count)  # XLA CPU: first dtype only
-        cpu_count = cpu_count or {"gflop_per_call_xla_cpu": fl.get("gflop_per_call_xla_cpu")}
-        fl = {**fl, **cpu_count}
-        g = gflop_by_dtype[dtype] = fl["gflop_per_call"]
-        log(f"{dtype}: {g:.4g} GFLOP per call analytic, {fl['gflop_per_call_xla_cpu']} XLA CPU")
-        for b in args.batches:
-            xla = None
-            if "denoiser" in args.what:
-                head = {"what": "denoiser", "batch": b, "dtype": dtype, **common}
+    # A time limit (SIGTERM) or Ctrl-C stops the measurements, but what was measured is still
+    # written, marked as interrupted.
+    signal.signal(signal.SIGTERM, _interrupt)
+    interrupted = False
+    try:
+        for dtype in args.dtypes:
+            # Same key for every dtype: identical float32 parameters; only compute dtype differs.
+            wm, params = WorldModel.create(make_config(args, dtype), jax.random.PRNGKey(args.seed))
+            fl = flop_counts(wm, params, s, xla_cpu=not cpu_count)  # XLA CPU: first dtype only
+            cpu_count = cpu_count or {"gflop_per_call_xla_cpu": fl.get("gflop_per_call_xla_cpu")}
+            fl = {**fl, **cpu_count}
+            g = gflop_by_dtype[dtype] = fl["gflop_per_call"]
+            log(f"{dtype}: {g:.4g} GFLOP per call analytic, {fl['gflop_per_call_xla_cpu']} XLA CPU")
+            for b in args.batches:
+                xla = None
+                if "denoiser" in args.what:
+                    head = {"what": "denoiser", "batch": b, "dtype": dtype, **common}
+                    key, k = jax.random.split(key)
+                    r = attempt(rows, head, bench_denoiser, wm, params, b, k, s)
+                    if r is not None:
+                        xla = r["gflop_per_call_xla"]
+                        row = with_mfu({**head, **r, **fl}, r["calls_per_s"], g, xla, pk)
+                        rows.append(row)
+                        log(
+                            f"  denoiser batch {b}: {r['calls_per_s']:.4g} calls/s, "
+                            f"mfu {row['mfu_frac']:.3g}, compile {r['compile_s']:.1f}s"
+                        )
+                if "generate" in args.what:
+                    head = {"what": "generate", "batch": b, "dtype": dtype, **common}
+                    key, k = jax.random.split(key)
+                    r = attempt(rows, head, bench_generate, wm, params, b, k, s)
+                    if r is not None:
+                        row = {**head, **r, **fl, "gflop_per_call_xla": xla}
+                        rows.append(with_mfu(row, r["calls_per_s"], g, xla, pk))
+                        check_target(row, diamond)
+                        log(
+                            f"  generate batch {b}: {r['frames_per_s']:.4g} frames/s, "
+                            f"mfu {row['mfu_frac']:.3g}, compile {r['compile_s']:.1f}s"
+                        )
+            for b in args.train_batches if "train" in args.what else ():
+                head = {"what": "train", "batch": b, "dtype": dtype, **common}
                 key, k = jax.random.split(key)
-                r = attempt(rows, head, bench_denoiser, wm, params, b, k, s)
+                r = attempt(rows, head, bench_train, wm, params, b, opt, k, s)
                 if r is not None:
-                    xla = r["gflop_per_call_xla"]
-                    row = with_mfu({**head, **r, **fl}, r["calls_per_s"], g, xla, pk)
-                    rows.append(row)
+                    gstep = 3.0 * b * r["predictions_per_window"] * g  # 3 x forward convention
+                    row = {**head, **r, "gflop_per_call": g, "gflop_per_step": gstep}
+                    rows.append(with_mfu(row, r["steps_per_s"], gstep, r["gflop_per_step_xla"], pk))
                     log(
-                        f"  denoiser batch {b}: {r['calls_per_s']:.4g} calls/s, "
+                        f"  train batch {b}: {r['steps_per_s']:.4g} steps/s, "
                         f"mfu {row['mfu_frac']:.3g}, compile {r['compile_s']:.1f}s"
                     )
-            if "generate" in args.what:
-                head = {"what": "generate", "batch": b, "dtype": dtype, **common}
-                key, k = jax.random.split(key)
-                r = attempt(rows, head, bench_generate, wm, params, b, k, s)
-                if r is not None:
-                    row = {**head, **r, **fl, "gflop_per_call_xla": xla}
-                    rows.append(with_mfu(row, r["calls_per_s"], g, xla, pk))
-                    check_target(row, diamond)
-                    log(
-                        f"  generate batch {b}: {r['frames_per_s']:.4g} frames/s, "
-                        f"mfu {row['mfu_frac']:.3g}, compile {r['compile_s']:.1f}s"
-                    )
-        for b in args.train_batches if "train" in args.what else ():
-            head = {"what": "train", "batch": b, "dtype": dtype, **common}
-            key, k = jax.random.split(key)
-            r = attempt(rows, head, bench_train, wm, params, b, opt, k, s)
-            if r is not None:
-                gstep = 3.0 * b * r["predictions_per_window"] * g  # 3 x forward convention
-                row = {**head, **r, "gflop_per_call": g, "gflop_per_step": gstep}
-                rows.append(with_mfu(row, r["steps_per_s"], gstep, r["gflop_per_step_xla"], pk))
-                log(
-                    f"  train batch {b}: {r['steps_per_s']:.4g} steps/s, "
-                    f"mfu {row['mfu_frac']:.3g}, compile {r['compile_s']:.1f}s"
-                )
+    except KeyboardInterrupt:
+        interrupted = True
+        log("interrupted: writing the rows measured so far")
 
     calls_per_frame = diffusion.num_network_calls(WorldModelConfig().edm)
     g_target = gflop_by_dtype.get("bfloat16", next(iter(gflop_by_dtype.values()), None))
@@ -469,6 +482,7 @@ def main(argv: list[str] | None = None) -> None:
             "compiler_options": s.compiler_options,
         },
         "errors": sum("error" in r for r in rows),
+        "interrupted": interrupted,
         "target": {
             **TARGET,
             "where": "DIAMOND-sized denoiser, 64x64, one H100 (issue 3)",
