@@ -1,0 +1,1 @@
+"""Entry points that train one model each (thin: config in, checkpoint out)."""
