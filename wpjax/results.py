@@ -49,12 +49,17 @@ def device_description() -> str:
     return f"{kind}: {devs[0].device_kind} x{len(devs)}"
 
 
+_COMMIT_AT_START: str | None = None
+
+
 def provenance(command: str | None = None) -> dict[str, str]:
+    """Provenance of a result; the commit is the one checked out when this module was first
+    imported (the start of the run), not when the result is written."""
     import jax
 
     return {
         "command": command or " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
-        "git_commit": git_commit(),
+        "git_commit": _COMMIT_AT_START or git_commit(),
         "device": device_description(),
         "jax": jax.__version__,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -91,3 +96,6 @@ def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
     print(format_table(rows))
     print(f"wrote {path}")
     return path
+
+
+_COMMIT_AT_START = git_commit()
