@@ -61,7 +61,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax.planning import CEMConfig, MCTSConfig, RunnerConfig  # noqa: E402
-from wpjax.planning.oracle import OracleConfig, run_oracle  # noqa: E402
+from wpjax.planning.oracle import OracleConfig  # noqa: E402
+from wpjax.planning.oracle_loop import run_oracle  # noqa: E402
 from wpjax.results import format_table, write_results  # noqa: E402
 from wpjax.sim import make_scene  # noqa: E402
 from wpjax.sim.metrics import (  # noqa: E402

@@ -26,8 +26,8 @@ from wpjax.planning.oracle import (
     pose_reward,
     potential,
     replay,
-    run_oracle,
 )
+from wpjax.planning.oracle_loop import run_oracle
 from wpjax.sim import make_scene
 from wpjax.sim.geometry import object_sdf
 
