@@ -23,11 +23,7 @@ one node). Results go to ``eval/results/bench_planner.json`` (``--out``) in the 
 from __future__ import annotations
 
 import argparse
-import datetime
 import functools
-import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,6 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from wpjax.planning import MCTSConfig, PlanningProblem, problem_in_axes, search  # noqa: E402
+from wpjax.results import write_results  # noqa: E402
 
 
 def _step(_, s, a, key):
@@ -148,20 +145,6 @@ def bench_mctx(batch: int, iters: int, k: int, repeats: int) -> dict:
     )
 
 
-def _git_commit() -> str:
-    try:
-        root = Path(__file__).resolve().parents[1]
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 8, 64, 256, 1024])
@@ -169,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--children", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-mctx", action="store_true", help="skip the mctx rows")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results/bench_planner.json"))
+    parser.add_argument("--out", default="eval/results/bench_planner.json")
     args = parser.parse_args(argv)
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}  jax {jax.__version__}", flush=True)
@@ -197,22 +180,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['us_per_expansion']:>10.1f}{r['us_per_sim']:>10.1f}{r['compile_s']:>10.2f}",
                 flush=True,
             )
-    result = {
-        "provenance": {
-            "command": " ".join(["python", *sys.argv]),
-            "git_commit": _git_commit(),
-            "device": f"{device.platform}:{device.device_kind}",
-            "jax": jax.__version__,
-            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        },
-        "rows": rows,
-    }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    write_results(args.out, rows)
 
 
 if __name__ == "__main__":
