@@ -1,0 +1,289 @@
+"""World-model fidelity (issue 3): roll the model out with recorded actions and compare with the
+ground-truth frames of held-out play episodes, by PSNR and by the T's pose measured without a
+learned model (colour key + image moments, :mod:`wpjax.segment`)::
+
+    python eval/world_model_fidelity.py --run runs/wm_push_t --data data/push_t
+    python eval/world_model_fidelity.py --params DIR --data DATASET --steps 8 --episodes 2 \
+        --out /tmp/fid.json
+
+Episodes: with ``--run`` (a run directory of ``train/world_model.py``: ``params/`` and
+``split.json``) only its held-out episodes are used; with ``--params`` alone (an inference
+checkpoint of :func:`wpjax.checkpoint.save_params`) every episode of ``--data`` is, unless
+``--split`` names a ``split.json``. ``--episodes N`` windows of ``h + steps`` frames lying inside
+one episode are drawn without replacement by ``numpy.random.default_rng(--seed)`` from all valid
+window starts (all of them if fewer); the model's sampler noise uses ``jax.random.key(--seed)``.
+
+Each window starts the model from its first ``h`` ground-truth frames (and the actions that led
+to them), then ``jit(vmap(WorldModel.rollout))`` generates ``--steps`` frames with the recorded
+actions. Step ``k`` (1-based) is the ``k``-th generated frame, compared with the true frame at the
+same time. Per step: PSNR (dB, 8-bit frames, capped at 100 dB) and the T's position (cm) and
+wrap-aware yaw (rad) errors between :func:`wpjax.segment.t_pose_from_frame` of the generated and
+of the true frame (first view); medians and 90th percentiles over windows. A generated frame
+with no T pixels has an infinite error (counted in ``t_missing_frac``; a non-finite statistic is
+written as null). ``meas_pos_err_cm_median`` / ``meas_yaw_err_rad_median``: the measurement's
+own error on the true frames against the recorded poses (the floor of the comparison; the
+pusher can occlude the T).
+
+Rows: ``what = "step"`` for every step, then ``what = "target"`` rows for steps 16 and 64 (those
+reached) with the issue's targets: median position error <= 1 cm at step 16 and <= 3 cm at step
+64, median yaw error <= 0.1 rad at step 64, each with ``meets_target``. Figures next to the JSON
+under ``figures/``: ``<stem>_error.png`` (error vs step) and ``<stem>.gif`` (true | generated
+for ``--gif-episodes`` windows, the context frames first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from PIL import Image, ImageDraw
+
+import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
+from wpjax import config as config_lib
+from wpjax.checkpoint import load_params, read_params_config
+from wpjax.data import load_dataset, valid_window_starts
+from wpjax.results import write_results
+from wpjax.segment import pose_errors, t_pose_from_frame
+from wpjax.sim import make_scene
+from wpjax.world_model import WorldModel, WorldModelConfig, init_state
+
+DEFAULT_OUT = Path(__file__).parent / "results" / "world_model_fidelity.json"
+# step -> {statistic: maximum}: the issue's targets.
+TARGETS = {
+    16: {"pos_err_cm_median": 1.0},
+    64: {"pos_err_cm_median": 3.0, "yaw_err_rad_median": 0.1},
+}
+
+
+def load_model(params_dir: Path) -> tuple[WorldModel, object]:
+    info = read_params_config(params_dir)
+    cfg = config_lib.from_dict(WorldModelConfig, info["model"])
+    # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
+    wm, like = WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
+    return wm, load_params(params_dir, like)
+
+
+def select_windows(lengths, episodes, window: int, n: int, seed: int) -> np.ndarray:
+    starts = valid_window_starts(lengths, window, episodes)
+    if len(starts) == 0:
+        raise SystemExit(f"no window of {window} frames fits inside the chosen episodes")
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(starts, size=min(n, len(starts)), replace=False))
+
+
+def psnr_db(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """PSNR of uint8 frames ``[..., H, W, C]`` (dB, capped at 100)."""
+    d = (a.astype(np.float64) - b.astype(np.float64)) / 255.0
+    mse = np.mean(d * d, axis=(-3, -2, -1))
+    return np.minimum(10.0 * np.log10(1.0 / np.maximum(mse, 1e-10)), 100.0)
+
+
+def stat(x: np.ndarray, q: float) -> float | None:
+    v = float(np.percentile(x, q, method="nearest"))
+    return v if np.isfinite(v) else None
+
+
+# ---------------------------------------------------------------------- figures (PIL only)
+def plot_errors(path: Path, steps: np.ndarray, panels: list[tuple[str, np.ndarray, np.ndarray]]):
+    """One panel per (title, median, p90) vs step; matplotlib-free."""
+    w, h, m = 420, 260, 44
+    img = Image.new("RGB", (w * len(panels), h), "white")
+    draw = ImageDraw.Draw(img)
+    for i, (title, med, p90) in enumerate(panels):
+        x0 = i * w
+        ys = np.concatenate([med, p90])
+        ys = ys[np.isfinite(ys)]
+        top = float(ys.max()) * 1.05 if ys.size and ys.max() > 0 else 1.0
+
+        def px(s, v, x0=x0, top=top):
+            u = (s - steps[0]) / max(steps[-1] - steps[0], 1)
+            return x0 + m + u * (w - 1.5 * m), h - m - min(v, top) / top * (h - 1.6 * m)
+
+        draw.rectangle([x0 + m, 0.6 * m, x0 + w - 0.5 * m, h - m], outline="black")
+        draw.text((x0 + m, 6), title, fill="black")
+        for frac in (0.0, 0.5, 1.0):
+            _, y = px(steps[0], top * frac)
+            draw.text((x0 + 2, y - 5), f"{top * frac:.3g}", fill="black")
+        for s in (steps[0], steps[len(steps) // 2], steps[-1]):
+            x, _ = px(s, 0.0)
+            draw.text((x - 6, h - m + 4), str(int(s)), fill="black")
+        draw.text((x0 + w // 2 - 10, h - 16), "step", fill="black")
+        for series, colour, label, dy in (
+            (med, "#d0402a", "median", 0),
+            (p90, "#3060d0", "p90", 12),
+        ):
+            pts = [px(s, v) for s, v in zip(steps, series, strict=True) if np.isfinite(v)]
+            if len(pts) > 1:
+                draw.line(pts, fill=colour, width=2)
+            elif pts:
+                draw.ellipse([pts[0][0] - 2, pts[0][1] - 2, pts[0][0] + 2, pts[0][1] + 2], colour)
+            draw.text((x0 + w - 2.2 * m, 0.6 * m + 4 + dy), label, fill=colour)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+def views(frame: np.ndarray) -> np.ndarray:
+    """``[H, W, 3V]`` -> ``[H, V*W, 3]``."""
+    v = frame.shape[-1] // 3
+    return np.concatenate([frame[..., 3 * i : 3 * i + 3] for i in range(v)], axis=1)
+
+
+def save_gif(path: Path, true: np.ndarray, gen: np.ndarray, h: int, size: int = 128):
+    """``true`` / ``gen``: ``[G, h + T, H, W, C]`` (the context frames identical in both)."""
+    scale = max(1, size // true.shape[2])
+    frames = []
+    for t in range(true.shape[1]):
+        rows = []
+        for g in range(true.shape[0]):
+            a, b = views(true[g, t]), views(gen[g, t])
+            sep = np.full((a.shape[0], 2, 3), 255 if t < h else 0, np.uint8)
+            rows.append(np.concatenate([a, sep, b], axis=1))
+            rows.append(np.full((2, rows[-1].shape[1], 3), 255, np.uint8))
+        tile = np.concatenate(rows[:-1], axis=0).repeat(scale, 0).repeat(scale, 1)
+        frames.append(Image.fromarray(tile))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
+
+
+# ---------------------------------------------------------------------- main
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", type=Path, help="run directory of train/world_model.py")
+    src.add_argument("--params", type=Path, help="inference checkpoint (save_params)")
+    p.add_argument("--data", type=Path, help="dataset (default: the run's split.json dataset)")
+    p.add_argument("--split", type=Path, help="split.json to take held-out episodes from")
+    p.add_argument("--episodes", type=int, default=32, help="windows to evaluate")
+    p.add_argument("--steps", type=int, default=64, help="generated steps per window")
+    p.add_argument("--seed", type=int, default=0, help="window choice and sampler noise")
+    p.add_argument("--gif-episodes", type=int, default=4)
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    params_dir = args.run / "params" if args.run else args.params
+    split_path = args.split or (args.run / "split.json" if args.run else None)
+    split = json.loads(split_path.read_text()) if split_path else None
+    data = args.data or (Path(split["dataset"]) if split else None)
+    if data is None:
+        raise SystemExit("--data is required with --params (and no --split)")
+    ds = load_dataset(data, verify=False)
+    if ds.metadata.get("scene") != "push_t":
+        raise SystemExit(
+            f"{data}: T pose errors need a push_t dataset, got {ds.metadata.get('scene')}"
+        )
+    scene = make_scene("push_t", **ds.metadata["scene_config"])
+    wm, params = load_model(params_dir)
+    h, steps = wm.history, args.steps
+    if split is not None:
+        if split["episode_lengths"] != ds.episode_lengths.tolist():
+            raise SystemExit(f"{split_path}: its episode lengths do not match {data}")
+        episodes = np.asarray(split["held_out_episodes"], np.int64)
+        which = "held_out"
+    else:
+        episodes, which = np.arange(ds.num_episodes), "all"
+    starts = select_windows(ds.episode_lengths, episodes, h + steps, args.episodes, args.seed)
+    n = len(starts)
+
+    frames = np.stack([np.asarray(ds["frames"][s : s + h + steps]) for s in starts])
+    actions = np.stack([np.asarray(ds["actions"][s : s + h + steps - 1]) for s in starts])
+    actions = actions.astype(np.float32)  # [N, h + T - 1, A]
+    prev = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, : h - 1]], axis=1)
+    state = jax.vmap(init_state)(jnp.asarray(frames[:, :h]), jnp.asarray(prev))
+    keys = jax.random.split(jax.random.key(args.seed), n)
+    rollout = jax.jit(jax.vmap(wm.rollout, in_axes=(None, 0, 0, 0)))
+    t0 = time.perf_counter()
+    _, gen = rollout(params, state, jnp.asarray(actions[:, h - 1 :]), keys)
+    gen = np.asarray(jax.block_until_ready(gen))  # [N, T, H, W, C]
+    rollout_s = time.perf_counter() - t0
+    true = frames[:, h:]
+
+    measure = jax.jit(jax.vmap(jax.vmap(lambda f: t_pose_from_frame(scene, f))))
+    pose_gen, pose_true = measure(jnp.asarray(gen)), measure(jnp.asarray(true))
+    pos_err, yaw_err = (np.asarray(e, np.float64) for e in pose_errors(pose_gen, pose_true))
+    missing = ~np.isfinite(pos_err)
+    pos_err = np.where(missing, np.inf, pos_err * 100.0)  # cm
+    yaw_err = np.where(missing, np.inf, yaw_err)
+    psnr = psnr_db(gen, true)  # [N, T]
+    meas = None
+    if ds.has("poses"):
+        recorded = np.stack([np.asarray(ds["poses"][s + h : s + h + steps, 0]) for s in starts])
+        mp, my = (np.asarray(e, np.float64) for e in pose_errors(pose_true, jnp.asarray(recorded)))
+        meas = (
+            np.where(np.isfinite(mp), mp * 100.0, np.inf),
+            np.where(np.isfinite(my), my, np.inf),
+        )
+
+    rows = []
+    for k in range(steps):
+        row = {"what": "step", "step": k + 1}
+        for name, x in (("psnr_db", psnr), ("pos_err_cm", pos_err), ("yaw_err_rad", yaw_err)):
+            row[f"{name}_median"] = stat(x[:, k], 50)
+            row[f"{name}_p90"] = stat(x[:, k], 90)
+        row["t_missing_frac"] = float(missing[:, k].mean())
+        if meas is not None:
+            row["meas_pos_err_cm_median"] = stat(meas[0][:, k], 50)
+            row["meas_yaw_err_rad_median"] = stat(meas[1][:, k], 50)
+        rows.append(row)
+    for step, targets in TARGETS.items():
+        if step > steps:
+            continue
+        r = rows[step - 1]
+        row = {"what": "target", "step": step}
+        for key, limit in targets.items():
+            row[key] = r[key]
+            row[f"{key}_target"] = limit
+            row[f"{key}_meets_target"] = r[key] is not None and r[key] <= limit
+        row["meets_target"] = all(row[f"{k}_meets_target"] for k in targets)
+        rows.append(row)
+
+    fig_dir = args.out.parent / "figures"
+    stem = args.out.stem
+    step_ix = np.arange(1, steps + 1)
+
+    def series(name, q):
+        return np.array(
+            [np.nan if r[f"{name}_{q}"] is None else r[f"{name}_{q}"] for r in rows[:steps]]
+        )
+
+    plot_errors(
+        fig_dir / f"{stem}_error.png",
+        step_ix,
+        [
+            ("PSNR (dB)", series("psnr_db", "median"), series("psnr_db", "p90")),
+            ("T position error (cm)", series("pos_err_cm", "median"), series("pos_err_cm", "p90")),
+            ("T yaw error (rad)", series("yaw_err_rad", "median"), series("yaw_err_rad", "p90")),
+        ],
+    )
+    g = min(args.gif_episodes, n)
+    if g > 0:
+        gen_full = np.concatenate([frames[:g, :h], gen[:g]], axis=1)
+        save_gif(fig_dir / f"{stem}.gif", frames[:g], gen_full, h)
+
+    extra = {
+        "params": str(Path(params_dir).absolute()),
+        "dataset": str(Path(data).absolute()),
+        "episodes_from": which,
+        "window_starts": starts.tolist(),
+        "history": h,
+        "steps": steps,
+        "seed": args.seed,
+        "rollout_s": rollout_s,
+        "figures": [str(fig_dir / f"{stem}_error.png"), str(fig_dir / f"{stem}.gif")],
+    }
+    write_results(args.out, rows, command=" ".join(sys.argv), extra=extra)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
