@@ -4,7 +4,7 @@ Run on one GPU (defaults: DIAMOND-sized denoiser, 64x64, 3 channels, 2-D actions
 batches 64/256/1024 and 32/256, float32 and bfloat16; a few minutes on an H100)::
 
     python eval/bench_world_model.py                  # writes eval/results/bench_world_model.json
-    python eval/bench_world_model.py --tiny --batches 2 --train-batches 2 --out /tmp/bwm.json
+    python eval/bench_world_model.py --tiny --batches 2 --train-batches 2 --out runs/bwm_tiny.json
 
 Parameters are float32 in every row; ``dtype`` is the compute dtype of the denoiser
 (``DenoiserConfig.dtype``: activations, matmuls and convolutions in that dtype, output cast back

@@ -9,7 +9,7 @@ the first MCTS plan. Issue 4's target: >= 80% of the 20 starts reach 5 cm / 0.3 
 MCTS + MPC. This is the upper bound the learned world models are compared with.
 
     python eval/oracle_push_t.py                                  # the committed run (GPU)
-    python eval/oracle_push_t.py --tiny --out /tmp/oracle_tiny.json   # a CPU check
+    python eval/oracle_push_t.py --tiny --out runs/oracle_tiny.json   # a CPU check
 
 Starts: ``scene.reset`` of ``jax.random.split(PRNGKey(--seed), --num-starts)`` (seed 0, 20
 starts; fixed, never tuned on); ``--starts 3 7`` keeps a subset by index. Planner keys:

@@ -4,7 +4,7 @@ learned model (colour key + image moments, :mod:`wpjax.segment`)::
 
     python eval/world_model_fidelity.py --run runs/wm_push_t --data data/push_t
     python eval/world_model_fidelity.py --params DIR --data DATASET --steps 8 --episodes 2 \
-        --out /tmp/fid.json
+        --out runs/fidelity.json
 
 Episodes: with ``--run`` (a run directory of ``train/world_model.py``: ``params/`` and
 ``split.json``) only its held-out episodes are used; with ``--params`` alone (an inference
