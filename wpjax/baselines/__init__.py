@@ -1,0 +1,1 @@
+"""Behaviour-cloning baselines trained on goal-directed demonstrations: Diffusion Policy, ACT."""
