@@ -14,8 +14,8 @@ __version__ = "0.1.0"
 
 # Sub-packages load on first use (``wpjax.sim`` imports MuJoCo, ``wpjax.nn`` Flax), so
 # ``import wpjax`` stays cheap and sets the XLA flags before anything starts JAX.
-_SUBMODULES = ("sim", "data", "diffusion", "nn", "planning", "world_model", "config",
-               "checkpoint", "train_loop", "results")
+_SUBMODULES = ("sim", "data", "diffusion", "nn", "planning", "world_model", "prior", "rewards",
+               "baselines", "envs", "config", "checkpoint", "train_loop", "results")
 
 
 def __getattr__(name):
