@@ -1,0 +1,222 @@
+"""Encoders for the latent reward: the interface (own CNN, pixels, DINOv2), the state distance,
+the training objectives, and ``train/encoder.py`` end to end on a tiny dataset."""
+
+import dataclasses
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from wpjax import config as C
+from wpjax import train_loop as tl
+from wpjax.checkpoint import CheckpointError
+from wpjax.data import DatasetError, write_dataset
+from wpjax.rewards import dinov2
+from wpjax.rewards.encoders import (
+    EncoderConfig,
+    ObjectiveConfig,
+    conv_encoder,
+    load_encoder,
+    pair_loss,
+    pixel_encoder,
+    state_distance,
+)
+from wpjax.rewards.latent import LatentRewardConfig, latent_reward
+from wpjax.sim import make_scene, scenes
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = str(ROOT / "configs" / "encoder_tiny.py")
+CFG = EncoderConfig(resolution=16, channels=(8, 8), blocks=(1, 1), head_channels=4, hidden=16,
+                    embed_dim=8)
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("train_encoder", ROOT / "train" / "encoder.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+script = load_script()
+
+
+def random_walk(scene, rng, steps):
+    """A smooth push-T-like episode: T and pusher poses random-walking, rendered."""
+    lim = 0.15
+    t = np.cumsum(rng.normal(0, [0.01, 0.01, 0.1], (steps, 3)), 0) + rng.uniform(-0.1, 0.1, 3)
+    t[:, :2] = np.clip(t[:, :2], -lim, lim)
+    p = np.clip(np.cumsum(rng.normal(0, 0.02, (steps, 2)), 0), -0.22, 0.22)
+
+    def one(pose, pusher):
+        state = scene.state_from_poses(pose[None], pusher)
+        return scene.render(state), state.qpos, scene.poses(state)
+
+    frames, qpos, poses = jax.jit(jax.vmap(one))(jnp.asarray(t, jnp.float32),
+                                                 jnp.asarray(p, jnp.float32))
+    return {"frames": np.asarray(frames), "actions": rng.normal(0, 0.1, (steps, 2)),
+            "qpos": np.asarray(qpos), "qvel": np.zeros((steps, scene.nv), np.float32),
+            "poses": np.asarray(poses)}
+
+
+def make_dataset(path, resolution=16, episodes=2, steps=24, drop=()):
+    scene = make_scene("push_t", resolution=resolution)
+    rng = np.random.default_rng(0)
+    eps = [{k: v for k, v in random_walk(scene, rng, steps).items() if k not in drop}
+           for _ in range(episodes)]
+    meta = {"kind": "play", "scene": "push_t", "object_names": list(scene.object_names),
+            "scene_config": dataclasses.asdict(scene.config)}
+    return str(write_dataset(path, eps, meta))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("enc") / "push_t16")
+
+
+# --------------------------------------------------------------------------- interface
+
+
+def test_conv_encoder_interface():
+    encode, params = conv_encoder(CFG, jax.random.key(0))
+    x = np.random.default_rng(0).integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
+    f = jax.jit(encode)
+    z = f(params, x)
+    assert z.shape == (3, 8) and z.dtype == jnp.float32
+    np.testing.assert_allclose(f(params, jnp.asarray(x) / 255.0), z, atol=1e-5)
+    zb = jax.jit(jax.vmap(lambda im: encode(params, im[None])[0]))(jnp.asarray(x))
+    np.testing.assert_allclose(zb, z, atol=1e-5)
+    with pytest.raises(ValueError, match=r"encoder expects images \[B, 16, 16, 3\]"):
+        encode(params, x[..., :2])
+    with pytest.raises(ValueError, match="uint8 or float"):
+        encode(params, x.astype(np.int32))
+    with pytest.raises(ValueError, match="divisible"):
+        EncoderConfig(resolution=18, patch=2, channels=(8, 8), blocks=(1, 1))
+    with pytest.raises(ValueError, match="one entry per level"):
+        EncoderConfig(channels=(8, 8), blocks=(1,))
+    with pytest.raises(ValueError, match="kind"):
+        ObjectiveConfig(kind="byol")
+
+
+def test_pixel_and_dinov2_encoders_fit_the_reward():
+    x = np.random.default_rng(1).uniform(0, 1, (2, 16, 16, 3)).astype(np.float32)
+    encode, params = pixel_encoder(8)
+    assert encode(params, x).shape == (2, 8 * 8 * 3)
+    cfg = dinov2.Dinov2Config(hidden_size=16, depth=1, num_heads=2, patch_size=4, image_size=16)
+    model = dinov2.Dinov2(cfg, rngs=nnx.Rngs(0))
+    d_encode, d_params = dinov2.encoder(model, size=16)
+    reward = latent_reward(d_encode, LatentRewardConfig(distance="cosine"))
+    r = jax.jit(reward)(d_params, x, jnp.zeros((2, 2)), x[0])
+    assert r.shape == (2,) and float(r[0]) == pytest.approx(0.0, abs=1e-5) and float(r[1]) < 0
+    g = jax.jit(jax.grad(lambda f: jnp.sum(reward(d_params, f, jnp.zeros((2, 2)), x[1]))))(x)
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_state_distance():
+    obj = ObjectiveConfig(pos_unit=0.05, yaw_unit=0.5, pusher_weight=0.5)
+    a = jnp.array([[[0.0, 0.0, 3.1]]])
+    b = jnp.array([[[0.03, 0.04, -3.1]]])  # 5 cm and 0.0832 rad the short way round
+    yaw = 2 * math.pi - 6.2
+    want = math.sqrt(1.0 + (yaw / 0.5) ** 2)
+    assert float(state_distance(a, b, (2 * math.pi,), obj)[0]) == pytest.approx(want, rel=1e-4)
+    pa, pb = jnp.array([[0.0, 0.0]]), jnp.array([[0.1, 0.0]])  # 2 units at weight 0.5 -> 1
+    full = float(state_distance(a, b, (2 * math.pi,), obj, pa, pb)[0])
+    assert full == pytest.approx(math.sqrt(want**2 + 1.0), rel=1e-4)
+    cube = jnp.array([[[0.0, 0.0, 0.0]]]), jnp.array([[[0.0, 0.0, math.pi / 2]]])
+    assert float(state_distance(*cube, (math.pi / 2,), obj)[0]) == pytest.approx(0.0, abs=1e-5)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _fixed_batch(data_path, kind):
+    ds = script.load_dataset(data_path, verify=False)
+    _, _, pusher = script.scene_info(ds)
+    far = 0.5 if kind == "state_distance" else 0.0
+    pairs = script.Pairs(ds, np.arange(ds.num_episodes), 4, far, pusher, True)
+    return pairs.sample(np.random.default_rng(0), 16)
+
+
+@pytest.mark.parametrize("kind", ["state_distance", "time_contrastive"])
+def test_training_steps_reduce_the_loss(data, kind):
+    encode, params = conv_encoder(CFG, jax.random.key(0))
+    obj = ObjectiveConfig(kind=kind, mask_prob=0.5, noise_std=0.0)
+    loss_fn = pair_loss(encode, obj, (2 * math.pi,), (scenes.OBJECT_COLOURS["t"],))
+    loss_jit = jax.jit(loss_fn)
+    batch = _fixed_batch(data, kind)
+    assert batch["frames"].shape == (16, 2, 16, 16, 3) and batch["poses"].shape == (16, 2, 1, 3)
+    optimizer, schedule = tl.make_optimizer(tl.OptimConfig(lr=3e-3, warmup_steps=0,
+                                                           weight_decay=0.0), 40)
+    mesh = tl.data_mesh()
+    state = tl.init_state(params, optimizer, mesh, seed=0)
+    step = tl.make_train_step(loss_fn, optimizer, schedule, mesh, seed=0)
+    key = jax.random.key(0)
+    first = float(loss_jit(state.params, batch, key))
+    p, o = state.params, state.opt_state
+    sharded = tl.shard_batch(batch, mesh)
+    for i in range(40):
+        p, o, _ = step(p, o, sharded, np.int32(i))
+    last = float(loss_jit(p, batch, key))
+    assert math.isfinite(first) and last < 0.7 * first
+
+
+def test_pairs_stay_inside_episodes(data):
+    ds = script.load_dataset(data, verify=False)
+    pairs = script.Pairs(ds, np.array([1]), 5, 0.0, None, False)
+    i, j = pairs.indices(np.random.default_rng(0), 200)
+    lo, hi = ds.episode_starts[1], ds.episode_starts[1] + ds.episode_lengths[1]
+    assert np.all((i >= lo) & (i < hi) & (j >= lo) & (j < hi))
+    assert np.all((np.abs(i - j) >= 1) & (np.abs(i - j) <= 5))
+
+
+# --------------------------------------------------------------------------- the script
+
+
+def test_cli_trains_writes_and_resumes(data, tmp_path):
+    out = tmp_path / "run"
+    assert script.main(["--config", TINY, "--data", data, "--out", str(out)]) == 0
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4]
+    assert {"loss", "grad_norm", "lr", "steps_per_s"} <= set(log[0])
+    assert {"held_out_loss", "held_out_spearman", "held_out_spearman_masked"} <= set(log[1])
+    assert C.load_json(script.EncoderTrainConfig, out / "config.json") == C.load_config(TINY)
+    split = json.loads((out / "split.json").read_text())
+    assert len(split["train_episodes"]) == len(split["held_out_episodes"]) == 1
+    encode, params = load_encoder(out / "params")
+    info = json.loads((out / "params" / "config.json").read_text())
+    assert info["kind"] == "latent_encoder" and info["scene"] == "push_t" and info["step"] == 4
+    frames = np.asarray(script.load_dataset(data, verify=False)["frames"][:3])
+    assert encode(params, frames).shape == (3, 8)
+    # Resume to more steps; a non-loop setting may not change.
+    assert script.main(["--config", TINY, "--data", data, "--out", str(out), "--resume",
+                        "train.steps=6"]) == 0
+    assert json.loads((out / "params" / "config.json").read_text())["step"] == 6
+    with pytest.raises(C.ConfigError, match="objective.pusher_weight"):
+        script.main(["--config", TINY, "--data", data, "--out", str(out),
+                     "objective.pusher_weight=1"])
+
+
+def test_cli_bad_input(data, tmp_path):
+    args = ["--config", TINY, "--data", data, "--out", str(tmp_path / "x")]
+    with pytest.raises(DatasetError, match="data.resolution=32"):
+        script.main([*args, "data.resolution=32", "model.resolution=32"])
+    with pytest.raises(C.ConfigError, match="did you mean"):
+        script.main([*args, "objective.pusher_wieght=1"])
+    with pytest.raises(CheckpointError, match="--resume given"):
+        script.main([*args, "--resume"])
+    no_poses = make_dataset(tmp_path / "no_poses", episodes=2, steps=8, drop=("poses",))
+    with pytest.raises(DatasetError, match="poses"):
+        script.main(["--config", TINY, "--data", no_poses, "--out", str(tmp_path / "y")])
+    with pytest.raises(CheckpointError, match="not a wpjax params checkpoint"):
+        load_encoder(tmp_path)
+    res = subprocess.run([sys.executable, str(ROOT / "train" / "encoder.py"), "--config", TINY,
+                          "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "z")],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode == 2 and "error:" in res.stderr and "missing" in res.stderr
