@@ -3,7 +3,7 @@ r"""Train the latent-reward image encoder on a play dataset (config in, encoder 
     python train/encoder.py --config configs/encoder_push_t.py --data data/push_t_play \
         --out runs/encoder_push_t [key=value ...]
 
-Overrides such as ``train.steps=2000`` or ``objective.kind=time_contrastive`` change any field of
+Overrides such as ``train.steps=2000`` or ``objective.kind=state_distance`` change any field of
 the config (:class:`wpjax.rewards.encoders.EncoderTrainConfig`; the objective and the encoder
 are described in :mod:`wpjax.rewards.encoders`). Whole episodes are split into train and
 held-out sets; training draws frame pairs from the training episodes (near: same episode, up to
