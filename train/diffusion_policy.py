@@ -1,0 +1,244 @@
+r"""Train Diffusion Policy on a demonstration dataset (config in, checkpoints out).
+
+    python train/diffusion_policy.py --config configs/diffusion_policy_push_t.py \
+        --data data/push_t_demos --out runs/dp_push_t [key=value ...]
+
+Overrides such as ``train.steps=2000`` or ``model.net.dtype=bfloat16`` change any field of the
+config (:class:`wpjax.baselines.diffusion_policy.DPTrainConfig`). Whole episodes are split
+into train and held-out sets (held-out episodes are never trained on). A training window is
+``T_o`` frames and the ``T_p`` actions from the first of them on, padded at the episode ends as
+Diffusion Policy's sampler does (:func:`~wpjax.baselines.diffusion_policy.padded_window_index`).
+The run directory ``--out`` receives::
+
+    config.json        the resolved config
+    split.json         the dataset and its train / held-out episodes
+    metrics.jsonl      step, loss, grad_norm, lr, steps_per_s, elapsed_s, and at every
+                       evaluation held_out_loss (fixed batches and noise) and
+                       held_out_action_err_m_per_s: the mean distance between one sampled
+                       executed chunk (T_a actions) per held-out window and the recorded one
+    checkpoints/<N>/   Orbax training checkpoints (the newest few; the weight average rides
+                       in the optimiser state)
+    params/            inference-only parameters (the weight average when ema_decay > 0) +
+                       config.json (wpjax.baselines.diffusion_policy.load / load_policy)
+
+If ``--out`` already holds a checkpoint the run resumes from it (bit-identically on the same
+devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly within a budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+if __package__ in (None, ""):  # run as a file: make the checkout's `train` package importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from train.world_model import check_resumable, record_split
+from wpjax import config as config_lib
+from wpjax import train_loop as tl
+from wpjax.baselines.diffusion_policy import (
+    DiffusionPolicy,
+    DPConfig,
+    DPTrainConfig,
+    ema_tracker,
+    padded_window_index,
+    sample_padded_windows,
+)
+from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.data import Dataset, DatasetError, load_dataset
+from wpjax.world_model import WorldModelState
+
+
+def check_dataset(ds: Dataset, cfg: DPTrainConfig) -> None:
+    """Raises DatasetError if the frames or actions do not fit the policy of ``cfg``."""
+    net, limit = cfg.model.net, cfg.model.action_limit
+    _, h, w, c = ds["frames"].shape
+    res = cfg.data.resolution
+    if (h, w) != (res, res):
+        raise DatasetError(
+            f"{ds.path}: frames are {h}x{w} pixels but the config expects data.resolution={res}; "
+            f"make the demonstrations with --resolution {res} or override data.resolution"
+        )
+    if c != net.frame_channels:
+        raise DatasetError(f"{ds.path}: frames have {c} channels but the config expects "
+                           f"model.net.frame_channels={net.frame_channels}")  # fmt: skip
+    if ds["actions"].shape[1] != net.action_dim:
+        raise DatasetError(
+            f"{ds.path}: actions have {ds['actions'].shape[1]} dimensions but the config expects "
+            f"model.net.action_dim={net.action_dim}"
+        )
+    meta_limit = ds.metadata.get("action_limit")
+    if meta_limit is not None and not np.isclose(float(meta_limit), limit):
+        raise DatasetError(
+            f"{ds.path}: the scene's action limit is {meta_limit} m/s (meta.json) but the config "
+            f"has model.action_limit={limit}; override model.action_limit={meta_limit}"
+        )
+    peak = float(np.abs(ds["actions"]).max())
+    if peak > limit * (1 + 1e-5):
+        raise DatasetError(f"{ds.path}: field 'actions' reaches {peak:.4g} m/s, beyond "
+                           f"model.action_limit={limit}")  # fmt: skip
+
+
+def window_table(ds: Dataset, episodes: np.ndarray, cfg: DPTrainConfig, what: str) -> np.ndarray:
+    """The padded windows of ``episodes``; a DatasetError naming the file if there are none."""
+    n = cfg.model.net
+    try:
+        return padded_window_index(ds.episode_lengths, episodes, n.obs_horizon, n.pred_horizon,
+                                   n.action_horizon)  # fmt: skip
+    except ValueError as e:
+        raise DatasetError(f"{ds.path}: no {what} window ({e})") from e
+
+
+class Programs(NamedTuple):
+    """The policy and its jitted functions for one (model, optimiser, devices) setting."""
+
+    dp: DiffusionPolicy
+    params: Any  # freshly initialised parameters (copy before use: train steps donate them)
+    optimizer: Any
+    mesh: Any
+    train_step: Any
+    eval_step: Any
+    sample: Any  # jit(vmap(dp.act)) over states
+
+
+@functools.lru_cache(maxsize=2)
+def build(model: DPConfig, optim: tl.OptimConfig, ema_decay: float, steps: int, seed: int,
+          devices: tuple) -> Programs:  # fmt: skip
+    """Creates the policy and jits its functions (cached across ``main`` calls in one process)."""
+    # Unsafe RBG for initialisation only: threefry's initialisers compile slowly on the CPU.
+    dp, params = DiffusionPolicy.create(model, jax.random.key(seed, impl="unsafe_rbg"))
+    optimizer, schedule = tl.make_optimizer(optim, steps)
+    if ema_decay > 0:
+        optimizer = optax.chain(optimizer, ema_tracker(ema_decay))
+    mesh = tl.data_mesh(list(devices))
+    train_step = tl.make_train_step(dp.loss, optimizer, schedule, mesh, seed)
+    eval_step = tl.make_eval_step(dp.loss, mesh)
+    sample = jax.jit(jax.vmap(dp.act, in_axes=(None, 0, 0)))
+    return Programs(dp, params, optimizer, mesh, train_step, eval_step, sample)
+
+
+def exported_params(state: Any, ema_decay: float) -> Any:
+    """The parameters to export: the weight average (in the optimiser state) or the params."""
+    return state.opt_state[-1].ema if ema_decay > 0 else state.params
+
+
+def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: DPTrainConfig):
+    """``evaluate(params)``: held-out loss on fixed batches and noise, and the error of one
+    sampled executed chunk per window of the first batch against the recorded one."""
+    rng = np.random.default_rng([cfg.train.seed, 1])
+    n = cfg.model.net
+    batch = cfg.train.batch_size // jax.process_count()
+    raw = [sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.pred_horizon)
+           for _ in range(cfg.train.eval_batches)]  # fmt: skip
+    batches = [tl.shard_batch(b, prog.mesh) for b in raw]
+    keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
+    frames, actions = raw[0]["frames"], raw[0]["actions"]  # [B, T_o, ...], [B, T_p, A]
+    states = WorldModelState(frames=jnp.asarray(frames),
+                             actions=jnp.zeros((*frames.shape[:2], n.action_dim)))  # fmt: skip
+    s = n.obs_horizon - 1
+    want = actions[:, s : s + n.action_horizon]  # [B, T_a, A]
+    sample_keys = jax.random.split(jax.random.key(cfg.train.seed + 2), len(frames))
+
+    def evaluate(params):
+        losses = [prog.eval_step(params, b, k) for b, k in zip(batches, keys, strict=True)]
+        chunks = np.asarray(prog.sample(params, states, sample_keys))  # [B, T_a, A]
+        return {
+            "held_out_loss": float(np.mean(jax.device_get(losses))),
+            "held_out_action_err_m_per_s": float(np.linalg.norm(chunks - want, axis=-1).mean()),
+        }
+
+    return evaluate
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python train/diffusion_policy.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
+    p.add_argument("--data", required=True, help="demonstration dataset directory")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
+    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
+    start_time = time.monotonic()
+    args = parse_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+    if not isinstance(cfg, DPTrainConfig):
+        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a DPTrainConfig")
+    out = Path(args.out)
+    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
+    resume = checkpointer.latest_step() is not None
+    if args.resume and not resume:
+        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+
+    ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
+    check_dataset(ds, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    train_eps, held_out_eps = record_split(out, ds, cfg, resume)
+    train_table = window_table(ds, train_eps, cfg, "training")
+    c, n = cfg.train, cfg.model.net
+    if c.batch_size % jax.device_count():
+        raise config_lib.ConfigError(
+            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
+            f"{jax.device_count()}"
+        )
+    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
+    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps, c.seed,
+                 tuple(jax.local_devices()))  # fmt: skip
+    params = jax.tree.map(jnp.copy, prog.params)
+    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
+    if resume:
+        state, saved = checkpointer.restore(state)
+        check_resumable(saved, cfg, checkpointer.directory)
+    config_lib.save_json(cfg, out / "config.json")
+    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+
+    evaluate = None
+    if held_out_eps.size:
+        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg, "held-out"), cfg)
+    local_batch = c.batch_size // jax.process_count()
+    print(f"diffusion policy: {ds.num_episodes} episodes ({len(train_eps)} trained on), "
+          f"{len(train_table)} training windows, {jax.device_count()} device(s)", flush=True)
+
+    def next_batch(rng):
+        batch = sample_padded_windows(ds, train_table, rng, local_batch, n.obs_horizon,
+                                      n.pred_horizon)  # fmt: skip
+        return tl.shard_batch(batch, prog.mesh)
+
+    state, reason = tl.fit(
+        c, state, prog.train_step, next_batch, checkpointer, log,
+        run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
+        desc="diffusion policy",
+    )  # fmt: skip
+    checkpointer.close()
+    info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
+            "step": state.step, "ema": cfg.ema_decay > 0, "run": str(out.absolute())}  # fmt: skip
+    save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
+    records = log.read()
+    last = next((r for r in reversed(records) if "held_out_loss" in r), {})
+    held = (f", held-out loss {last['held_out_loss']:.4f}, action error "
+            f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
+    print(f"diffusion policy: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
