@@ -60,9 +60,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
-from wpjax.planning import CEMConfig, MCTSConfig, RunnerConfig  # noqa: E402
-from wpjax.planning.oracle import OracleConfig  # noqa: E402
 from wpjax.planning.oracle_loop import run_oracle  # noqa: E402
+from wpjax.planning.oracle_settings import (  # noqa: E402
+    Progress,
+    add_budget_flags,
+    budgets_from_args,
+    oracle_configs,
+)
 from wpjax.results import format_table, write_results  # noqa: E402
 from wpjax.sim import make_scene  # noqa: E402
 from wpjax.sim.metrics import (  # noqa: E402
@@ -73,43 +77,14 @@ from wpjax.sim.metrics import (  # noqa: E402
     success_at_any_time,
 )
 
-# name: (default, tiny, type, help)
-BUDGETS = {
-    "num_starts": (20, 2, int, "starts drawn from --seed"),
-    "children": (8, 3, int, "MCTS K, chunks per expansion"),
-    "expansions": (48, 3, int, "MCTS E, expansions per plan (tree of 1 + E*K nodes)"),
-    "iterations": (None, None, int, "MCTS iterations (default: --expansions)"),
-    "sim_rollouts": (2, 1, int, "MCTS M_sim rollouts per simulation"),
-    "sim_horizon": (2, 1, int, "MCTS H_sim chunks per rollout"),
-    "ucb_c": (0.5, 0.5, float, "UCB1 exploration constant on normalised values"),
-    "max_depth": (12, 3, int, "deepest node in chunks (also the plan buffer length)"),
-    "min_visits": (0, 0, int, "n_min of the answer node"),
-    "chunk_steps": (8, 4, int, "T_chunk, control steps per prior chunk"),
-    "prior_knots": (3, 2, int, "velocity knots per prior chunk"),
-    "toward_prob": (0.6, 0.6, float, "probability a prior chunk heads at the T"),
-    "mpc_window": (4, 4, int, "MPC window W (steps)"),
-    "mpc_knots": (2, 2, int, "MPC spline knots over the window"),
-    "mpc_samples": (16, 4, int, "MPC K samples"),
-    "mpc_zero_mean": (4, 0, int, "MPC K' zero-mean samples"),
-    "mpc_elites": (4, 2, int, "MPC elites"),
-    "mpc_iterations": (3, 1, int, "MPC N_MPC iterations"),
-    "mpc_sigma": (0.05, 0.05, float, "MPC initial / zero-mean std (m/s)"),
-    "mpc_sigma_min": (0.005, 0.005, float, "MPC std floor (m/s)"),
-    "max_steps": (300, 16, int, "episode step budget (0.18 s each)"),
-    "exec_steps": (2, 2, int, "h_exec, steps executed per MPC update"),
-    "replan_threshold": (0.03, 0.03, float, "d_max, drift (m) that ends a plan early"),
-    "max_replans": (9, 1, int, "plans after the first"),
-}
-
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tiny", action="store_true", help="CPU-check sizes for every budget")
+    p.add_argument("--num-starts", type=int, default=None, help="starts drawn from --seed (20)")
     p.add_argument("--seed", type=int, default=0, help="start seed (fixed; never tuned on)")
     p.add_argument("--plan-seed", type=int, default=1, help="planner key seed")
     p.add_argument("--starts", type=int, nargs="*", default=None, help="keep these start indices")
-    p.add_argument("--no-fast", action="store_true", help="MCTS: one simulation per iteration")
-    p.add_argument("--answer", default="path_return", choices=("path_return", "mean"))
     p.add_argument(
         "--stop-at-success-cm",
         type=float,
@@ -117,85 +92,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="end an episode once the T is this close (and within 0.3 rad)",
     )
     p.add_argument("--out", default="eval/results/oracle_push_t.json")
-    for name, (_, _, typ, help_) in BUDGETS.items():
-        p.add_argument("--" + name.replace("_", "-"), type=typ, default=None, help=help_)
+    add_budget_flags(p)
     args = p.parse_args(argv)
-    for name, (default, tiny, _, _) in BUDGETS.items():
-        if getattr(args, name) is None:
-            setattr(args, name, tiny if args.tiny else default)
-    if args.iterations is None:
-        args.iterations = args.expansions
+    if args.num_starts is None:
+        args.num_starts = 2 if args.tiny else 20
+    args.budgets = budgets_from_args(args, tiny=args.tiny)
     return args
-
-
-def configs(args: argparse.Namespace, action_limit: float):
-    mcts = MCTSConfig(
-        num_children=args.children,
-        num_expansions=args.expansions,
-        max_iterations=args.iterations,
-        num_sim_rollouts=args.sim_rollouts,
-        sim_horizon=args.sim_horizon,
-        ucb_c=args.ucb_c,
-        min_visits=args.min_visits,
-        simulate_all_children=not args.no_fast,
-        max_depth=args.max_depth,
-        max_plan_chunks=args.max_depth,
-        answer=args.answer,
-    )
-    cem = CEMConfig(
-        window=args.mpc_window,
-        num_knots=args.mpc_knots,
-        num_samples=args.mpc_samples,
-        num_zero_mean=args.mpc_zero_mean,
-        num_elites=args.mpc_elites,
-        num_iterations=args.mpc_iterations,
-        sigma_init=args.mpc_sigma,
-        sigma_min=args.mpc_sigma_min,
-        action_limit=action_limit,
-    )
-    runner = RunnerConfig(
-        max_steps=args.max_steps,
-        exec_steps=args.exec_steps,
-        replan_threshold=args.replan_threshold,
-        max_replans=args.max_replans,
-        cem=cem,
-    )
-    stop = None if args.stop_at_success_cm is None else args.stop_at_success_cm / 100.0
-    oracle = OracleConfig(
-        chunk_steps=args.chunk_steps,
-        prior_knots=args.prior_knots,
-        toward_prob=args.toward_prob,
-        stop_pos_m=stop,
-    )
-    return mcts, runner, oracle
-
-
-class Progress:
-    """Host-side progress from the per-segment callbacks of :func:`run_oracle`."""
-
-    def __init__(self, total_steps: int, every_s: float = 10.0):
-        self.total, self.every = total_steps, every_s
-        self.plans = self.steps = 0
-        self.t0 = self.last = None
-
-    def start(self) -> None:
-        self.t0 = self.last = time.perf_counter()
-
-    def __call__(self, segment, steps) -> None:
-        if self.t0 is None:
-            return
-        self.plans += 1
-        self.steps += int(steps)
-        now = time.perf_counter()
-        if now - self.last >= self.every:
-            self.last = now
-            frac = min(self.steps / max(self.total, 1), 1.0)
-            eta = (now - self.t0) * (1 - frac) / frac if frac > 0 else float("nan")
-            print(
-                f"  plans {self.plans}, steps {self.steps}/{self.total} ({100 * frac:.0f}%), "
-                f"{now - self.t0:.0f} s, ETA ~{eta:.0f} s (upper bound)",
-                flush=True,
-            )
 
 
 def per_start_rows(scene, method: str, poses, starts_idx, extra: dict) -> list[dict]:
@@ -238,7 +140,11 @@ def _jsonable(x):
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     scene = make_scene("push_t")
-    mcts, runner, oracle = configs(args, float(scene.action_limit))
+    stop = None if args.stop_at_success_cm is None else args.stop_at_success_cm / 100.0
+    try:
+        mcts, runner, oracle = oracle_configs(args.budgets, float(scene.action_limit), stop)
+    except ValueError as e:
+        raise SystemExit(f"bad budgets: {e}") from e
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.num_starts)
     idx = np.arange(args.num_starts) if args.starts is None else np.asarray(args.starts)
     if idx.size == 0 or idx.min() < 0 or idx.max() >= args.num_starts:
@@ -248,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"oracle push-T: {b} starts (seed {args.seed}), {jax.devices()[0].platform}")
     print(f"  MCTS {mcts}\n  runner {runner}\n  oracle {oracle}", flush=True)
 
-    progress = Progress(b * runner.max_steps)
+    progress = Progress()
     plan_key = jax.random.PRNGKey(args.plan_seed)
     t0 = time.perf_counter()
     compiled = run_oracle.lower(
@@ -259,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
         f"  compiled in {compile_s:.1f} s; running {b} episodes of {runner.max_steps} steps",
         flush=True,
     )
-    progress.start()
+    progress.start(b * runner.max_steps)
     t0 = time.perf_counter()
     ep = jax.block_until_ready(compiled(starts, plan_key))
     run_s = time.perf_counter() - t0
@@ -316,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
             "mcts": dataclasses.asdict(mcts),
             "runner": dataclasses.asdict(runner),
             "oracle": dataclasses.asdict(oracle),
+            "budgets": dataclasses.asdict(args.budgets),
             "tiny": args.tiny,
         }
     )

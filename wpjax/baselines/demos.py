@@ -76,9 +76,17 @@ import wpjax  # noqa: F401  (XLA flags before JAX starts)
 from wpjax.baselines.rollout import EVAL_START_SEED
 from wpjax.data.writer import DatasetWriter
 from wpjax.fileio import atomic_path
-from wpjax.planning import CEMConfig, MCTSConfig, RunnerConfig
+from wpjax.planning import MCTSConfig, RunnerConfig
 from wpjax.planning.oracle import OracleConfig
 from wpjax.planning.oracle_loop import run_oracle
+from wpjax.planning.oracle_settings import (
+    DEFAULT_BUDGETS,
+    OracleBudgets,
+    Progress,
+    add_budget_flags,
+    budgets_from_args,
+    oracle_configs,
+)
 from wpjax.sim import Scene, SimState, make_scene
 from wpjax.sim.metrics import pose_errors
 
@@ -88,42 +96,6 @@ ORACLE_EVAL_SEED = 0
 """Seed of the starts of ``eval/oracle_push_t.py``."""
 RESERVED_SEEDS = {ORACLE_EVAL_SEED: "eval/oracle_push_t.py",
                   EVAL_START_SEED: "eval/baselines_push_t.py"}  # fmt: skip
-
-
-@dataclasses.dataclass(frozen=True)
-class OracleBudgets:
-    """The oracle's search and tracking budgets; same names, meaning and defaults as the flags
-    of ``eval/oracle_push_t.py`` (see its docstring for why these values)."""
-
-    children: int = 8
-    expansions: int = 48
-    sim_rollouts: int = 2
-    sim_horizon: int = 2
-    ucb_c: float = 0.5
-    max_depth: int = 12
-    chunk_steps: int = 8
-    prior_knots: int = 3
-    toward_prob: float = 0.6
-    mpc_window: int = 4
-    mpc_knots: int = 2
-    mpc_samples: int = 16
-    mpc_zero_mean: int = 4
-    mpc_elites: int = 4
-    mpc_iterations: int = 3
-    mpc_sigma: float = 0.05
-    mpc_sigma_min: float = 0.005
-    max_steps: int = 300
-    exec_steps: int = 2
-    replan_threshold: float = 0.03
-    max_replans: int = 9
-
-
-TINY_BUDGETS = OracleBudgets(
-    children=3, expansions=3, sim_rollouts=1, sim_horizon=1, max_depth=3, chunk_steps=4,
-    prior_knots=2, mpc_samples=4, mpc_zero_mean=0, mpc_elites=2, mpc_iterations=1,
-    max_steps=16, max_replans=1,
-)  # fmt: skip
-"""CPU-check sizes (those of ``eval/oracle_push_t.py --tiny``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,29 +117,14 @@ class DemoCriterion:
             raise ValueError(f"DemoCriterion needs pos_m > 0, yaw_rad > 0, hold_steps >= 0: {self}")
 
 
-def oracle_configs(
+def demo_configs(
     b: OracleBudgets, action_limit: float, criterion: DemoCriterion | None = None
 ) -> tuple[MCTSConfig, RunnerConfig, OracleConfig]:
-    """The MCTS, closed-loop and oracle settings of ``b`` (as ``eval/oracle_push_t.py`` builds
-    them); with a ``criterion`` the oracle stops an episode once it is met."""
-    mcts = MCTSConfig(
-        num_children=b.children, num_expansions=b.expansions, max_iterations=b.expansions,
-        num_sim_rollouts=b.sim_rollouts, sim_horizon=b.sim_horizon, ucb_c=b.ucb_c,
-        min_visits=0, simulate_all_children=True, max_depth=b.max_depth,
-        max_plan_chunks=b.max_depth, answer="path_return",
-    )  # fmt: skip
-    cem = CEMConfig(
-        window=b.mpc_window, num_knots=b.mpc_knots, num_samples=b.mpc_samples,
-        num_zero_mean=b.mpc_zero_mean, num_elites=b.mpc_elites, num_iterations=b.mpc_iterations,
-        sigma_init=b.mpc_sigma, sigma_min=b.mpc_sigma_min, action_limit=action_limit,
-    )  # fmt: skip
-    runner = RunnerConfig(max_steps=b.max_steps, exec_steps=b.exec_steps,
-                          replan_threshold=b.replan_threshold, max_replans=b.max_replans, cem=cem)
-    stop = {} if criterion is None else {"stop_pos_m": criterion.pos_m,
-                                          "stop_yaw_rad": criterion.yaw_rad}  # fmt: skip
-    oracle = OracleConfig(chunk_steps=b.chunk_steps, prior_knots=b.prior_knots,
-                          toward_prob=b.toward_prob, **stop)  # fmt: skip
-    return mcts, runner, oracle
+    """The oracle's settings for ``b`` (:func:`~wpjax.planning.oracle_settings.oracle_configs`);
+    with a ``criterion`` the oracle stops an episode once it is met."""
+    if criterion is None:
+        return oracle_configs(b, action_limit)
+    return oracle_configs(b, action_limit, criterion.pos_m, criterion.yaw_rad)
 
 
 RoundRunner = Callable[[Scene, SimState, jax.Array], Any]
@@ -177,39 +134,12 @@ RoundRunner = Callable[[Scene, SimState, jax.Array], Any]
 :class:`~wpjax.planning.oracle_loop.OracleEpisode`."""
 
 
-class Progress:
-    """Prints how far the oracle's plan segments have got (a ``run_oracle`` ``progress_fn``).
-
-    One instance serves every round (``run_oracle`` compiles per ``progress_fn`` object);
-    :meth:`start` resets it.
-    """
-
-    def __init__(self, every_s: float = 15.0):
-        self.every, self.total, self.t0 = every_s, 0, None
-
-    def start(self, total_steps: int) -> None:
-        self.total, self.steps, self.segments = total_steps, 0, 0
-        self.t0 = self.last = time.perf_counter()
-
-    def __call__(self, segment, steps) -> None:
-        if self.t0 is None:
-            return
-        self.segments += 1
-        self.steps += int(steps)
-        now = time.perf_counter()
-        if now - self.last >= self.every:
-            self.last = now
-            frac = min(self.steps / max(self.total, 1), 1.0)
-            print(f"    {self.segments} plan segments, {self.steps}/{self.total} steps "
-                  f"({100 * frac:.0f}% of the budget), {now - self.t0:.0f} s", flush=True)
-
-
 def oracle_runner(budgets: OracleBudgets, criterion: DemoCriterion,
                   progress: Progress | None = None) -> RoundRunner:
     """The round runner of the oracle demonstrator (``run_oracle`` with ``budgets``)."""
 
     def run(scene: Scene, starts: SimState, key: jax.Array):
-        mcts, runner, oracle = oracle_configs(budgets, float(scene.action_limit), criterion)
+        mcts, runner, oracle = demo_configs(budgets, float(scene.action_limit), criterion)
         if progress is not None:
             progress.start(int(starts.qpos.shape[0]) * runner.max_steps)
         return run_oracle(scene, starts, mcts, None, runner, key, oracle, progress_fn=progress)
@@ -389,7 +319,7 @@ def make_demos(
     round_size: int = 64,
     max_starts: int | None = None,
     plan_seed: int = 1,
-    budgets: OracleBudgets = OracleBudgets(),
+    budgets: OracleBudgets = DEFAULT_BUDGETS,
     criterion: DemoCriterion = DemoCriterion(),
     work_dir: str | Path | None = None,
     keep_work: bool = False,
@@ -503,7 +433,7 @@ def make_demos(
                             length=len(e["actions"]), held_success=e["held_success"],
                             start_err_cm=float(pos) * 100,
                             start_yaw_err_rad=float(yaw)))  # fmt: skip
-    mcts, runner_cfg, oracle = oracle_configs(budgets, float(scene.action_limit), criterion)
+    mcts, runner_cfg, oracle = demo_configs(budgets, float(scene.action_limit), criterion)
     metadata = {
         "kind": "demos",
         "scene": scene.name,
@@ -559,11 +489,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--work-dir", default=None, help="finished rounds (default <out>.work)")
     p.add_argument("--keep-work", action="store_true", help="keep --work-dir after writing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    base = OracleBudgets()
-    for f in dataclasses.fields(OracleBudgets):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(base, f.name)),
-                       default=None, help=f"oracle budget (default {getattr(base, f.name)}, "
-                       f"tiny {getattr(TINY_BUDGETS, f.name)})")  # fmt: skip
+    add_budget_flags(p)
     args = p.parse_args(argv)
     if args.num < 1:
         p.error(f"--num must be >= 1, got {args.num}")
@@ -583,13 +509,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--success-cm and --success-yaw must be > 0 and --hold >= 0")
     if Path(args.out).exists() and not args.overwrite:
         p.error(f"{args.out} already exists; pass --overwrite to replace it")
-    base = TINY_BUDGETS if args.tiny else OracleBudgets()
-    over = {f.name: getattr(args, f.name) for f in dataclasses.fields(OracleBudgets)
-            if getattr(args, f.name) is not None}  # fmt: skip
     try:
-        args.budgets = dataclasses.replace(base, **over)
+        args.budgets = budgets_from_args(args, tiny=args.tiny)
         args.criterion = DemoCriterion(args.success_cm / 100, args.success_yaw, args.hold)
-        oracle_configs(args.budgets, 0.2, args.criterion)  # validates the budgets
+        demo_configs(args.budgets, 0.2, args.criterion)  # validates the budgets
     except ValueError as e:
         p.error(str(e))
     return args
