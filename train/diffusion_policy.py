@@ -54,7 +54,7 @@ from wpjax.baselines.diffusion_policy import (
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     checkpointer.close()
     info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
-            "step": state.step, "ema": cfg.ema_decay > 0, "run": str(out.absolute())}  # fmt: skip
+            "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
     save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
     records = log.read()
     last = next((r for r in reversed(records) if "held_out_loss" in r), {})

@@ -41,7 +41,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset, train_test_split_episodes
 from wpjax.fileio import atomic_path
 from wpjax.rewards.encoders import (
@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpointer.close()
     info = checkpoint_info(cfg.model, scene=scene, object_names=objects,
                            objective=config_lib.to_dict(cfg.objective), step=state.step,
-                           run=str(out.absolute()), dataset=str(Path(ds.path).absolute()))
+                           run=portable_path(out), dataset=portable_path(ds.path))
     save_params(out / "params", state.params, info, overwrite=True)
     last = [r for r in log.read() if "held_out_loss" in r]
     summary = ""

@@ -37,7 +37,7 @@ from PIL import Image
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.data import (
     Dataset,
     DatasetError,
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         start_time=start_time, desc="world model",
     )  # fmt: skip
     checkpointer.close()
-    info = {"model": config_lib.to_dict(cfg.model), "step": state.step, "run": str(out.absolute())}
+    info = {"model": config_lib.to_dict(cfg.model), "step": state.step, "run": portable_path(out)}
     save_params(out / "params", state.params, info, overwrite=True)
     last = log.read()[-1] if log.read() else {}
     held = f", held-out loss {last['held_out_loss']:.4f}" if "held_out_loss" in last else ""

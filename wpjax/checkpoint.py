@@ -263,6 +263,10 @@ def save_params(
         arrays = jax.tree.map(np.asarray, _pure(params))
         with ocp.StandardCheckpointer() as ckpt:
             ckpt.save(tmp / PARAMS_DIR, arrays)
+        # Orbax's marker for non-atomic file systems names the temporary directory's absolute
+        # path; the rename below is what commits here, and a shipped checkpoint must not carry
+        # machine paths.
+        (tmp / PARAMS_DIR / "commit_success.txt").unlink(missing_ok=True)
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -270,6 +274,18 @@ def save_params(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def portable_path(path: str | os.PathLike) -> str:
+    """``path`` relative to the working directory when it lies under it, else as given.
+
+    For run metadata written into checkpoints (which may be committed and shipped).
+    """
+    p = Path(path)
+    try:
+        return str(p.absolute().relative_to(Path.cwd()))
+    except ValueError:
+        return str(p)
 
 
 def read_params_config(path: str | os.PathLike) -> dict[str, Any]:
