@@ -1,8 +1,10 @@
-"""Shared Flax NNX building blocks: embeddings, (adaptive) group norm, U-Net blocks, denoiser."""
+"""Shared Flax NNX building blocks: embeddings, (adaptive) group norm, U-Net blocks, denoiser,
+transformer blocks."""
 
 from wpjax.nn.blocks import Downsample, ResBlock, SelfAttention2d, Upsample, conv3x3
 from wpjax.nn.embeddings import Buffer, FourierFeatures
 from wpjax.nn.norm import AdaGroupNorm, GroupNorm, group_norm, num_groups
+from wpjax.nn.transformer import Transformer, TransformerBlock
 from wpjax.nn.unet import Denoiser, DenoiserConfig, count_params
 
 __all__ = [
@@ -15,6 +17,8 @@ __all__ = [
     "GroupNorm",
     "ResBlock",
     "SelfAttention2d",
+    "Transformer",
+    "TransformerBlock",
     "Upsample",
     "conv3x3",
     "count_params",

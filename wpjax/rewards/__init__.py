@@ -7,6 +7,8 @@ pure and differentiable with respect to frames and actions.
   and :mod:`wpjax.rewards.geometric` (pose and action costs on its output).
 - Latent distance: :mod:`wpjax.rewards.latent` on any encoder of :mod:`wpjax.rewards.encoders`
   (the in-project one, or DINOv2 of :mod:`wpjax.rewards.dinov2` with published weights).
+- Progress from video: :mod:`wpjax.rewards.progress` (a Rank2Reward-style energy of a frame given
+  the start and goal frames, trained with a Bradley–Terry objective on video chunks).
 """
 
 from wpjax.rewards.dinov2 import DINOV2_VITB14, DINOV2_VITS14, Dinov2, Dinov2Config, load_dinov2
@@ -34,6 +36,15 @@ from wpjax.rewards.latent import (
     scene_segmenter,
     spearman,
 )
+from wpjax.rewards.progress import (
+    ProgressConfig,
+    ProgressGoal,
+    ProgressReward,
+    ProgressTrainConfig,
+    bradley_terry_loss,
+    freeze_encoder,
+)
+from wpjax.rewards.progress import load as load_progress
 from wpjax.rewards.tracker import Tracker, TrackerConfig, load_tracker
 
 __all__ = [
@@ -47,19 +58,26 @@ __all__ = [
     "GeometricRewardConfig",
     "LatentReward",
     "LatentRewardConfig",
+    "ProgressConfig",
+    "ProgressGoal",
+    "ProgressReward",
+    "ProgressTrainConfig",
     "Segmenter",
     "Tracker",
     "TrackerConfig",
+    "bradley_terry_loss",
     "colour_segmenter",
     "conv_encoder",
     "cosine_distance",
     "dinov2_encoder",
     "dinov2_preprocess",
+    "freeze_encoder",
     "geometric_reward",
     "l2_distance",
     "latent_reward",
     "load_dinov2",
     "load_encoder",
+    "load_progress",
     "load_tracker",
     "mask_frames",
     "pixel_encoder",

@@ -1,0 +1,260 @@
+"""The progress reward: Bradley–Terry loss, the Reward interface and its gradients,
+learning on synthetic monotone videos, the training CLI and the evaluation script."""
+
+import dataclasses
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from PIL import Image
+
+from wpjax import config as C
+from wpjax import train_loop as tl
+from wpjax.data import DatasetError, write_dataset
+from wpjax.rewards import progress as P
+from wpjax.rewards.encoders import pixel_encoder
+from wpjax.rewards.latent import spearman
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = str(ROOT / "configs" / "progress_tiny.py")
+STEPS = 24  # per episode; 2 episodes: one trained on, one held out
+H = 16
+CFG = C.load_config(TINY).model
+
+
+def load_script(name, path):
+    spec = importlib.util.spec_from_file_location(name, ROOT / path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+train_script = load_script("train_progress", "train/progress.py")
+eval_script = load_script("eval_progress_reward", "eval/progress_reward.py")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return P.ProgressReward.create(CFG, jax.random.key(0, impl="unsafe_rbg"))
+
+
+def moving_square(rng, length, size=H):
+    """Float frames [length, size, size, 3] in [0, 1]: a bright square moving in a straight
+    line between two random points (a synthetic video whose progress is monotone in time)."""
+    a, b = rng.uniform(2, size - 6, 2), rng.uniform(2, size - 6, 2)
+    ys, xs = np.mgrid[:size, :size]
+    frames = []
+    for u in np.linspace(0, 1, length):
+        cy, cx = a + u * (b - a)
+        inside = (np.abs(ys + 0.5 - cy - 2) <= 2) & (np.abs(xs + 0.5 - cx - 2) <= 2)
+        frames.append(np.where(inside[..., None], 0.95, 0.1) * np.ones(3))
+    return np.asarray(frames, np.float32)
+
+
+def test_bradley_terry_loss_on_hand_values():
+    sp = lambda x: np.log1p(np.exp(x))  # noqa: E731
+    v, t = jnp.array([0.0, 1.0, 3.0]), jnp.array([0, 1, 2])
+    want = (sp(-1.0) + sp(-3.0) + sp(-2.0)) / 3  # −log σ(v_j − v_i) over (0,1), (0,2), (1,2)
+    np.testing.assert_allclose(P.bradley_terry_loss(v, t), want, rtol=1e-6)
+    perm = jnp.array([2, 0, 1])  # the pairs come from the times, not the order
+    np.testing.assert_allclose(P.bradley_terry_loss(v[perm], t[perm]), want, rtol=1e-6)
+    np.testing.assert_allclose(P.bradley_terry_loss(v[::-1], t), (sp(1) + sp(3) + sp(2)) / 3,
+                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(P.bradley_terry_loss(jnp.zeros(4), jnp.arange(4)), np.log(2))
+    # equal times form no pair: only (0, 2) and (1, 2) count
+    np.testing.assert_allclose(P.bradley_terry_loss(v, jnp.array([0, 0, 1])),
+                               (sp(-3.0) + sp(-2.0)) / 2, rtol=1e-6)  # fmt: skip
+
+
+def test_reward_interface_jit_vmap_and_conventions(model):
+    reward, params = model
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (2, 6, H, H, 3)).astype(np.uint8)
+    actions = rng.normal(size=(2, 6, 2)).astype(np.float32)
+    goal = P.ProgressGoal(start=frames[:, 0], goal=frames[:, -1])
+    fn = jax.jit(jax.vmap(reward.reward, in_axes=(None, 0, 0, 0)))
+    r = fn(params, frames, actions, goal)
+    assert r.shape == (2, 6) and r.dtype == jnp.float32 and np.isfinite(r).all()
+    # float frames in [0, 1] mean the same as uint8 frames
+    floats = P.ProgressGoal(goal.start / np.float32(255), goal.goal / np.float32(255))
+    np.testing.assert_allclose(fn(params, frames / np.float32(255), actions, floats), r,
+                               rtol=1e-5, atol=1e-5)  # fmt: skip
+    # a frame's value depends on it, the start and the goal only, not on the other frames
+    part = jax.jit(reward.values)(params, frames[0, 2:4], frames[0, 0], frames[0, -1])
+    np.testing.assert_allclose(part, r[0, 2:4], rtol=1e-5, atol=1e-5)
+    # the training loss, with and without the random-shift augmentation
+    shifted = P.ProgressReward(dataclasses.replace(reward.config, shift=2), reward.graphdef,
+                               reward.encoder)  # fmt: skip
+    for m in (reward, shifted):
+        loss = jax.jit(m.loss)(params, {"frames": frames}, jax.random.key(0))
+        assert loss.shape == () and np.isfinite(loss)
+    with pytest.raises(ValueError, match="actions must be"):
+        reward.reward(params, frames[0], actions[0, :3], P.ProgressGoal(frames[0, 0], frames[0, 1]))
+    with pytest.raises(ValueError, match="start .* and goal"):
+        reward.values(params, frames[0], frames[0, 0, :8], frames[0, 1])
+    with pytest.raises(ValueError, match="batch\\['frames'\\]"):
+        reward.loss(params, {"frames": frames[0]}, jax.random.key(0))
+
+
+def test_grad_wrt_frames_and_actions_matches_finite_differences():
+    cfg = dataclasses.replace(CFG, action_cost=0.5)
+    reward, params = P.ProgressReward.create(cfg, jax.random.key(3, impl="unsafe_rbg"))
+    rng = np.random.default_rng(2)
+    frames = jnp.asarray(rng.uniform(0, 1, (4, H, H, 3)), jnp.float32)
+    actions = jnp.asarray(rng.normal(size=(4, 2)) * 0.1, jnp.float32)
+    goal = P.ProgressGoal(jnp.asarray(rng.uniform(0, 1, (H, H, 3)), jnp.float32),
+                          jnp.asarray(rng.uniform(0, 1, (H, H, 3)), jnp.float32))  # fmt: skip
+    weights = jnp.asarray(rng.normal(size=4), jnp.float32)
+
+    def scalar(f, a, g):
+        return jnp.dot(weights, reward.reward(params, f, a, g))
+
+    gf, ga, gg = jax.jit(jax.grad(scalar, argnums=(0, 1, 2)))(frames, actions, goal)
+    for g in (gf, ga, gg.start, gg.goal):
+        assert np.isfinite(g).all() and np.abs(g).max() > 0
+    np.testing.assert_allclose(ga, -2 * 0.5 * weights[:, None] * actions, rtol=1e-5, atol=1e-7)
+    fn = jax.jit(scalar)
+    for i, (x, g) in enumerate(((frames, gf), (goal.start, gg.start))):  # directional FD
+        d = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+        eps = 1e-2
+        if i == 0:
+            fd = (fn(x + eps * d, actions, goal) - fn(x - eps * d, actions, goal)) / (2 * eps)
+        else:
+            plus, minus = (dataclasses.replace(goal, start=x + s * eps * d) for s in (1, -1))
+            fd = (fn(frames, actions, plus) - fn(frames, actions, minus)) / (2 * eps)
+        np.testing.assert_allclose(fd, jnp.vdot(g, d), rtol=3e-2, atol=1e-4)
+    d = jnp.asarray(rng.normal(size=actions.shape), jnp.float32)
+    fd = (fn(frames, actions + 1e-2 * d, goal) - fn(frames, actions - 1e-2 * d, goal)) / 2e-2
+    np.testing.assert_allclose(fd, jnp.vdot(ga, d), rtol=1e-2, atol=1e-5)
+
+
+def test_training_on_synthetic_monotone_videos_raises_spearman():
+    cfg = dataclasses.replace(CFG, queries=0)  # every frame of the 8-frame chunks
+    reward, params = P.ProgressReward.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
+    rng = np.random.default_rng(0)
+    test = np.stack([moving_square(rng, 8) for _ in range(16)])  # [16, 8, H, H, 3]
+    values = jax.jit(jax.vmap(reward.chunk_values, in_axes=(None, 0)))
+
+    def mean_rho(p):
+        return np.mean(np.nan_to_num([spearman(v, np.arange(8)) for v in values(p, test)]))
+
+    optimizer, schedule = tl.make_optimizer(tl.OptimConfig(lr=3e-3, warmup_steps=5), 0)
+    mesh = tl.data_mesh()
+    state = tl.init_state(params, optimizer, mesh, seed=0)
+    step = tl.make_train_step(reward.loss, optimizer, schedule, mesh, seed=0)
+    before = mean_rho(state.params)
+    p, o = state.params, state.opt_state
+    losses = []
+    for s in range(200):
+        batch = {"frames": np.stack([moving_square(rng, 8) for _ in range(8)])}
+        p, o, m = step(p, o, tl.shard_batch(batch, mesh), np.int32(s))
+        losses.append(float(m["loss"]))
+    after = mean_rho(p)
+    assert np.mean(losses[-20:]) < np.mean(losses[:20]) - 0.1
+    assert after > 0.8 and after > before + 0.3, (before, after)
+
+
+def test_freeze_encoder_and_external_encoder():
+    def encode(p, images):  # any encode(params, images) -> [N, D]: pooled pixels, mapped
+        return images.reshape(images.shape[0], -1, 3).mean(1) @ p["w"]
+
+    enc_params = {"w": jnp.ones((3, CFG.feature_dim))}
+    reward, params = P.ProgressReward.create(CFG, jax.random.key(1), encode, enc_params)
+    chunks = np.random.default_rng(0).integers(0, 256, (2, 5, H, H, 3)).astype(np.uint8)
+    optimizer = P.freeze_encoder(optax.adamw(1e-2, weight_decay=0.1))
+    grads = jax.jit(jax.grad(reward.loss))(params, {"frames": chunks}, jax.random.key(0))
+    new = jax.jit(
+        lambda g, p: optax.apply_updates(p, optimizer.update(g, optimizer.init(p), p)[0])
+    )(grads, params)
+    np.testing.assert_array_equal(new["encoder"]["w"], params["encoder"]["w"])
+    moved = jax.tree.leaves(jax.tree.map(lambda a, b: jnp.any(a != b), new["net"], params["net"]))
+    assert any(bool(x) for x in moved)
+    # an encoder of wpjax.rewards.encoders plugs in as it is
+    encode4, enc4_params = pixel_encoder(4)  # 4 × 4 × 3 = 48 features
+    pix, pix_params = P.ProgressReward.create(dataclasses.replace(CFG, feature_dim=48),
+                                              jax.random.key(2), encode4, enc4_params)  # fmt: skip
+    assert jax.jit(pix.chunk_values)(pix_params, chunks[0]).shape == (5,)
+    bad, bad_params = P.ProgressReward.create(dataclasses.replace(CFG, feature_dim=8),
+                                              jax.random.key(1), encode, enc_params)  # fmt: skip
+    with pytest.raises(ValueError, match="model.feature_dim=8"):
+        jax.eval_shape(bad.values, bad_params, chunks[0], chunks[0, 0], chunks[0, -1])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Two episodes of STEPS frames (a square moving along random segments of 8 steps),
+    written in the dataset format (no simulator: only the frames are read)."""
+    path = tmp_path_factory.mktemp("video") / "squares"
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(2):
+        frames = np.concatenate([moving_square(rng, 8) for _ in range(STEPS // 8)])
+        frames = np.round(frames * 255).astype(np.uint8)  # [STEPS, H, H, 3]
+        episodes.append({"frames": frames, "actions": np.zeros((STEPS, 2), np.float32)})
+    write_dataset(path, episodes, {"scene": "synthetic", "dt": 0.18})
+    return str(path)
+
+
+def train(data, out, *overrides):
+    return train_script.main(["--config", TINY, "--data", data, "--out", str(out), *overrides])
+
+
+def test_cli_trains_resumes_and_evaluates(data, tmp_path):
+    a = tmp_path / "a"
+    assert train(data, a) == 0
+    assert C.load_json(P.ProgressTrainConfig, a / "config.json") == C.load_config(TINY)
+    split = json.loads((a / "split.json").read_text())
+    assert len(split["train_episodes"]) == len(split["held_out_episodes"]) == 1
+    log = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4]
+    assert {"held_out_loss", "held_out_spearman"} <= set(log[3])
+    assert all(np.isfinite(r["loss"]) for r in log) and -1 <= log[3]["held_out_spearman"] <= 1
+    reward, params, info = P.load(a / "params")
+    assert info["chunk"] == 8 and info["dt"] == pytest.approx(0.18) and info["step"] == 4
+
+    b = tmp_path / "b"  # interrupted after 2 steps, then resumed: the same parameters
+    train(data, b, "train.steps=2")
+    train(data, b)
+    _, params_b, _ = P.load(b / "params")
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(params_b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+    out = tmp_path / "eval" / "progress.json"
+    argv = ["--run", str(a), "--factors", "1,2", "--chunks", "3", "--plot-runs", "2",
+            "--out", str(out)]  # fmt: skip
+    assert eval_script.main(argv) == 0
+    doc = json.loads(out.read_text())
+    rows = [r for r in doc["rows"] if r["what"] == "length"]
+    assert [r["steps"] for r in rows] == [8, 16]
+    assert all(r["chunks"] == 3 and -1 <= r["spearman_mean"] <= 1 for r in rows)
+    targets = [r for r in doc["rows"] if r["what"] == "target"]
+    assert [t["factor"] for t in targets] == [1.0]
+    assert doc["episodes_from"] == "held_out" and set(doc["provenance"]) >= {"command", "jax"}
+    image = np.asarray(Image.open(out.parent / "figures" / "progress.png"))
+    assert image.shape[1] == 2 * 360 and image.min() < 100
+    with pytest.raises(SystemExit, match="32 steps does not fit the held_out episodes"):
+        eval_script.main(["--run", str(a), "--factors", "4", "--out", str(out)])
+
+
+def test_cli_errors_clearly_on_bad_input(data, tmp_path):
+    out = tmp_path / "long"
+    with pytest.raises(DatasetError, match="100 steps is longer than every selected episode"):
+        train(data, out, "data.chunk=100")
+    assert not out.exists()  # nothing written
+    with pytest.raises(DatasetError, match="data.resolution=32"):
+        train(data, out, "data.resolution=32")
+    with pytest.raises(C.ConfigError, match="data.chunk"):
+        train(data, out, "data.chunk=1")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "train" / "progress.py"), "--config", TINY, "--data",
+         str(tmp_path / "missing"), "--out", str(out)],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "error:" in proc.stderr and "does not exist" in proc.stderr

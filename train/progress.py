@@ -1,0 +1,211 @@
+r"""Train the progress reward (an energy f(s | s_start, s_goal)) on video chunks of a dataset.
+
+    python train/progress.py --config configs/progress_push_t.py \
+        --data data/push_t_play --out runs/progress_push_t [key=value ...]
+
+Overrides such as ``train.steps=2000`` or ``data.chunk=36`` change any field of the config
+(:class:`wpjax.rewards.progress.ProgressTrainConfig`). Whole episodes are split into train and
+held-out sets (held-out episodes are never trained on). A training example is a chunk of
+``data.chunk`` consecutive frames inside one episode (71 steps = 12.8 s at dt 0.18 s); its first
+frame is the start, its last the goal, and the Bradley–Terry loss prefers the later of every pair
+of ``model.queries`` frames drawn from it (:mod:`wpjax.rewards.progress`). On play data (until
+goal-directed demonstrations exist) that is progress along each chunk's own path. The run
+directory ``--out`` receives::
+
+    config.json        the resolved config
+    split.json         the dataset and its train / held-out episodes
+    metrics.jsonl      step, loss, grad_norm, lr, steps_per_s, elapsed_s, and at every
+                       evaluation held_out_loss (fixed chunks and query draws) and
+                       held_out_spearman (mean over one batch of held-out chunks of the rank
+                       correlation of f with time over every frame of the chunk, 0 where f
+                       is constant)
+    checkpoints/<N>/   Orbax training checkpoints (the newest few)
+    params/            inference-only parameters + config.json (wpjax.rewards.progress.load)
+
+If ``--out`` already holds a checkpoint the run resumes from it (bit-identically on the same
+devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly within a budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+if __package__ in (None, ""):  # run as a file: make the checkout's `train` package importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train.world_model import check_resumable, record_split, windows
+from wpjax import config as config_lib
+from wpjax import train_loop as tl
+from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path
+from wpjax.data import (
+    Dataset,
+    DatasetError,
+    load_dataset,
+    sample_windows,
+    train_test_split_episodes,
+)
+from wpjax.rewards import progress as progress_lib
+from wpjax.rewards.latent import spearman
+from wpjax.rewards.progress import ProgressConfig, ProgressReward, ProgressTrainConfig
+
+FIELDS = ("frames",)
+
+
+def check_dataset(ds: Dataset, cfg: ProgressTrainConfig) -> None:
+    """Raises DatasetError if the frames do not fit the model of ``cfg``."""
+    _, h, w, c = ds["frames"].shape
+    res = cfg.data.resolution
+    if (h, w) != (res, res):
+        raise DatasetError(
+            f"{ds.path}: frames are {h}x{w} pixels but the config expects data.resolution={res}; "
+            f"use a dataset generated with --resolution {res} or override data.resolution"
+        )
+    if c != cfg.model.frame_channels:
+        raise DatasetError(f"{ds.path}: frames have {c} channels but the config expects "
+                           f"model.frame_channels={cfg.model.frame_channels}")  # fmt: skip
+    if res < 2 ** len(cfg.model.encoder_channels):
+        raise config_lib.ConfigError(
+            f"data.resolution={res} is too small for {len(cfg.model.encoder_channels)} stride-2 "
+            f"encoder levels (model.encoder_channels={list(cfg.model.encoder_channels)})"
+        )
+
+
+class Programs(NamedTuple):
+    """The model and its jitted functions for one (model, optimiser, devices) setting."""
+
+    reward: ProgressReward
+    params: Any  # freshly initialised parameters (copy before use: train steps donate them)
+    optimizer: Any
+    mesh: Any
+    train_step: Any
+    eval_step: Any
+    values: Any  # jit(vmap): chunks [B, L, H, W, C] -> f of every frame [B, L]
+
+
+@functools.lru_cache(maxsize=2)
+def build(model: ProgressConfig, optim: tl.OptimConfig, steps: int, seed: int, devices: tuple):
+    """Creates the model and jits its functions (cached across ``main`` calls in one process)."""
+    # Unsafe RBG for initialisation only: threefry's initialisers compile slowly on the CPU.
+    reward, params = ProgressReward.create(model, jax.random.key(seed, impl="unsafe_rbg"))
+    optimizer, schedule = tl.make_optimizer(optim, steps)
+    mesh = tl.data_mesh(list(devices))
+    train_step = tl.make_train_step(reward.loss, optimizer, schedule, mesh, seed)
+    eval_step = tl.make_eval_step(reward.loss, mesh)
+    values = jax.jit(jax.vmap(reward.chunk_values, in_axes=(None, 0)))
+    return Programs(reward, params, optimizer, mesh, train_step, eval_step, values)
+
+
+def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: ProgressTrainConfig):
+    """``evaluate(params)``: held-out loss on fixed chunks and query draws, and the mean
+    Spearman correlation of f with time over every frame of the first batch's chunks."""
+    rng = np.random.default_rng([cfg.train.seed, 1])
+    batch, length = cfg.train.batch_size // jax.process_count(), cfg.data.chunk
+    batches = [tl.shard_batch(sample_windows(ds, starts, rng, batch, length, FIELDS), prog.mesh)
+               for _ in range(cfg.train.eval_batches)]  # fmt: skip
+    keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
+    times = np.arange(length)
+
+    def evaluate(params):
+        losses = [prog.eval_step(params, b, k) for b, k in zip(batches, keys, strict=True)]
+        v = np.asarray(prog.values(params, batches[0]["frames"]))  # [B, L]
+        return {
+            "held_out_loss": float(np.mean(jax.device_get(losses))),
+            "held_out_spearman": float(np.mean(np.nan_to_num([spearman(x, times) for x in v]))),
+        }
+
+    return evaluate
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python train/progress.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
+    p.add_argument("--data", required=True, help="dataset directory (frames are read)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
+    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
+    start_time = time.monotonic()
+    args = parse_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+    if not isinstance(cfg, ProgressTrainConfig):
+        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a ProgressTrainConfig")
+    out = Path(args.out)
+    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
+    resume = checkpointer.latest_step() is not None
+    if args.resume and not resume:
+        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+
+    ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
+    check_dataset(ds, cfg)
+    length = cfg.data.chunk
+    # Checked before anything is written: chunks must fit inside the episodes of both sets
+    # (record_split below draws the same split again and records it).
+    train_eps, held_out_eps = train_test_split_episodes(
+        ds.num_episodes, cfg.data.held_out_fraction, cfg.data.split_seed
+    )
+    train_starts = windows(ds, length, train_eps, "training (data.chunk)")
+    held_starts = windows(ds, length, held_out_eps, "held-out (data.chunk)") if (
+        held_out_eps.size) else None  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    record_split(out, ds, cfg, resume)
+    c = cfg.train
+    if c.batch_size % jax.device_count():
+        raise config_lib.ConfigError(
+            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
+            f"{jax.device_count()}"
+        )
+    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
+    prog = build(cfg.model, cfg.optim, schedule_steps, c.seed, tuple(jax.local_devices()))
+    params = jax.tree.map(jnp.copy, prog.params)
+    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
+    if resume:
+        state, saved = checkpointer.restore(state)
+        check_resumable(saved, cfg, checkpointer.directory)
+    config_lib.save_json(cfg, out / "config.json")
+    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    evaluate = make_evaluator(prog, ds, held_starts, cfg) if held_starts is not None else None
+    local_batch = c.batch_size // jax.process_count()
+
+    def next_batch(rng):
+        return tl.shard_batch(sample_windows(ds, train_starts, rng, local_batch, length, FIELDS),
+                              prog.mesh)  # fmt: skip
+
+    state, reason = tl.fit(
+        c, state, prog.train_step, next_batch, checkpointer, log,
+        run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
+        desc="progress",
+    )  # fmt: skip
+    checkpointer.close()
+    dt = ds.metadata.get("dt")
+    info = {"chunk": length, "dt": dt, "chunk_s": None if dt is None else length * float(dt),
+            "step": state.step, "run": portable_path(out)}  # fmt: skip
+    progress_lib.save(out / "params", prog.reward, state.params, info)
+    last = next((r for r in reversed(log.read()) if "held_out_loss" in r), {})
+    held = (f", held-out loss {last['held_out_loss']:.4f}, Spearman "
+            f"{last['held_out_spearman']:.3f}") if last else ""  # fmt: skip
+    print(f"progress: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
