@@ -72,6 +72,7 @@ def sample_windows(
     batch: int,
     window: int,
     fields: Sequence[str],
+    lengths: Mapping[str, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Samples ``batch`` windows uniformly (with replacement) from ``starts`` and gathers them.
 
@@ -85,9 +86,12 @@ def sample_windows(
         batch: number of windows B, >= 1.
         window: steps per window W, >= 1 (the length ``starts`` were computed for).
         fields: which fields to gather.
+        lengths: optional ``{field: L}`` with ``1 <= L <= W``: gather only the first ``L`` steps
+            of each window for that field (e.g. a few context frames but a long action chunk);
+            fields not named get the whole window.
 
     Returns:
-        ``{field: array [B, W, ...]}`` in memory (not memmaps), in the sampled order.
+        ``{field: array [B, W (or L), ...]}`` in memory (not memmaps), in the sampled order.
 
     Raises:
         ValueError: empty ``starts``, bad sizes, or a window running past the arrays' end.
@@ -100,12 +104,22 @@ def sample_windows(
         raise ValueError(f"batch and window must be >= 1, got batch={batch}, window={window}")
     if not fields:
         raise ValueError("fields must name at least one field")
+    lengths = dict(lengths or {})
+    if unknown := set(lengths) - set(fields):
+        raise ValueError(f"lengths names fields {sorted(unknown)} that are not in fields")
+    for name, n in lengths.items():
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= window:
+            raise ValueError(f"lengths[{name!r}] must be an int in [1, window={window}], got {n!r}")
     chosen = starts[rng.integers(0, starts.size, size=batch)]  # [B]
-    index = chosen[:, None] + np.arange(window, dtype=np.int64)  # [B, W]
-    unique, inverse = np.unique(index, return_inverse=True)  # [U] sorted, [B * W]
-    inverse = inverse.reshape(batch, window)  # [B, W]
+    reads: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # steps per window -> (unique, inverse)
     out: dict[str, np.ndarray] = {}
     for name in fields:
+        n = int(lengths.get(name, window))
+        if n not in reads:
+            index = chosen[:, None] + np.arange(n, dtype=np.int64)  # [B, n]
+            unique, inverse = np.unique(index, return_inverse=True)  # [U] sorted, [B * n]
+            reads[n] = unique, inverse.reshape(batch, n)  # [U], [B, n]
+        unique, inverse = reads[n]
         array = dataset_or_arrays[name]  # [N, ...]
         if unique[0] < 0 or unique[-1] >= len(array):
             raise ValueError(
@@ -113,7 +127,7 @@ def sample_windows(
                 f"outside the field's {len(array)} steps"
             )
         rows = np.take(array, unique, axis=0)  # [U, ...]
-        out[name] = rows[inverse]  # [B, W, ...]
+        out[name] = rows[inverse]  # [B, n, ...]
     return out
 
 

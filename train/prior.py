@@ -1,0 +1,216 @@
+r"""Train the play action prior on a play dataset (config in, checkpoints out).
+
+    python train/prior.py --config configs/prior_push_t.py \
+        --data data/push_t_play --out runs/prior_push_t [key=value ...]
+
+Overrides such as ``train.steps=2000`` or ``model.net.width=128`` change any field of the config
+(:class:`wpjax.prior.PriorTrainConfig`). Whole episodes are split into train and held-out sets
+(held-out episodes are never trained on). A training window holds ``context`` frames (the
+prior's ``max(history, action_history + 1)``) and the actions from the first of them to the
+end of the ``T_chunk`` chunk that follows the last: ``context − 1 + T_chunk`` steps (frames
+past the context are not read). The run directory ``--out`` receives::
+
+    config.json        the resolved config
+    split.json         the dataset and its train / held-out episodes
+    metrics.jsonl      step, loss, grad_norm, lr, steps_per_s, elapsed_s, and at every
+                       evaluation held_out_loss (fixed batches and noise) and the mean speed of
+                       one sampled chunk per held-out window vs the data's (m/s)
+    checkpoints/<N>/   Orbax training checkpoints (the newest few)
+    params/            inference-only parameters + config.json (wpjax.prior.load)
+
+If ``--out`` already holds a checkpoint the run resumes from it (bit-identically on the same
+devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly within a budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+if __package__ in (None, ""):  # run as a file: make the checkout's `train` package importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from train.world_model import check_resumable, record_split, windows
+from wpjax import config as config_lib
+from wpjax import train_loop as tl
+from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
+from wpjax.data import Dataset, DatasetError, load_dataset, sample_windows
+from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig
+from wpjax.world_model import WorldModelState
+
+FIELDS = ("frames", "actions")
+
+
+def check_dataset(ds: Dataset, cfg: PriorTrainConfig) -> None:
+    """Raises DatasetError if the frames or actions do not fit the prior of ``cfg``."""
+    net, limit = cfg.model.net, cfg.model.action_limit
+    _, h, w, c = ds["frames"].shape
+    res = cfg.data.resolution
+    if (h, w) != (res, res):
+        raise DatasetError(
+            f"{ds.path}: frames are {h}x{w} pixels but the config expects data.resolution={res}; "
+            f"use a dataset generated with --resolution {res} or override data.resolution"
+        )
+    if c != net.frame_channels:
+        raise DatasetError(f"{ds.path}: frames have {c} channels but the config expects "
+                           f"model.net.frame_channels={net.frame_channels}")  # fmt: skip
+    if ds["actions"].shape[1] != net.action_dim:
+        raise DatasetError(
+            f"{ds.path}: actions have {ds['actions'].shape[1]} dimensions but the config expects "
+            f"model.net.action_dim={net.action_dim}"
+        )
+    meta_limit = ds.metadata.get("action_limit")
+    if meta_limit is not None and not np.isclose(float(meta_limit), limit):
+        raise DatasetError(
+            f"{ds.path}: the scene's action limit is {meta_limit} m/s (meta.json) but the config "
+            f"has model.action_limit={limit}; override model.action_limit={meta_limit}"
+        )
+    peak = float(np.abs(ds["actions"]).max())
+    if peak > limit * (1 + 1e-5):
+        raise DatasetError(f"{ds.path}: field 'actions' reaches {peak:.4g} m/s, beyond "
+                           f"model.action_limit={limit}")  # fmt: skip
+
+
+class Programs(NamedTuple):
+    """The prior and its jitted functions for one (model, optimiser, devices) setting."""
+
+    prior: ActionPrior
+    params: Any  # freshly initialised parameters (copy before use: train steps donate them)
+    optimizer: Any
+    mesh: Any
+    train_step: Any
+    eval_step: Any
+    sample: Any  # jit(vmap(prior.sample)) over states, one chunk each
+
+
+@functools.lru_cache(maxsize=2)
+def build(model: PriorConfig, optim: tl.OptimConfig, steps: int, seed: int, devices: tuple):
+    """Creates the prior and jits its functions (cached across ``main`` calls in one process)."""
+    # Unsafe RBG for initialisation only: threefry's initialisers compile slowly on the CPU.
+    prior, params = ActionPrior.create(model, jax.random.key(seed, impl="unsafe_rbg"))
+    optimizer, schedule = tl.make_optimizer(optim, steps)
+    mesh = tl.data_mesh(list(devices))
+    train_step = tl.make_train_step(prior.loss, optimizer, schedule, mesh, seed)
+    eval_step = tl.make_eval_step(prior.loss, mesh)
+    sample = jax.jit(jax.vmap(lambda p, s, k: prior.sample(p, s, k, 1)[0], in_axes=(None, 0, 0)))
+    return Programs(prior, params, optimizer, mesh, train_step, eval_step, sample)
+
+
+def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: PriorTrainConfig, window: int):
+    """``evaluate(params)``: held-out loss on fixed batches and noise, and the mean speed of one
+    sampled chunk per window of the first batch against the recorded chunk's."""
+    rng = np.random.default_rng([cfg.train.seed, 1])
+    n, t = prog.prior.context, prog.prior.chunk
+    batch = cfg.train.batch_size // jax.process_count()
+    raw = [sample_windows(ds, starts, rng, batch, window, FIELDS, {"frames": n})
+           for _ in range(cfg.train.eval_batches)]  # fmt: skip
+    batches = [tl.shard_batch(b, prog.mesh) for b in raw]
+    keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
+    frames, actions = raw[0]["frames"], raw[0]["actions"]  # [B, n, H, W, C], [B, n - 1 + T, A]
+    prev = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, : n - 1]], axis=1)
+    states = WorldModelState(frames=jnp.asarray(frames), actions=jnp.asarray(prev))
+    data_speed = float(np.linalg.norm(actions[:, n - 1 : n - 1 + t], axis=-1).mean())
+    sample_keys = jax.random.split(jax.random.key(cfg.train.seed + 2), len(frames))
+
+    def evaluate(params):
+        losses = [prog.eval_step(params, b, k) for b, k in zip(batches, keys, strict=True)]
+        chunks = np.asarray(prog.sample(params, states, sample_keys))  # [B, T, A]
+        return {
+            "held_out_loss": float(np.mean(jax.device_get(losses))),
+            "held_out_sample_speed_m_per_s": float(np.linalg.norm(chunks, axis=-1).mean()),
+            "held_out_data_speed_m_per_s": data_speed,
+        }
+
+    return evaluate
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python train/prior.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
+    p.add_argument("--data", required=True, help="play dataset directory")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
+    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
+    start_time = time.monotonic()
+    args = parse_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+    if not isinstance(cfg, PriorTrainConfig):
+        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a PriorTrainConfig")
+    out = Path(args.out)
+    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
+    resume = checkpointer.latest_step() is not None
+    if args.resume and not resume:
+        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+
+    ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
+    check_dataset(ds, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    train_eps, held_out_eps = record_split(out, ds, cfg, resume)
+    n, t = cfg.model.net.context, cfg.model.net.chunk
+    window = n - 1 + t  # context frames, then the chunk after the last of them
+    lengths = {"frames": n}
+    what = "training (context - 1 + model.net.chunk)"
+    train_starts = windows(ds, window, train_eps, what)
+    c = cfg.train
+    if c.batch_size % jax.device_count():
+        raise config_lib.ConfigError(
+            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
+            f"{jax.device_count()}"
+        )
+    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
+    prog = build(cfg.model, cfg.optim, schedule_steps, c.seed, tuple(jax.local_devices()))
+    params = jax.tree.map(jnp.copy, prog.params)
+    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
+    if resume:
+        state, saved = checkpointer.restore(state)
+        check_resumable(saved, cfg, checkpointer.directory)
+    config_lib.save_json(cfg, out / "config.json")
+    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+
+    evaluate = None
+    if held_out_eps.size:
+        starts = windows(ds, window, held_out_eps, "held-out")
+        evaluate = make_evaluator(prog, ds, starts, cfg, window)
+    local_batch = c.batch_size // jax.process_count()
+
+    def next_batch(rng):
+        batch = sample_windows(ds, train_starts, rng, local_batch, window, FIELDS, lengths)
+        return tl.shard_batch(batch, prog.mesh)
+
+    state, reason = tl.fit(
+        c, state, prog.train_step, next_batch, checkpointer, log,
+        run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
+        desc="prior",
+    )  # fmt: skip
+    checkpointer.close()
+    info = {"prior": config_lib.to_dict(cfg.model), "step": state.step, "run": portable_path(out)}
+    save_params(out / "params", state.params, info, overwrite=True)
+    records = log.read()
+    last = next((r for r in reversed(records) if "held_out_loss" in r), {})
+    held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
+    print(f"prior: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
