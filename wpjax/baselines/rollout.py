@@ -1,7 +1,9 @@
 """Closed-loop behaviour-cloning policies on the true simulator, their metrics and registry.
 
 **The policy contract** (what a baseline module provides; Diffusion Policy does it in
-:mod:`wpjax.baselines.diffusion_policy`, ACT will in ``wpjax.baselines.act``):
+:mod:`wpjax.baselines.diffusion_policy`, ACT in :mod:`wpjax.baselines.act`, whose
+``act_ensemble`` re-queries every step and averages the recomputed chunks of its last queries,
+ACT's temporal ensembling, within this contract):
 
 - ``load_policy(path) -> Policy``, a module-level function taking a run directory of the
   method's ``train/`` script (or its ``params/`` sub-directory) and returning a :class:`Policy`.
@@ -106,6 +108,7 @@ def _zero_policy(path: str | None) -> Policy:
 LOADERS: dict[str, str | Callable[[str | None], Policy]] = {
     "diffusion_policy": "wpjax.baselines.diffusion_policy:load_policy",
     "act": "wpjax.baselines.act:load_policy",
+    "act_ensemble": "wpjax.baselines.act:load_ensemble_policy",
     "zero": _zero_policy,
 }
 """Method name → ``load_policy(path) -> Policy`` (a callable, or ``"module:function"``)."""

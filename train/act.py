@@ -1,0 +1,214 @@
+r"""Train ACT on a demonstration dataset (config in, checkpoints out).
+
+    python train/act.py --config configs/act_push_t.py --data data/push_t_demos \
+        --out runs/act_push_t [key=value ...]
+
+Overrides such as ``train.steps=2000`` or ``model.net.width=512`` change any field of the config
+(:class:`wpjax.baselines.act.ACTTrainConfig`). Whole episodes are split into train and held-out
+sets (held-out episodes are never trained on), as ``train/diffusion_policy.py`` does, and the
+dataset is checked by the same code. A training window is the ``obs_horizon`` newest frames and
+the ``chunk`` actions from the newest of them on; every step of an episode is a newest frame,
+and windows are padded at the episode ends (the first frame and the last action repeat;
+:func:`~wpjax.baselines.diffusion_policy.padded_window_index`). The run directory ``--out``
+receives::
+
+    config.json        the resolved config
+    split.json         the dataset and its train / held-out episodes
+    metrics.jsonl      step, loss (L1 + kl_weight · KL), grad_norm, lr, steps_per_s, elapsed_s,
+                       and at every evaluation, on fixed held-out batches and noise:
+                       held_out_loss, held_out_l1, held_out_kl (posterior z), and
+                       held_out_action_err_m_per_s: the mean distance between the executed
+                       part (exec_horizon actions) of the z = 0 chunk and the recorded actions
+    checkpoints/<N>/   Orbax training checkpoints (the newest few)
+    params/            inference-only parameters (the weight average when ema_decay > 0) +
+                       config.json (wpjax.baselines.act.load / load_policy)
+
+If ``--out`` already holds a checkpoint the run resumes from it (bit-identically on the same
+devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly within a budget.
+Evaluate with ``eval/baselines_push_t.py --policy act=<out>`` (chunks of ``exec_horizon``) and
+``--policy act_ensemble=<out>`` (temporal ensembling, re-queried every step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+if __package__ in (None, ""):  # run as a file: make the checkout's `train` package importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from train.diffusion_policy import check_dataset, exported_params
+from train.world_model import check_resumable, record_split
+from wpjax import config as config_lib
+from wpjax import train_loop as tl
+from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig
+from wpjax.baselines.diffusion_policy import (
+    ema_tracker,
+    padded_window_index,
+    sample_padded_windows,
+)
+from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.data import Dataset, DatasetError, load_dataset
+from wpjax.world_model import WorldModelState
+
+
+def window_table(ds: Dataset, episodes: np.ndarray, cfg: ACTTrainConfig) -> np.ndarray:
+    """Every window of ``episodes``: one per step as the newest frame (``[M, 3]``)."""
+    n = cfg.model.net
+    return padded_window_index(ds.episode_lengths, episodes, n.obs_horizon,
+                               n.obs_horizon - 1 + n.chunk, n.chunk)  # fmt: skip
+
+
+def sample_windows(ds: Any, table: np.ndarray, rng: np.random.Generator, batch: int,
+                   cfg: ACTTrainConfig) -> dict[str, np.ndarray]:  # fmt: skip
+    """``{"frames": uint8 [B, T_o, H, W, C], "actions": [B, k, A]}`` drawn from ``table``."""
+    n = cfg.model.net
+    out = sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.obs_horizon - 1 + n.chunk)
+    return {"frames": out["frames"], "actions": out["actions"][:, n.obs_horizon - 1 :]}
+
+
+class Programs(NamedTuple):
+    """The policy and its jitted functions for one (model, optimiser, devices) setting."""
+
+    model: ACT
+    params: Any  # freshly initialised parameters (copy before use: train steps donate them)
+    optimizer: Any
+    mesh: Any
+    train_step: Any
+    eval_terms: Any  # (params, batch, key) -> {"loss", "l1", "kl"}
+    act: Any  # jit(vmap(model.act)) over observations
+
+
+@functools.lru_cache(maxsize=2)
+def build(model: ACTConfig, optim: tl.OptimConfig, ema_decay: float, steps: int, seed: int,
+          devices: tuple) -> Programs:  # fmt: skip
+    """Creates the policy and jits its functions (cached across ``main`` calls in one process)."""
+    # Unsafe RBG for initialisation only: threefry's initialisers compile slowly on the CPU.
+    act, params = ACT.create(model, jax.random.key(seed, impl="unsafe_rbg"))
+    optimizer, schedule = tl.make_optimizer(optim, steps)
+    if ema_decay > 0:
+        optimizer = optax.chain(optimizer, ema_tracker(ema_decay))
+    mesh = tl.data_mesh(list(devices))
+    train_step = tl.make_train_step(act.loss, optimizer, schedule, mesh, seed)
+    eval_terms = tl.make_eval_step(act.loss_terms, mesh)
+    chunk = jax.jit(jax.vmap(act.act, in_axes=(None, 0, 0)))
+    return Programs(act, params, optimizer, mesh, train_step, eval_terms, chunk)
+
+
+def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: ACTTrainConfig):
+    """``evaluate(params)``: held-out loss terms on fixed batches and noise, and the error of
+    the executed part of the ``z = 0`` chunk of every window of the first batch."""
+    rng = np.random.default_rng([cfg.train.seed, 1])
+    batch = cfg.train.batch_size // jax.process_count()
+    raw = [sample_windows(ds, table, rng, batch, cfg) for _ in range(cfg.train.eval_batches)]
+    batches = [tl.shard_batch(b, prog.mesh) for b in raw]
+    keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
+    frames, e, a_dim = raw[0]["frames"], cfg.model.exec_horizon, cfg.model.net.action_dim
+    obs = WorldModelState(frames=jnp.asarray(frames), actions=jnp.zeros((*frames.shape[:2], a_dim)))
+    want = raw[0]["actions"][:, :e]  # [B, T_a, A]
+    act_keys = jax.random.split(jax.random.key(cfg.train.seed + 2), len(frames))  # z = 0: unused
+
+    def evaluate(params):
+        terms = jax.device_get(
+            [prog.eval_terms(params, b, k) for b, k in zip(batches, keys, strict=True)]
+        )
+        chunks = np.asarray(prog.act(params, obs, act_keys))[:, :e]  # [B, T_a, A]
+        out = {f"held_out_{k}": float(np.mean([t[k] for t in terms])) for k in terms[0]}
+        out["held_out_action_err_m_per_s"] = float(np.linalg.norm(chunks - want, axis=-1).mean())
+        return out
+
+    return evaluate
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python train/act.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
+    p.add_argument("--data", required=True, help="demonstration dataset directory")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
+    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
+    start_time = time.monotonic()
+    args = parse_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+    if not isinstance(cfg, ACTTrainConfig):
+        raise config_lib.ConfigError(f"{args.config}: CONFIG is not an ACTTrainConfig")
+    out = Path(args.out)
+    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
+    resume = checkpointer.latest_step() is not None
+    if args.resume and not resume:
+        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+
+    ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
+    check_dataset(ds, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    train_eps, held_out_eps = record_split(out, ds, cfg, resume)
+    train_table = window_table(ds, train_eps, cfg)
+    c = cfg.train
+    if c.batch_size % jax.device_count():
+        raise config_lib.ConfigError(
+            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
+            f"{jax.device_count()}"
+        )
+    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
+    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps, c.seed,
+                 tuple(jax.local_devices()))  # fmt: skip
+    params = jax.tree.map(jnp.copy, prog.params)
+    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
+    if resume:
+        state, saved = checkpointer.restore(state)
+        check_resumable(saved, cfg, checkpointer.directory)
+    config_lib.save_json(cfg, out / "config.json")
+    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+
+    evaluate = None
+    if held_out_eps.size:
+        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg), cfg)
+    local_batch = c.batch_size // jax.process_count()
+    n_params = sum(x.size for x in jax.tree.leaves(prog.params))
+    print(f"act: {ds.num_episodes} episodes ({len(train_eps)} trained on), {len(train_table)} "
+          f"training windows, {n_params / 1e6:.1f}M parameters, {jax.device_count()} "
+          f"device(s)", flush=True)  # fmt: skip
+
+    def next_batch(rng):
+        return tl.shard_batch(sample_windows(ds, train_table, rng, local_batch, cfg), prog.mesh)
+
+    state, reason = tl.fit(
+        c, state, prog.train_step, next_batch, checkpointer, log,
+        run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
+        desc="act",
+    )  # fmt: skip
+    checkpointer.close()
+    info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
+            "step": state.step, "ema": cfg.ema_decay > 0, "run": str(out.absolute())}  # fmt: skip
+    save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
+    last = next((r for r in reversed(log.read()) if "held_out_loss" in r), {})
+    held = (f", held-out loss {last['held_out_loss']:.4f} (L1 {last['held_out_l1']:.4f}, KL "
+            f"{last['held_out_kl']:.4f}), action error "
+            f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
+    print(f"act: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
