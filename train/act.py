@@ -48,9 +48,9 @@ import numpy as np
 import optax
 
 from train.diffusion_policy import check_dataset, exported_params
-from train.world_model import check_resumable, record_split
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
+from wpjax.runs import check_resumable, record_split
 from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig
 from wpjax.baselines.diffusion_policy import (
     ema_tracker,

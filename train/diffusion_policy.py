@@ -43,9 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from train.world_model import check_resumable, record_split
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
+from wpjax.runs import check_resumable, record_split
 from wpjax.baselines.diffusion_policy import (
     DiffusionPolicy,
     DPConfig,

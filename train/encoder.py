@@ -27,9 +27,7 @@ If ``--out`` already holds a checkpoint the run resumes from it; ``--resume`` in
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
-import json
 import sys
 import time
 from pathlib import Path
@@ -42,8 +40,7 @@ import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
-from wpjax.data import Dataset, DatasetError, load_dataset, train_test_split_episodes
-from wpjax.fileio import atomic_path
+from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.rewards.encoders import (
     EncoderTrainConfig,
     ObjectiveConfig,
@@ -54,12 +51,12 @@ from wpjax.rewards.encoders import (
     yaw_periods,
 )
 from wpjax.rewards.latent import colour_segmenter, l2_distance, mask_frames, spearman
+from wpjax.runs import check_resumable, record_split
 from wpjax.sim import make_scene, scenes
 from wpjax.sim.scene import SimState
 
 # Settings that may change when resuming; any other difference is an error.
-RESUMABLE = {"data.verify"} | {f"train.{f.name}" for f in dataclasses.fields(tl.LoopConfig)
-                               if f.name not in ("batch_size", "seed")}
+
 
 
 class Pairs:
@@ -140,39 +137,6 @@ def scene_info(ds: Dataset):
         pusher = np.asarray(jax.jit(jax.vmap(scene.pusher))(state))
         objects = objects or list(scene.object_names)
     return name, objects, pusher
-
-
-def write_json(path: Path, obj: dict) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2) + "\n")
-
-
-def record_split(out: Path, ds: Dataset, cfg: EncoderTrainConfig, resume: bool):
-    """Splits episodes (deterministically), records the split, checks it when resuming."""
-    train, held_out = train_test_split_episodes(ds.num_episodes, cfg.data.held_out_fraction,
-                                                cfg.data.split_seed)
-    split = {"dataset": str(Path(ds.path).absolute()),
-             "episode_lengths": ds.episode_lengths.tolist(),
-             "train_episodes": train.tolist(), "held_out_episodes": held_out.tolist()}
-    path = out / "split.json"
-    if resume and path.is_file():
-        old = json.loads(path.read_text())
-        if {k: v for k, v in old.items() if k != "dataset"} != {
-                k: v for k, v in split.items() if k != "dataset"}:
-            raise DatasetError(f"{path}: the run was trained on a different dataset or split "
-                               f"({old['dataset']}) than {ds.path}; use a new --out")
-    write_json(path, split)
-    return train, held_out
-
-
-def check_resumable(saved: dict | None, cfg: EncoderTrainConfig, where: Path) -> None:
-    if saved is None:
-        return
-    changed = set(config_lib.diff(config_lib.from_dict(type(cfg), saved), cfg)) - RESUMABLE
-    if changed:
-        raise config_lib.ConfigError(
-            f"{where}: cannot resume with a different {', '.join(sorted(changed))} "
-            "(only the train.* loop settings may change); use a new --out")
 
 
 @functools.lru_cache(maxsize=2)

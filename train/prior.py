@@ -39,9 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train.world_model import check_resumable, record_split, windows
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
+from wpjax.runs import check_resumable, record_split, windows
 from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset, sample_windows
 from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig

@@ -25,7 +25,6 @@ devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly withi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import json
 import sys
@@ -42,21 +41,7 @@ from wpjax import train_loop as tl
 from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.rewards.tracker import Tracker, TrackerTrainConfig, checkpoint_info, error_stats
 from wpjax.rewards.tracker_data import HELD_OUT_STREAM, synthetic_batch, synthetic_loss
-
-# Settings that may change when resuming; any other difference is an error.
-RESUMABLE = {f"train.{f.name}" for f in dataclasses.fields(tl.LoopConfig)
-             if f.name not in ("batch_size", "seed")}
-
-
-def check_resumable(saved: dict | None, cfg: TrackerTrainConfig, where: Path) -> None:
-    """Raises ConfigError if ``cfg`` differs from the checkpoint's config in a non-resumable key."""
-    if saved is None:
-        return
-    changed = set(config_lib.diff(config_lib.from_dict(type(cfg), saved), cfg)) - RESUMABLE
-    if changed:
-        raise config_lib.ConfigError(
-            f"{where}: cannot resume with a different {', '.join(sorted(changed))} "
-            "(only the train.* loop settings may change); use a new --out")
+from wpjax.runs import check_resumable
 
 
 @functools.lru_cache(maxsize=2)

@@ -22,9 +22,7 @@ devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly withi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
-import json
 import sys
 import time
 from pathlib import Path
@@ -43,19 +41,12 @@ from wpjax.data import (
     DatasetError,
     load_dataset,
     sample_windows,
-    train_test_split_episodes,
-    valid_window_starts,
 )
 from wpjax.fileio import atomic_path
+from wpjax.runs import check_resumable, record_split, windows
 from wpjax.world_model import WorldModel, WorldModelConfig, init_state
 
 FIELDS = ("frames", "actions")
-# Settings that may change when resuming; any other difference is an error.
-RESUMABLE = {"data.verify", "data.sample_steps"} | {
-    f"train.{f.name}"
-    for f in dataclasses.fields(tl.LoopConfig)
-    if f.name not in ("batch_size", "seed")
-}
 
 
 def check_dataset(ds: Dataset, cfg: tl.WorldModelTrainConfig) -> None:
@@ -82,61 +73,6 @@ def check_dataset(ds: Dataset, cfg: tl.WorldModelTrainConfig) -> None:
         raise config_lib.ConfigError(
             f"data.resolution={res} must be divisible by 2^(levels - 1) = "
             f"{2 ** (len(d.levels) - 1)} for model.denoiser.levels={list(d.levels)}"
-        )
-
-
-def windows(ds: Dataset, length: int, episodes: np.ndarray, what: str) -> np.ndarray:
-    """Start indices of every ``length``-step window inside ``episodes``; a clear error if none."""
-    try:
-        return valid_window_starts(ds.episode_lengths, length, episodes)
-    except ValueError as e:
-        raise DatasetError(f"{ds.path}: no {what} window of {length} steps ({e})") from e
-
-
-def write_json(path: Path, obj: dict) -> None:
-    """Writes ``obj`` to ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2) + "\n")
-
-
-def record_split(out: Path, ds: Dataset, cfg: tl.WorldModelTrainConfig, resume: bool):
-    """Splits episodes (deterministically), records the split, checks it when resuming."""
-    train, held_out = train_test_split_episodes(
-        ds.num_episodes, cfg.data.held_out_fraction, cfg.data.split_seed
-    )
-    split = {
-        "dataset": str(Path(ds.path).absolute()),
-        "episode_lengths": ds.episode_lengths.tolist(),
-        "held_out_fraction": cfg.data.held_out_fraction,
-        "split_seed": cfg.data.split_seed,
-        "train_episodes": train.tolist(),
-        "held_out_episodes": held_out.tolist(),
-    }
-    path = out / "split.json"
-
-    def content(d: dict) -> dict:  # all but the dataset's path, which may move
-        return {k: v for k, v in d.items() if k != "dataset"}
-
-    if resume and path.is_file():
-        old = json.loads(path.read_text())
-        if content(old) != content(split):
-            raise DatasetError(
-                f"{path}: the run was trained on a different dataset or split "
-                f"({old['dataset']}) than {ds.path}; use a new --out"
-            )
-    write_json(path, split)
-    return train, held_out
-
-
-def check_resumable(saved: dict | None, cfg: tl.WorldModelTrainConfig, where: Path) -> None:
-    """Raises ConfigError if ``cfg`` differs from the checkpoint's config in a non-resumable key."""
-    if saved is None:
-        return
-    changed = set(config_lib.diff(config_lib.from_dict(type(cfg), saved), cfg)) - RESUMABLE
-    if changed:
-        raise config_lib.ConfigError(
-            f"{where}: cannot resume with a different {', '.join(sorted(changed))} "
-            "(only the train.* loop settings may change); use a new --out"
         )
 
 

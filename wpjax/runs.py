@@ -1,0 +1,110 @@
+"""Run directories of the ``train/`` entry points: the recorded episode split and resume checks.
+
+Every trainer writes ``config.json``, ``split.json`` (which episodes are held out) and
+checkpoints into its ``--out`` directory and resumes from it; these are the shared pieces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Collection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wpjax import config as config_lib
+from wpjax.data import Dataset, DatasetError, train_test_split_episodes, valid_window_starts
+from wpjax.fileio import atomic_path
+from wpjax.train_loop import LoopConfig
+
+RESUMABLE = frozenset(
+    {"data.verify", "data.sample_steps"}
+    | {
+        f"train.{f.name}"
+        for f in dataclasses.fields(LoopConfig)
+        if f.name not in ("batch_size", "seed")
+    }
+)
+"""Config keys that may change when a run resumes (the loop's budgets and logging, not its batch
+size or seed, and data settings that do not change what is trained on); any other difference
+is an error."""
+
+
+def write_json(path: Path, obj: dict) -> None:
+    """Writes ``obj`` to ``path`` atomically (indented, trailing newline)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+def windows(ds: Dataset, length: int, episodes: np.ndarray, what: str) -> np.ndarray:
+    """Start indices of every ``length``-step window inside ``episodes``; a clear error if none."""
+    try:
+        return valid_window_starts(ds.episode_lengths, length, episodes)
+    except ValueError as e:
+        raise DatasetError(f"{ds.path}: no {what} window of {length} steps ({e})") from e
+
+
+def record_split(out: Path, ds: Dataset, cfg: Any, resume: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Splits the episodes of ``ds`` (deterministically), records the split, checks it on resume.
+
+    Args:
+        out: the run directory; ``out/split.json`` is written.
+        ds: the dataset.
+        cfg: a train config whose ``data`` has ``held_out_fraction`` and ``split_seed``.
+        resume: whether the run resumes; then an existing ``split.json`` must match (all but the
+            dataset's path, which may move).
+
+    Returns:
+        ``(train_episodes, held_out_episodes)`` index arrays.
+
+    Raises:
+        DatasetError: the run was trained on a different dataset or split.
+    """
+    train, held_out = train_test_split_episodes(
+        ds.num_episodes, cfg.data.held_out_fraction, cfg.data.split_seed
+    )
+    split = {
+        "dataset": str(Path(ds.path).absolute()),
+        "episode_lengths": ds.episode_lengths.tolist(),
+        "held_out_fraction": cfg.data.held_out_fraction,
+        "split_seed": cfg.data.split_seed,
+        "train_episodes": train.tolist(),
+        "held_out_episodes": held_out.tolist(),
+    }
+    path = out / "split.json"
+
+    def content(d: dict) -> dict:  # the episodes themselves; the dataset's path may move
+        return {k: d[k] for k in ("episode_lengths", "train_episodes", "held_out_episodes")}
+
+    if resume and path.is_file():
+        old = json.loads(path.read_text())
+        if content(old) != content(split):
+            raise DatasetError(
+                f"{path}: the run was trained on a different dataset or split "
+                f"({old['dataset']}) than {ds.path}; use a new --out"
+            )
+    write_json(path, split)
+    return train, held_out
+
+
+def check_resumable(
+    saved: dict | None, cfg: Any, where: Path, resumable: Collection[str] = RESUMABLE
+) -> None:
+    """Raises ConfigError if ``cfg`` differs from the saved config in a non-resumable key.
+
+    Args:
+        saved: the config dict the run was started with (``None``: a new run).
+        cfg: the config of this invocation.
+        where: named in the error (the checkpoint or config file).
+        resumable: keys that may differ.
+    """
+    if saved is None:
+        return
+    changed = set(config_lib.diff(config_lib.from_dict(type(cfg), saved), cfg)) - set(resumable)
+    if changed:
+        raise config_lib.ConfigError(
+            f"{where}: cannot resume with a different {', '.join(sorted(changed))} "
+            "(only the train.* loop settings may change); use a new --out"
+        )
