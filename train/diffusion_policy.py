@@ -45,7 +45,7 @@ import optax
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.runs import check_resumable, record_split
+from wpjax.runs import check_resumable, parse_train_args, record_split
 from wpjax.baselines.diffusion_policy import (
     DiffusionPolicy,
     DPConfig,
@@ -161,15 +161,9 @@ def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: DPTrainC
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python train/diffusion_policy.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
-    p.add_argument("--data", required=True, help="demonstration dataset directory")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
-    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    return p.parse_args(argv)
+    return parse_train_args(
+        argv, "python train/diffusion_policy.py", __doc__, data="demonstration dataset directory"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -51,7 +51,7 @@ from wpjax.rewards.encoders import (
     yaw_periods,
 )
 from wpjax.rewards.latent import colour_segmenter, l2_distance, mask_frames, spearman
-from wpjax.runs import check_resumable, record_split
+from wpjax.runs import check_resumable, parse_train_args, record_split
 from wpjax.sim import make_scene, scenes
 from wpjax.sim.scene import SimState
 
@@ -194,15 +194,7 @@ def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, di
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python train/encoder.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
-    p.add_argument("--data", required=True, help="play dataset directory")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
-    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    return p.parse_args(argv)
+    return parse_train_args(argv, "python train/encoder.py", __doc__, data="play dataset directory")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,7 +45,7 @@ import numpy as np
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.runs import check_resumable, record_split, windows
+from wpjax.runs import check_resumable, parse_train_args, record_split, windows
 from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path
 from wpjax.data import (
     Dataset,
@@ -127,15 +127,9 @@ def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: ProgressTrainConfig
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python train/progress.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
-    p.add_argument("--data", required=True, help="dataset directory (frames are read)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
-    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    return p.parse_args(argv)
+    return parse_train_args(
+        argv, "python train/progress.py", __doc__, data="dataset directory (frames are read)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

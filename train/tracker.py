@@ -41,7 +41,7 @@ from wpjax import train_loop as tl
 from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
 from wpjax.rewards.tracker import Tracker, TrackerTrainConfig, checkpoint_info, error_stats
 from wpjax.rewards.tracker_data import HELD_OUT_STREAM, synthetic_batch, synthetic_loss
-from wpjax.runs import check_resumable
+from wpjax.runs import check_resumable, parse_train_args
 
 
 @functools.lru_cache(maxsize=2)
@@ -82,13 +82,7 @@ def make_evaluator(eval_batch, cfg: TrackerTrainConfig):
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python train/tracker.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    return p.parse_args(argv)
+    return parse_train_args(argv, "python train/tracker.py", __doc__, data=None)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,7 +43,7 @@ from wpjax.data import (
     sample_windows,
 )
 from wpjax.fileio import atomic_path
-from wpjax.runs import check_resumable, record_split, windows
+from wpjax.runs import check_resumable, parse_train_args, record_split, windows
 from wpjax.world_model import WorldModel, WorldModelConfig, init_state
 
 FIELDS = ("frames", "actions")
@@ -160,18 +160,9 @@ def make_evaluator(prog: Programs, ds, starts, cfg: tl.WorldModelTrainConfig, wi
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="python train/world_model.py",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    return parse_train_args(
+        argv, "python train/world_model.py", __doc__, data="play dataset directory"
     )
-    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
-    p.add_argument("--data", required=True, help="play dataset directory")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
-    p.add_argument("--verify", action="store_true", help="verify dataset checksums")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,7 @@ checkpoints into its ``--out`` directory and resumes from it; these are the shar
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from collections.abc import Collection
@@ -108,3 +109,26 @@ def check_resumable(
             f"{where}: cannot resume with a different {', '.join(sorted(changed))} "
             "(only the train.* loop settings may change); use a new --out"
         )
+
+
+def parse_train_args(
+    argv: list[str] | None, prog: str, description: str | None, data: str | None
+) -> argparse.Namespace:
+    """The command line every trainer shares.
+
+    ``--config`` (a path or a name in ``configs/``), ``--out`` (the run directory), ``--resume``
+    (insist on a checkpoint in ``--out``), ``key=value`` overrides, and, when ``data`` (its help
+    text) is given, ``--data`` (the dataset directory) and ``--verify`` (check its checksums).
+    """
+    p = argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--config", required=True, help="config file (path or name in configs/)")
+    if data is not None:
+        p.add_argument("--data", required=True, help=data)
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="require a checkpoint in --out")
+    if data is not None:
+        p.add_argument("--verify", action="store_true", help="verify dataset checksums")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    return p.parse_args(argv)
