@@ -6,9 +6,9 @@ itself wrote, while the tests need neither LeRobot nor torch. It was made once, 
 per camera holding every episode, and ``meta/``), and committed. To make it again, in a
 throwaway environment (LeRobot pins its own torch)::
 
-    python3.11 -m venv /tmp/lerobot-venv
-    /tmp/lerobot-venv/bin/pip install lerobot==0.4.4
-    /tmp/lerobot-venv/bin/python scripts/make_lerobot_fixture.py --out tests/fixtures/lerobot_pusher
+    python3.11 -m venv runs/lerobot-venv
+    runs/lerobot-venv/bin/pip install lerobot==0.4.4
+    runs/lerobot-venv/bin/python scripts/make_lerobot_fixture.py --out tests/fixtures/lerobot_pusher
 
 The content is a synthetic, gym-pusht-like pusher (NumPy only, no simulator): a blue disc on a
 512 x 512-unit board, next to a red T that the disc does not touch, seen by two cameras of
