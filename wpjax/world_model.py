@@ -204,6 +204,59 @@ class WorldModel:
 
         return jax.lax.scan(body, state, (actions, keys))
 
+    def rollout_float(
+        self,
+        params: nnx.State,
+        state: WorldModelState,
+        actions: jax.Array,
+        key: jax.Array,
+        quantization: str = "straight_through",
+    ) -> jax.Array:
+        """A differentiable :meth:`rollout`: float frames, gradients to the actions and params.
+
+        The history is carried in float32; each generated frame is clamped to [−1, 1] and, with
+        ``quantization="straight_through"`` (the default), snapped to the 8-bit grid in the
+        forward pass while the gradient passes through as if it were not (so the frames equal
+        ``frames_to_float`` of :meth:`rollout`'s up to rounding flips); ``"none"`` keeps the
+        unquantised values (a smooth function, for finite-difference checks and for
+        optimising actions by gradient).
+
+        Args:
+            params: denoiser parameters.
+            state: the starting history (uint8 frames).
+            actions: ``[T, A]``.
+            key: as in :meth:`rollout` (step ``t`` uses ``jax.random.split(key, T)[t]``).
+            quantization: ``"straight_through"`` or ``"none"``.
+
+        Returns:
+            Generated frames, float32 ``[T, H, W, C]`` in [−1, 1].
+        """
+        if quantization not in ("straight_through", "none"):
+            raise ValueError(f"quantization must be 'straight_through' or 'none', got "
+                             f"{quantization!r}")  # fmt: skip
+        self._check_state(state, None)
+        actions = jnp.asarray(actions, jnp.float32)
+        a = self.config.denoiser.action_dim
+        if actions.ndim != 2 or actions.shape[1] != a:
+            raise ValueError(f"rollout_float: actions must be [T, {a}], got {actions.shape}")
+        shape = state.frames.shape[1:]
+        net = self.net_fn(params)
+
+        def body(carry, inputs):
+            past, past_actions = carry  # [h, H, W, C] float, [h, A]
+            action, k = inputs
+            past_actions = jnp.concatenate([past_actions[1:], action[None]])
+            x = jnp.clip(diffusion.sample(net, k, shape, (past, past_actions), self.config.edm),
+                         -1.0, 1.0)  # fmt: skip
+            if quantization == "straight_through":
+                x = x + jax.lax.stop_gradient(quantize(x) - x)
+            return (jnp.concatenate([past[1:], x[None]]), past_actions), x
+
+        carry = (frames_to_float(state.frames), state.actions.astype(jnp.float32))
+        keys = jax.random.split(key, actions.shape[0])
+        _, frames = jax.lax.scan(body, carry, (actions, keys))
+        return frames
+
     def _check_batch(self, frames: jax.Array, actions: jax.Array) -> None:
         c, h = self.config.denoiser, self.history
         if frames.ndim != 5 or frames.dtype != jnp.uint8 or frames.shape[-1] != c.frame_channels:
