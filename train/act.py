@@ -50,14 +50,20 @@ import optax
 from train.diffusion_policy import check_dataset, exported_params
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.runs import check_resumable, parse_train_args, record_split
+from wpjax.runs import (
+    check_resumable,
+    load_train_config,
+    open_checkpoints,
+    parse_train_args,
+    record_split,
+)
 from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig
 from wpjax.baselines.diffusion_policy import (
     ema_tracker,
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import Checkpointer, CheckpointError, save_params
+from wpjax.checkpoint import CheckpointError, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -140,14 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
     start_time = time.monotonic()
     args = parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    if not isinstance(cfg, ACTTrainConfig):
-        raise config_lib.ConfigError(f"{args.config}: CONFIG is not an ACTTrainConfig")
+    cfg = load_train_config(args, ACTTrainConfig)
     out = Path(args.out)
-    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
-    resume = checkpointer.latest_step() is not None
-    if args.resume and not resume:
-        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    checkpointer, resume = open_checkpoints(out, cfg.train.keep_checkpoints, args.resume)
 
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)

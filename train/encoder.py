@@ -39,7 +39,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.rewards.encoders import (
     EncoderTrainConfig,
@@ -51,7 +51,13 @@ from wpjax.rewards.encoders import (
     yaw_periods,
 )
 from wpjax.rewards.latent import colour_segmenter, l2_distance, mask_frames, spearman
-from wpjax.runs import check_resumable, parse_train_args, record_split
+from wpjax.runs import (
+    check_resumable,
+    load_train_config,
+    open_checkpoints,
+    parse_train_args,
+    record_split,
+)
 from wpjax.sim import make_scene, scenes
 from wpjax.sim.scene import SimState
 
@@ -201,9 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
     start_time = time.monotonic()
     args = parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    if not isinstance(cfg, EncoderTrainConfig):
-        raise config_lib.ConfigError(f"{args.config}: CONFIG is not an EncoderTrainConfig")
+    cfg = load_train_config(args, EncoderTrainConfig)
     c = cfg.train
     if c.batch_size % jax.device_count():
         raise config_lib.ConfigError(
@@ -212,10 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)
     out = Path(args.out)
-    checkpointer = Checkpointer(out / "checkpoints", keep=c.keep_checkpoints)
-    resume = checkpointer.latest_step() is not None
-    if args.resume and not resume:
-        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    checkpointer, resume = open_checkpoints(out, c.keep_checkpoints, args.resume)
     out.mkdir(parents=True, exist_ok=True)
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
 

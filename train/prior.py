@@ -41,8 +41,16 @@ import numpy as np
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.runs import check_resumable, parse_train_args, record_split, windows
-from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
+from wpjax.runs import (
+    check_action_dataset,
+    check_resumable,
+    load_train_config,
+    open_checkpoints,
+    parse_train_args,
+    record_split,
+    windows,
+)
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset, sample_windows
 from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig
 from wpjax.world_model import WorldModelState
@@ -52,32 +60,9 @@ FIELDS = ("frames", "actions")
 
 def check_dataset(ds: Dataset, cfg: PriorTrainConfig) -> None:
     """Raises DatasetError if the frames or actions do not fit the prior of ``cfg``."""
-    net, limit = cfg.model.net, cfg.model.action_limit
-    _, h, w, c = ds["frames"].shape
-    res = cfg.data.resolution
-    if (h, w) != (res, res):
-        raise DatasetError(
-            f"{ds.path}: frames are {h}x{w} pixels but the config expects data.resolution={res}; "
-            f"use a dataset generated with --resolution {res} or override data.resolution"
-        )
-    if c != net.frame_channels:
-        raise DatasetError(f"{ds.path}: frames have {c} channels but the config expects "
-                           f"model.net.frame_channels={net.frame_channels}")  # fmt: skip
-    if ds["actions"].shape[1] != net.action_dim:
-        raise DatasetError(
-            f"{ds.path}: actions have {ds['actions'].shape[1]} dimensions but the config expects "
-            f"model.net.action_dim={net.action_dim}"
-        )
-    meta_limit = ds.metadata.get("action_limit")
-    if meta_limit is not None and not np.isclose(float(meta_limit), limit):
-        raise DatasetError(
-            f"{ds.path}: the scene's action limit is {meta_limit} m/s (meta.json) but the config "
-            f"has model.action_limit={limit}; override model.action_limit={meta_limit}"
-        )
-    peak = float(np.abs(ds["actions"]).max())
-    if peak > limit * (1 + 1e-5):
-        raise DatasetError(f"{ds.path}: field 'actions' reaches {peak:.4g} m/s, beyond "
-                           f"model.action_limit={limit}")  # fmt: skip
+    net = cfg.model.net
+    check_action_dataset(ds, cfg.data.resolution, net.frame_channels, net.action_dim,
+                         cfg.model.action_limit)
 
 
 class Programs(NamedTuple):
@@ -141,14 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
     start_time = time.monotonic()
     args = parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    if not isinstance(cfg, PriorTrainConfig):
-        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a PriorTrainConfig")
+    cfg = load_train_config(args, PriorTrainConfig)
     out = Path(args.out)
-    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
-    resume = checkpointer.latest_step() is not None
-    if args.resume and not resume:
-        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    checkpointer, resume = open_checkpoints(out, cfg.train.keep_checkpoints, args.resume)
 
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)

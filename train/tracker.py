@@ -38,10 +38,10 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.rewards.tracker import Tracker, TrackerTrainConfig, checkpoint_info, error_stats
 from wpjax.rewards.tracker_data import HELD_OUT_STREAM, synthetic_batch, synthetic_loss
-from wpjax.runs import check_resumable, parse_train_args
+from wpjax.runs import check_resumable, load_train_config, open_checkpoints, parse_train_args
 
 
 @functools.lru_cache(maxsize=2)
@@ -89,19 +89,14 @@ def main(argv: list[str] | None = None) -> int:
     """Runs training; returns 0. Raises ConfigError / CheckpointError."""
     start_time = time.monotonic()
     args = parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    if not isinstance(cfg, TrackerTrainConfig):
-        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a TrackerTrainConfig")
+    cfg = load_train_config(args, TrackerTrainConfig)
     c = cfg.train
     if c.batch_size % jax.device_count():
         raise config_lib.ConfigError(
             f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
             f"{jax.device_count()}")
     out = Path(args.out)
-    checkpointer = Checkpointer(out / "checkpoints", keep=c.keep_checkpoints)
-    resume = checkpointer.latest_step() is not None
-    if args.resume and not resume:
-        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    checkpointer, resume = open_checkpoints(out, c.keep_checkpoints, args.resume)
 
     if resume and (out / "config.json").is_file():  # a clear message before shapes mismatch
         check_resumable(json.loads((out / "config.json").read_text()), cfg, out / "config.json")

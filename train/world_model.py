@@ -35,7 +35,7 @@ from PIL import Image
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import Checkpointer, CheckpointError, portable_path, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.data import (
     Dataset,
     DatasetError,
@@ -43,7 +43,14 @@ from wpjax.data import (
     sample_windows,
 )
 from wpjax.fileio import atomic_path
-from wpjax.runs import check_resumable, parse_train_args, record_split, windows
+from wpjax.runs import (
+    check_resumable,
+    load_train_config,
+    open_checkpoints,
+    parse_train_args,
+    record_split,
+    windows,
+)
 from wpjax.world_model import WorldModel, WorldModelConfig, init_state
 
 FIELDS = ("frames", "actions")
@@ -169,14 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     """Runs training; returns 0. Raises ConfigError / DatasetError / CheckpointError."""
     start_time = time.monotonic()
     args = parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    if not isinstance(cfg, tl.WorldModelTrainConfig):
-        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a WorldModelTrainConfig")
+    cfg = load_train_config(args, tl.WorldModelTrainConfig)
     out = Path(args.out)
-    checkpointer = Checkpointer(out / "checkpoints", keep=cfg.train.keep_checkpoints)
-    resume = checkpointer.latest_step() is not None
-    if args.resume and not resume:
-        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    checkpointer, resume = open_checkpoints(out, cfg.train.keep_checkpoints, args.resume)
 
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from wpjax import config as config_lib
+from wpjax.checkpoint import Checkpointer, CheckpointError
 from wpjax.data import Dataset, DatasetError, train_test_split_episodes, valid_window_starts
 from wpjax.fileio import atomic_path
 from wpjax.train_loop import LoopConfig
@@ -132,3 +133,64 @@ def parse_train_args(
         p.add_argument("--verify", action="store_true", help="verify dataset checksums")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     return p.parse_args(argv)
+
+
+def load_train_config(args: argparse.Namespace, config_type: type) -> Any:
+    """The config of ``--config`` with the ``key=value`` overrides applied.
+
+    Raises:
+        ConfigError: unknown keys, bad values, or a config that is not a ``config_type``.
+    """
+    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+    if not isinstance(cfg, config_type):
+        raise config_lib.ConfigError(f"{args.config}: CONFIG is not a {config_type.__name__}")
+    return cfg
+
+
+def open_checkpoints(out: Path, keep: int, require: bool) -> tuple[Checkpointer, bool]:
+    """``(checkpointer, resume)`` for ``out/checkpoints``; ``resume`` if it holds one.
+
+    Raises:
+        CheckpointError: ``require`` (``--resume``) but there is no checkpoint.
+    """
+    checkpointer = Checkpointer(out / "checkpoints", keep=keep)
+    resume = checkpointer.latest_step() is not None
+    if require and not resume:
+        raise CheckpointError(f"{out / 'checkpoints'}: --resume given but no checkpoint found")
+    return checkpointer, resume
+
+
+def check_action_dataset(
+    ds: Dataset, resolution: int, frame_channels: int, action_dim: int, action_limit: float
+) -> None:
+    """Raises DatasetError unless the frames and actions of ``ds`` fit a policy's config.
+
+    Checks the frame size (``data.resolution``), channels (``model.net.frame_channels``), action
+    dimension (``model.net.action_dim``), the scene's action limit recorded in ``meta.json``
+    against ``model.action_limit``, and that no stored action exceeds it.
+    """
+    _, h, w, c = ds["frames"].shape
+    if (h, w) != (resolution, resolution):
+        raise DatasetError(
+            f"{ds.path}: frames are {h}x{w} pixels but the config expects "
+            f"data.resolution={resolution}; use a dataset made with --resolution {resolution} "
+            "or override data.resolution"
+        )
+    if c != frame_channels:
+        raise DatasetError(f"{ds.path}: frames have {c} channels but the config expects "
+                           f"model.net.frame_channels={frame_channels}")  # fmt: skip
+    if ds["actions"].shape[1] != action_dim:
+        raise DatasetError(
+            f"{ds.path}: actions have {ds['actions'].shape[1]} dimensions but the config expects "
+            f"model.net.action_dim={action_dim}"
+        )
+    meta_limit = ds.metadata.get("action_limit")
+    if meta_limit is not None and not np.isclose(float(meta_limit), action_limit):
+        raise DatasetError(
+            f"{ds.path}: the scene's action limit is {meta_limit} m/s (meta.json) but the config "
+            f"has model.action_limit={action_limit}; override model.action_limit={meta_limit}"
+        )
+    peak = float(np.abs(ds["actions"]).max())
+    if peak > action_limit * (1 + 1e-5):
+        raise DatasetError(f"{ds.path}: field 'actions' reaches {peak:.4g} m/s, beyond "
+                           f"model.action_limit={action_limit}")  # fmt: skip
