@@ -12,7 +12,6 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from wpjax.planning.cem import CEMConfig
 from wpjax.planning.mcts import MCTSConfig, Plan, plan
@@ -25,7 +24,8 @@ from wpjax.planning.oracle import (
     replay,
     tracking_problem,
 )
-from wpjax.planning.runner import RunnerConfig, run_episode
+from wpjax.planning.runner import RunnerConfig
+from wpjax.planning.segments import segmented_episode
 from wpjax.planning.tree import Array, take
 from wpjax.sim import Scene, SimState
 from wpjax.sim.metrics import wrap_angle
@@ -116,27 +116,17 @@ def oracle_episode(
 ) -> OracleEpisode:
     """One closed-loop episode from ``start`` (unbatched; :func:`run_oracle` batches it).
 
-    The episode is a ``lax.while_loop`` over plan *segments*. Segment ``j`` (key
-    ``fold_in(key, j)`` split into (plan, track)):
-
-    1. MCTS plans from the current sim state (:func:`wpjax.planning.plan` on
-       :func:`planning_problem`).
-    2. :func:`wpjax.planning.run_episode` tracks it with CEM-MPC on the sim, ``h_exec`` steps
-       per update, until the plan's end or until the drift exceeds ``d_max``
-       (``runner_config.replan_threshold``). The runner would call its ``plan_fn`` there; it
-       gets one that returns an empty plan, which ends the segment at once.
-    3. The segment's steps are appended to the episode log.
+    :func:`wpjax.planning.segments.segmented_episode` with the true sim as both the world and
+    the model: each segment plans with MCTS from the current sim state
+    (:func:`wpjax.planning.plan` on :func:`planning_problem`) and tracks the plan with CEM-MPC
+    on the sim until its end or until the drift exceeds ``d_max``
+    (``runner_config.replan_threshold``).
 
     A plan whose ground-truth return does not exceed ``config.min_plan_return`` is not
-    executed (its length is set to 0: the segment executes nothing, the T rests, and the next
-    segment searches again from the same state with a fresh key).
-
-    The loop ends after ``max_steps`` steps (``runner_config.max_steps``; a last segment that
-    runs past it is cut there), after ``max_replans + 1`` plans, or at success when
-    ``config.stop_pos_m`` is set. Why segments rather than the runner's own re-planning: under
-    ``vmap`` a ``lax.cond`` with a batched predicate runs both branches, so a runner that may
-    re-plan in any update would run a full MCTS search in every update of every problem; here
-    each segment runs exactly one search per problem.
+    executed (the segment executes nothing, the T rests, and the next segment searches again
+    from the same state with a fresh key). The loop ends after ``max_steps`` steps
+    (``runner_config.max_steps``), after ``max_replans + 1`` plans, or at success when
+    ``config.stop_pos_m`` is set.
 
     Args:
         scene: the scene (the world model and the world).
@@ -153,120 +143,48 @@ def oracle_episode(
         The :class:`OracleEpisode`.
     """
     env, tracker = environment(scene, config), tracking_problem(scene, config)
-    s_max, n_plans = runner_config.max_steps, runner_config.max_replans + 1
-    seg_len = mcts_config.plan_chunks * config.chunk_steps
-    seg_cfg = dataclasses.replace(runner_config, max_steps=seg_len, max_replans=1)
     goal = scene.goal
 
     def make_plan(k: Array, state: SimState) -> Plan:
         return plan(planning_problem(scene, state, config), mcts_config, k)
 
-    obs0 = observe(scene, start)
-    a_dim = scene.action_dim
-    plan_spec = _plan_spec(obs0, a_dim, mcts_config.plan_chunks, config.chunk_steps)
-    zeros = lambda spec: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), spec)  # noqa: E731
+    accept_fn = None
+    if config.min_plan_return is not None:
+        accept_fn = lambda pl: jnp.sum(pl.rewards) > config.min_plan_return  # noqa: E731
+    stop_fn = None
+    if config.stop_pos_m is not None:
 
-    def stop_plan(k: Array, state: SimState) -> Plan:  # an empty plan ends the segment
-        del k, state
-        return zeros(plan_spec)
-
-    stack = lambda x, n: jnp.zeros((n, *x.shape), x.dtype)  # noqa: E731
-    carry0 = dict(
-        state=start,
-        steps=jnp.int32(0),
-        seg=jnp.int32(0),
-        drift_stops=jnp.int32(0),
-        success=jnp.zeros((), bool),
-        actions=jnp.zeros((s_max, a_dim), jnp.float32),
-        qpos=stack(start.qpos, s_max),
-        qvel=stack(start.qvel, s_max),
-        poses=stack(obs0.poses, s_max),
-        pusher=stack(obs0.pusher, s_max),
-        plan_id=jnp.full((s_max,), -1, jnp.int32),
-        plans=jax.tree.map(lambda x: stack(x, n_plans), zeros(plan_spec)),
-        plan_start=jax.tree.map(lambda x: stack(x, n_plans), start),
-        plan_steps=jnp.zeros((n_plans,), jnp.int32),
-    )
-
-    def cond(c: dict) -> Array:
-        return (c["seg"] < n_plans) & (c["steps"] < s_max) & ~c["success"]
-
-    def body(c: dict) -> dict:
-        k_plan, k_track = jax.random.split(jax.random.fold_in(key, c["seg"]))
-        pl = make_plan(k_plan, c["state"])
-        if config.min_plan_return is not None:
-            use = jnp.sum(pl.rewards) > config.min_plan_return
-            pl = dataclasses.replace(
-                pl,
-                valid=pl.valid & use,
-                length=jnp.where(use, pl.length, 0),
-                num_chunks=jnp.where(use, pl.num_chunks, 0),
-            )
-        ep = run_episode(env, tracker, stop_plan, pl, c["state"], seg_cfg, k_track)
-        n = ep.num_steps
-        idx = c["steps"] + jnp.arange(seg_len)
-        ok = ep.valid & (idx < s_max)
-        idx = jnp.where(ok, idx, s_max)  # out of range: dropped
-        put = lambda buf, x: buf.at[idx].set(x.astype(buf.dtype), mode="drop")  # noqa: E731
-        obs = ep.observations
-        last = jnp.maximum(n - 1, 0)
-        state = jax.tree.map(lambda a, b: jnp.where(n > 0, a, b), take(obs.state, last), c["state"])
-        if config.stop_pos_m is None:
-            success = c["success"]
-        else:
+        def stop_fn(obs: Frame, ok: Array) -> Array:
             pos = jnp.linalg.norm(obs.poses[:, 0, :2] - goal[0, :2], axis=-1)
             yaw = jnp.abs(wrap_angle(obs.poses[:, 0, 2] - goal[0, 2]))
-            hit = ok & (pos < config.stop_pos_m) & (yaw < config.stop_yaw_rad)
-            success = c["success"] | jnp.any(hit)
-        seg = c["seg"]
-        if progress_fn is not None:
-            jax.debug.callback(progress_fn, seg, n)
-        return dict(
-            state=state,
-            steps=c["steps"] + n,
-            seg=seg + 1,
-            drift_stops=c["drift_stops"] + ep.num_replans,
-            success=success,
-            actions=put(c["actions"], ep.actions),
-            qpos=put(c["qpos"], obs.state.qpos),
-            qvel=put(c["qvel"], obs.state.qvel),
-            poses=put(c["poses"], obs.poses),
-            pusher=put(c["pusher"], obs.pusher),
-            plan_id=put(c["plan_id"], jnp.full((seg_len,), seg, jnp.int32)),
-            plans=jax.tree.map(lambda b, x: b.at[seg].set(x), c["plans"], pl),
-            plan_start=jax.tree.map(lambda b, x: b.at[seg].set(x), c["plan_start"], c["state"]),
-            plan_steps=c["plan_steps"].at[seg].set(n),
-        )
+            return jnp.any(ok & (pos < config.stop_pos_m) & (yaw < config.stop_yaw_rad))
 
-    c = lax.while_loop(cond, body, carry0)
-    steps = jnp.minimum(c["steps"], s_max)
-    valid = jnp.arange(s_max) < steps
-    last = jnp.maximum(steps - 1, 0)
-
-    def hold(buf: Array, initial: Array) -> Array:  # repeat the last valid entry
-        fill = jnp.where(steps > 0, buf[last], initial)
-        return jnp.where(valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
-
-    first = take(c["plans"], 0)
+    obs0 = observe(scene, start)
+    spec = _plan_spec(obs0, scene.action_dim, mcts_config.plan_chunks, config.chunk_steps)
+    ep = segmented_episode(
+        env, tracker, make_plan, spec, start, runner_config, key, accept_fn, stop_fn, progress_fn
+    )
+    obs = ep.observations
+    first = take(ep.plans, 0)
     _, replayed = replay(scene, start, first.actions)
     gap = jnp.linalg.norm(replayed.poses[..., :2] - first.observations.poses[..., :2], axis=-1)
     gap = jnp.max(jnp.where(first.valid[:, None], gap, 0.0))
     return OracleEpisode(
-        actions=c["actions"],
-        qpos=c["qpos"],
-        qvel=c["qvel"],
-        poses=hold(c["poses"], obs0.poses),
-        pusher=hold(c["pusher"], obs0.pusher),
-        plan_id=c["plan_id"],
-        valid=valid,
+        actions=ep.actions,
+        qpos=jnp.where(ep.valid[:, None], obs.state.qpos, 0.0),
+        qvel=jnp.where(ep.valid[:, None], obs.state.qvel, 0.0),
+        poses=obs.poses,
+        pusher=obs.pusher,
+        plan_id=ep.plan_id,
+        valid=ep.valid,
         initial_poses=obs0.poses,
-        num_steps=steps,
-        num_plans=c["seg"],
-        num_drift_stops=c["drift_stops"],
-        stopped_at_success=c["success"],
-        plans=c["plans"],
-        plan_start=c["plan_start"],
-        plan_steps=c["plan_steps"],
+        num_steps=ep.num_steps,
+        num_plans=ep.num_plans,
+        num_drift_stops=ep.num_drift_stops,
+        stopped_at_success=ep.stopped,
+        plans=ep.plans,
+        plan_start=ep.plan_start,
+        plan_steps=ep.plan_steps,
         open_loop_poses=replayed.poses,
         open_loop_gap_m=gap,
     )

@@ -117,6 +117,7 @@ class Episode:
         plans: :class:`Plan` with a leading ``[R + 1]`` axis, every plan used (zeros unused).
         plan_start_obs: pytree ``[R + 1, ...]`` observation each plan started from.
         initial_observation: pytree, the observation before the first step.
+        final_state: the environment state after the last executed step.
         num_steps: ``[] int32`` steps executed.
         num_updates: ``[] int32`` MPC updates.
         num_replans: ``[] int32`` re-plans.
@@ -134,6 +135,7 @@ class Episode:
     plans: Plan
     plan_start_obs: PyTree
     initial_observation: PyTree
+    final_state: PyTree
     num_steps: Array
     num_updates: Array
     num_replans: Array
@@ -285,6 +287,7 @@ def run_episode(
         plans=log["plans"],
         plan_start_obs=log["plan_start_obs"],
         initial_observation=obs0,
+        final_state=c["env_state"],
         num_steps=c["steps"],
         num_updates=c["updates"],
         num_replans=c["replans"],
