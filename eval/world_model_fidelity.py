@@ -45,13 +45,12 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
-from wpjax import config as config_lib
-from wpjax.checkpoint import load_params, read_params_config
 from wpjax.data import load_dataset, valid_window_starts
 from wpjax.results import write_results
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
-from wpjax.world_model import WorldModel, WorldModelConfig, init_state
+from wpjax.world_model import init_state
+from wpjax.world_model import load as load_world_model
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "world_model_fidelity.json"
 # step -> {statistic: maximum}: the targets.
@@ -59,14 +58,6 @@ TARGETS = {
     16: {"pos_err_cm_median": 1.0},
     64: {"pos_err_cm_median": 3.0, "yaw_err_rad_median": 0.1},
 }
-
-
-def load_model(params_dir: Path) -> tuple[WorldModel, object]:
-    info = read_params_config(params_dir)
-    cfg = config_lib.from_dict(WorldModelConfig, info["model"])
-    # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
-    wm, like = WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
-    return wm, load_params(params_dir, like)
 
 
 def select_windows(lengths, episodes, window: int, n: int, seed: int) -> np.ndarray:
@@ -183,7 +174,7 @@ def main(argv=None) -> int:
             f"{data}: T pose errors need a push_t dataset, got {ds.metadata.get('scene')}"
         )
     scene = make_scene("push_t", **ds.metadata["scene_config"])
-    wm, params = load_model(params_dir)
+    wm, params = load_world_model(params_dir)
     h, steps = wm.history, args.steps
     if split is not None:
         if split["episode_lengths"] != ds.episode_lengths.tolist():

@@ -169,3 +169,12 @@ def test_params_round_trip_and_shape_checks(tmp_path):
             f.write_bytes(b"garbage")
     with pytest.raises(ck.CheckpointError, match=r"p/params: cannot read parameters"):
         ck.load_params(path, like)
+
+
+def test_portable_path_keeps_no_absolute_path_of_another_machine(tmp_path, monkeypatch):
+    from wpjax.checkpoint import portable_path
+
+    monkeypatch.chdir(tmp_path)
+    assert portable_path(tmp_path / "runs" / "wm") == "runs/wm"
+    assert portable_path("runs/wm") == "runs/wm"
+    assert portable_path("/scratch/elsewhere/wm_push_t") == "wm_push_t"

@@ -63,7 +63,7 @@ from wpjax.baselines.diffusion_policy import (
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import CheckpointError, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     checkpointer.close()
     info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
-            "step": state.step, "ema": cfg.ema_decay > 0, "run": str(out.absolute())}  # fmt: skip
+            "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
     save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
     last = next((r for r in reversed(log.read()) if "held_out_loss" in r), {})
     held = (f", held-out loss {last['held_out_loss']:.4f} (L1 {last['held_out_l1']:.4f}, KL "

@@ -277,15 +277,17 @@ def save_params(
 
 
 def portable_path(path: str | os.PathLike) -> str:
-    """``path`` relative to the working directory when it lies under it, else as given.
+    """``path`` relative to the working directory when it lies under it; else a relative path
+    as given, and an absolute one reduced to its last component (``/scratch/x/run`` → ``run``).
 
-    For run metadata written into checkpoints (which may be committed and shipped).
+    For run metadata written into checkpoints (which may be committed and shipped: no machine's
+    absolute paths in them).
     """
     p = Path(path)
     try:
         return str(p.absolute().relative_to(Path.cwd()))
     except ValueError:
-        return str(p)
+        return p.name if p.is_absolute() else str(p)
 
 
 def read_params_config(path: str | os.PathLike) -> dict[str, Any]:

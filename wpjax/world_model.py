@@ -23,6 +23,7 @@ state (the only thing to train, optimise and checkpoint). All methods are pure f
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping
 
 import jax
@@ -316,3 +317,24 @@ class WorldModel:
         keys = jax.random.split(key, frames.shape[0])
         losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, actions, keys)
         return jnp.mean(losses)
+
+
+def load(path: str | os.PathLike) -> tuple[WorldModel, nnx.State]:
+    """``(world_model, params)`` from an inference checkpoint written by
+    ``train/world_model.py`` (``<run>/params``, or a shipped copy such as
+    ``checkpoints/world_model_push_t``: its ``config.json`` holds the
+    :class:`WorldModelConfig` under ``"model"``).
+
+    Raises:
+        wpjax.checkpoint.CheckpointError: on a missing or corrupt checkpoint.
+    """
+    from wpjax import config as config_lib
+    from wpjax.checkpoint import CheckpointError, load_params, read_params_config
+
+    info = read_params_config(path)
+    if "model" not in info:
+        raise CheckpointError(f"{path}: config.json has no 'model'; not a world-model checkpoint")
+    cfg = config_lib.from_dict(WorldModelConfig, info["model"])
+    # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
+    wm, like = WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
+    return wm, load_params(path, like)
