@@ -1,0 +1,53 @@
+"""The shipped checkpoints under ``checkpoints/``: they load, run, and say where they came from."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from wpjax import world_model
+from wpjax.checkpoint import CheckpointError
+
+ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def _no_absolute_paths(obj) -> None:
+    if isinstance(obj, dict):
+        for v in obj.values():
+            _no_absolute_paths(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            _no_absolute_paths(v)
+    elif isinstance(obj, str):
+        assert not obj.startswith("/"), f"absolute path in a shipped config: {obj}"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in ROOT.iterdir() if p.is_dir()))
+def test_shipped_configs_name_no_machine_paths(name):
+    _no_absolute_paths(json.loads((ROOT / name / "config.json").read_text()))
+
+
+def test_shipped_world_model_loads_and_steps():
+    path = ROOT / "world_model_push_t"
+    info = json.loads((path / "config.json").read_text())
+    assert {"commands", "config", "data_seed", "git_commit", "device"} <= set(info["provenance"])
+    wm, params = world_model.load(path)
+    assert wm.history == 4
+    n = sum(x.size for x in jax.tree.leaves(params))
+    assert 4.0e6 < n < 5.0e6  # the DIAMOND-sized U-Net (about 4.4M parameters)
+    state = world_model.init_state(
+        jnp.full((4, 64, 64, 3), 200, jnp.uint8), jnp.zeros((4, 2), jnp.float32)
+    )
+    new, frame = jax.jit(wm.step)(params, state, jnp.zeros(2), jax.random.PRNGKey(0))
+    assert frame.shape == (64, 64, 3) and frame.dtype == jnp.uint8
+    assert new.frames.shape == state.frames.shape
+
+
+def test_world_model_load_rejects_other_checkpoints(tmp_path):
+    with pytest.raises(CheckpointError, match="config.json"):
+        world_model.load(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"prior": {}}))
+    with pytest.raises(CheckpointError, match="not a world-model checkpoint"):
+        world_model.load(tmp_path)
