@@ -1,0 +1,168 @@
+"""The agent: learned-model problems for the planners and closed-loop episodes on the sim.
+
+Tiny untrained models (16 px): the checks are about plumbing that can be wrong regardless of
+training (histories, telescoping rewards, ground-truth replay, batching), not about success.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wpjax.agent import (
+    Agent,
+    AgentParams,
+    image_distance,
+    image_drift,
+    run_agent,
+    state_value,
+)
+from wpjax.nn import DenoiserConfig
+from wpjax.planning import CEMConfig, MCTSConfig, RunnerConfig
+from wpjax.prior import ActionPrior, PriorConfig, PriorNetConfig
+from wpjax.rewards import latent_reward, pixel_encoder
+from wpjax.sim import make_scene
+from wpjax.world_model import WorldModel, WorldModelConfig
+
+RES, H = 16, 2
+
+
+@pytest.fixture(scope="module")
+def setup():
+    scene = make_scene("push_t", resolution=RES)
+    key = jax.random.key(0, impl="unsafe_rbg")
+    k_wm, k_pr = jax.random.split(key)
+    wm, wm_params = WorldModel.create(
+        WorldModelConfig(
+            denoiser=DenoiserConfig(history=H, levels=(8, 8), res_blocks=1, cond_dim=16)
+        ),
+        k_wm,
+    )
+    prior, prior_params = ActionPrior.create(
+        PriorConfig(
+            net=PriorNetConfig(
+                history=2, action_history=1, chunk=4, encoder_channels=(8, 8), width=16,
+                blocks=1, cond_dim=16,
+            )
+        ),
+        k_pr,
+    )  # fmt: skip
+    encode, enc_params = pixel_encoder(8)
+    reward = latent_reward(encode)
+    agent = Agent(wm, prior, state_value(reward, 2))
+    params = AgentParams(world_model=wm_params, prior=prior_params, reward=enc_params)
+
+    # Two starts; the goal is the image of the T at the board's goal pose.
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(3), 2))
+    goal_img = scene.render(scene.state_from_poses(scene.goal, jnp.array([0.2, 0.2])))
+    frames = jax.vmap(lambda s: jnp.stack([scene.render(s)] * H))(sims)
+    actions = jnp.zeros((2, H, 2))
+    goal = jnp.stack([goal_img, goal_img])
+    starts = jax.vmap(lambda s, f, a, g: agent.env_state(scene, params, s, f, a, g))(
+        sims, frames, actions, goal
+    )
+    mcts = MCTSConfig(
+        num_children=3, num_expansions=3, max_iterations=3, num_sim_rollouts=1, sim_horizon=1,
+        max_depth=2, ucb_c=0.5, answer="path_return", min_visits=0,
+    )  # fmt: skip
+    runner = RunnerConfig(
+        max_steps=12, exec_steps=2, replan_threshold=0.05, max_replans=2,
+        cem=CEMConfig(window=4, num_samples=4, num_zero_mean=0, num_elites=2, num_iterations=1,
+                      action_limit=float(scene.action_limit)),
+    )  # fmt: skip
+    ep = run_agent(agent, scene, params, starts, mcts, None, runner, jax.random.PRNGKey(1),
+                   min_plan_return=None)  # fmt: skip
+    return dict(scene=scene, agent=agent, params=params, starts=starts, ep=jax.device_get(ep),
+                mcts=mcts, runner=runner, goal_img=goal_img)  # fmt: skip
+
+
+def test_episode_shapes_and_budgets(setup):
+    ep, runner = setup["ep"], setup["runner"]
+    s = runner.max_steps
+    assert ep.log.actions.shape == (2, s, 2)
+    assert ep.log.observations.image.shape == (2, s, RES, RES, 3)
+    assert ep.poses.shape == (2, s, 1, 3)
+    n = ep.log.num_steps
+    assert np.all((n > 0) & (n <= s))
+    assert np.all(ep.log.num_plans >= 1) and np.all(ep.log.num_plans <= runner.max_replans + 1)
+    for b in range(2):
+        assert ep.log.valid[b].sum() == n[b]
+        assert np.all(ep.log.plan_id[b, : n[b]] >= 0) and np.all(ep.log.plan_id[b, n[b] :] == -1)
+        limit = float(setup["scene"].action_limit)
+        assert np.all(np.abs(ep.log.actions[b]) <= limit + 1e-6)
+
+
+def test_camera_history_matches_the_replayed_ground_truth(setup):
+    """The logged camera frames are renders of the ground-truth states the replay recovers."""
+    scene, ep, starts = setup["scene"], setup["ep"], setup["starts"]
+    step, render = jax.jit(scene.step), jax.jit(scene.render)
+    for b in range(2):
+        sim = jax.tree.map(lambda x, b=b: x[b], starts.sim)
+        for t in range(int(ep.log.num_steps[b])):
+            sim = step(sim, jnp.asarray(ep.log.actions[b, t]))
+            np.testing.assert_allclose(np.asarray(scene.poses(sim)), ep.poses[b, t], atol=1e-5)
+            if t in (0, int(ep.log.num_steps[b]) - 1):
+                np.testing.assert_array_equal(
+                    np.asarray(render(sim)), ep.log.observations.image[b, t]
+                )
+    # Past the end the last pose is held.
+    b = int(np.argmin(ep.log.num_steps))
+    n = int(ep.log.num_steps[b])
+    if n < ep.poses.shape[1]:
+        np.testing.assert_array_equal(ep.poses[b, n:], np.broadcast_to(ep.poses[b, n - 1],
+                                                                       ep.poses[b, n:].shape))
+
+
+def test_plan_rewards_telescope_to_the_value_gain(setup):
+    """Σ shaped rewards of a plan = φ(last frame) − φ(root) − action costs, with φ recomputed
+    from the plan's generated images and the goal image."""
+    agent, params, ep = setup["agent"], setup["params"], setup["ep"]
+    for b in range(2):
+        pl = jax.tree.map(lambda x, b=b: x[b], ep.first_plan)
+        n = int(pl.length)
+        assert n > 0
+        phi = agent.value_fn(params.reward, jnp.asarray(pl.observations.image[:n]),
+                             setup["goal_img"])  # fmt: skip
+        np.testing.assert_allclose(np.asarray(phi), pl.observations.value[:n], rtol=1e-4,
+                                   atol=1e-5)  # fmt: skip
+        a = pl.actions[:n] / agent.config.action_limit
+        cost = agent.config.action_weight * np.sum(a * a)
+        root_value = float(jax.tree.map(lambda x, b=b: x[b], setup["starts"]).agent.value)
+        want = float(phi[-1]) - root_value - cost
+        np.testing.assert_allclose(pl.rewards[:n].sum(), want, rtol=1e-4, atol=1e-4)
+
+
+def test_open_loop_replays_the_first_plan(setup):
+    scene, ep, starts = setup["scene"], setup["ep"], setup["starts"]
+    b = 0
+    pl = jax.tree.map(lambda x, b=b: x[b], ep.first_plan)
+    sim = jax.tree.map(lambda x, b=b: x[b], starts.sim)
+    step = jax.jit(scene.step)
+    for t in range(int(pl.length)):
+        sim = step(sim, jnp.asarray(pl.actions[t]))
+    np.testing.assert_allclose(
+        np.asarray(scene.poses(sim)), ep.open_loop_poses[b, int(pl.length) - 1], atol=1e-5
+    )
+
+
+def test_distances_and_bad_histories(setup):
+    a = jnp.zeros((3, RES, RES, 3), jnp.uint8)
+    frames = dataclasses.replace(setup["ep"].first_plan.observations)  # any AgentFrame
+    one = jax.tree.map(lambda x: jnp.asarray(x[0, :3]), frames)
+    ref = dataclasses.replace(one, image=a)
+    d = image_distance(None, one, ref)
+    want = np.mean((np.asarray(one.image, np.float32) / 255.0) ** 2, axis=(1, 2, 3))
+    np.testing.assert_allclose(np.asarray(d), want, rtol=1e-5)
+    drift = image_drift(jax.tree.map(lambda x: x[0], one), jax.tree.map(lambda x: x[0], ref))
+    np.testing.assert_allclose(float(drift), np.sqrt(want[0]), rtol=1e-5)
+
+    agent, params, scene = setup["agent"], setup["params"], setup["scene"]
+    sim = scene.reset(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="renders"):
+        agent.env_state(scene, params, sim, jnp.zeros((H, 32, 32, 3), jnp.uint8),
+                        jnp.zeros((H, 2)), setup["goal_img"])  # fmt: skip
+    with pytest.raises(ValueError, match=r"uint8 \[2, H, W, 3\]"):
+        agent.initial_state(params, jnp.zeros((H + 1, RES, RES, 3), jnp.uint8),
+                            jnp.zeros((H + 1, 2)), setup["goal_img"])  # fmt: skip

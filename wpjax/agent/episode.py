@@ -1,0 +1,220 @@
+"""Closed-loop episodes of the agent: MCTS in the world model, CEM-MPC tracking in the world
+model, execution in the true simulator, and the ground truth of what happened.
+
+:func:`agent_episode` is :func:`wpjax.planning.segments.segmented_episode` with the agent's
+problems (:mod:`wpjax.agent.core`); :func:`run_agent` batches it over start states as one
+jitted, ``vmap``-ped call. Besides the closed loop, every episode also reports the first plan
+two other ways (issue 7's three protocols):
+
+1. *inside the world model*: the first plan's generated frames (``first_plan``; judge them with
+   a pose tracker, :func:`wpjax.agent.judge.tracked_poses`);
+2. *open loop on the simulator*: the first plan's actions replayed from the start state
+   (``open_loop_poses``);
+3. *closed loop*: the executed episode (``poses``), each step's ground-truth poses recovered by
+   replaying the executed actions from the start state (the simulator is deterministic, so the
+   replay is the episode).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from wpjax.agent.core import Agent, AgentFrame, AgentParams, EnvState
+from wpjax.planning.cem import CEMConfig
+from wpjax.planning.mcts import MCTSConfig, Plan, plan
+from wpjax.planning.runner import RunnerConfig
+from wpjax.planning.segments import SegmentedEpisode, segmented_episode
+from wpjax.planning.tree import Array, rollout, take
+from wpjax.sim import Scene, SimState
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class AgentEpisode:
+    """One episode of the agent; ``S = max_steps``, ``L = plan_chunks·T_chunk``.
+
+    Attributes:
+        log: the :class:`~wpjax.planning.segments.SegmentedEpisode` (camera frames as
+            :class:`~wpjax.agent.AgentFrame` observations, actions, every plan).
+        poses: ``[S, n_bodies, 3]`` ground-truth object poses after each executed action; the
+            last one repeats past ``log.num_steps``.
+        pusher: ``[S, 2]`` ground-truth pusher centre, likewise.
+        initial_poses: ``[n_bodies, 3]`` at the start.
+        first_plan: the first :class:`~wpjax.planning.Plan` (its ``observations`` are the
+            world model's frames).
+        open_loop_poses: ``[L, n_bodies, 3]`` the first plan's actions replayed on the
+            simulator from the start (zero actions past its end).
+    """
+
+    log: SegmentedEpisode
+    poses: Array
+    pusher: Array
+    initial_poses: Array
+    first_plan: Plan
+    open_loop_poses: Array
+
+
+def plan_spec(agent: Agent, mcts_config: MCTSConfig, image_shape: tuple[int, ...]) -> Plan:
+    """The shapes of the agent's MCTS plans (``jax.ShapeDtypeStruct`` leaves)."""
+    n, chunks = mcts_config.plan_chunks * agent.chunk, mcts_config.plan_chunks
+    a_dim = agent.world_model.config.denoiser.action_dim
+    sds = jax.ShapeDtypeStruct
+    frame = AgentFrame(
+        image=sds((n, *image_shape), jnp.uint8),
+        value=sds((n,), jnp.float32),
+        prev_value=sds((n,), jnp.float32),
+    )
+    return Plan(
+        actions=sds((n, a_dim), jnp.float32),
+        observations=frame,
+        rewards=sds((n,), jnp.float32),
+        values=sds((chunks,), jnp.float32),
+        nodes=sds((chunks,), jnp.int32),
+        valid=sds((n,), jnp.bool_),
+        length=sds((), jnp.int32),
+        num_chunks=sds((), jnp.int32),
+    )
+
+
+def _replay(scene: Scene, sim: SimState, actions: Array) -> tuple[Array, Array]:
+    """Ground-truth ``(poses [T, n, 3], pusher [T, 2])`` of ``actions [T, A]`` from ``sim``."""
+
+    def step(params, state, action, key):
+        del params, key
+        new = scene.step(state, action)
+        return new, (scene.poses(new), scene.pusher(new))
+
+    _, (poses, pusher) = rollout(step, None, sim, actions, jax.random.key(0))
+    return poses, pusher
+
+
+def agent_episode(
+    agent: Agent,
+    scene: Scene,
+    params: AgentParams,
+    start: EnvState,
+    mcts_config: MCTSConfig,
+    runner_config: RunnerConfig,
+    key: Array,
+    min_plan_return: float | None = 0.0,
+    progress_fn: Callable[[Array, Array], None] | None = None,
+) -> AgentEpisode:
+    """One closed-loop episode from ``start`` (unbatched; :func:`run_agent` batches it).
+
+    Each segment searches a plan with MCTS in the world model from the current camera history
+    and tracks it with CEM-MPC in the world model, executing ``h_exec`` steps per update on
+    the simulator, until the plan ends or the camera image drifts from the plan's frame by
+    more than ``d_max`` (RMS, [0, 1] units; ``runner_config.replan_threshold``).
+
+    Args:
+        agent: the agent (static).
+        scene: the simulator the plans are executed in (static).
+        params: the agent's parameters.
+        start: the start (:meth:`Agent.env_state`).
+        mcts_config: MCTS settings (static).
+        runner_config: the episode's step budget, ``h_exec``, ``d_max``, plan budget
+            (``max_replans + 1`` segments) and CEM settings (static).
+        key: PRNG key.
+        min_plan_return: execute a plan only if its predicted (shaped) return exceeds this;
+            ``None``: execute every plan.
+        progress_fn: host callback ``progress_fn(segment, steps)`` after each segment.
+
+    Returns:
+        The :class:`AgentEpisode`.
+    """
+    env, tracker = agent.environment(scene, params), agent.tracking_problem(params)
+
+    def plan_fn(k: Array, state) -> Plan:
+        return plan(agent.planning_problem(params, state), mcts_config, k)
+
+    accept_fn = None
+    if min_plan_return is not None:
+        accept_fn = lambda pl: jnp.sum(pl.rewards) > min_plan_return  # noqa: E731
+    spec = plan_spec(agent, mcts_config, start.agent.model.frames.shape[1:])
+    log = segmented_episode(
+        env, tracker, plan_fn, spec, start, runner_config, key, accept_fn, None, progress_fn
+    )
+    poses, pusher = _replay(scene, start.sim, log.actions)
+    steps = log.num_steps
+    last = jnp.maximum(steps - 1, 0)
+    poses0, pusher0 = scene.poses(start.sim), scene.pusher(start.sim)
+
+    def hold(buf: Array, initial: Array) -> Array:
+        fill = jnp.where(steps > 0, buf[last], initial)
+        return jnp.where(log.valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
+
+    first = take(log.plans, 0)
+    open_loop, _ = _replay(scene, start.sim, jnp.where(first.valid[:, None], first.actions, 0.0))
+    return AgentEpisode(
+        log=log,
+        poses=hold(poses, poses0),
+        pusher=hold(pusher, pusher0),
+        initial_poses=poses0,
+        first_plan=first,
+        open_loop_poses=open_loop,
+    )
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "agent",
+        "scene",
+        "mcts_config",
+        "cem_config",
+        "runner_config",
+        "min_plan_return",
+        "progress_fn",
+    ),
+)
+def run_agent(
+    agent: Agent,
+    scene: Scene,
+    params: AgentParams,
+    starts: EnvState,
+    mcts_config: MCTSConfig,
+    cem_config: CEMConfig | None,
+    runner_config: RunnerConfig,
+    key: Array,
+    min_plan_return: float | None = 0.0,
+    progress_fn: Callable[[Array, Array], None] | None = None,
+) -> AgentEpisode:
+    """Closed-loop episodes for a batch of starts (jitted, ``vmap``-ped over starts).
+
+    Args:
+        agent: the agent (static; identity-hashed).
+        scene: the simulator (static).
+        params: the agent's parameters (shared by the batch).
+        starts: :class:`~wpjax.agent.EnvState` ``[B, ...]`` (goals included, one per start).
+        mcts_config: MCTS settings.
+        cem_config: MPC settings; ``None``: ``runner_config.cem``.
+        runner_config: closed-loop settings.
+        key: PRNG key, split ``B`` ways.
+        min_plan_return: see :func:`agent_episode`.
+        progress_fn: see :func:`agent_episode`.
+
+    Returns:
+        :class:`AgentEpisode` with a leading ``[B]`` axis.
+    """
+    if cem_config is not None:
+        runner_config = dataclasses.replace(runner_config, cem=cem_config)
+    b = starts.sim.qpos.shape[0]
+    one = functools.partial(
+        agent_episode,
+        agent,
+        scene,
+        params,
+        mcts_config=mcts_config,
+        runner_config=runner_config,
+        min_plan_return=min_plan_return,
+        progress_fn=progress_fn,
+    )
+    return jax.vmap(lambda s, k: one(s, key=k))(starts, jax.random.split(key, b))
+
+
+__all__ = ["AgentEpisode", "agent_episode", "plan_spec", "run_agent"]
