@@ -98,21 +98,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def summary_table(rows: list[dict]) -> str:
-    """Markdown: one line per method, success mean ± std per criterion."""
-    crits = list(dict.fromkeys(r["criterion"] for r in rows))
-    heads = [f"≤{th * 100:g} cm" for th in THRESHOLDS_M] + ["coverage ≥95%"]
-    names = dict(zip(crits, heads, strict=False))
-    lines = ["| method | " + " | ".join(names.get(c, c) for c in crits) + " |",
-             "|---|" + "---|" * len(crits)]  # fmt: skip
-    for method in dict.fromkeys(r["method"] for r in rows):
-        by = {r["criterion"]: r for r in rows if r["method"] == method}
-        cells = [f"{100 * by[c]['success_mean']:.0f}% ± {100 * by[c]['success_std']:.0f}"
-                 if c in by else "" for c in crits]  # fmt: skip
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 def merge(old: dict, rows: list[dict], extra: dict) -> tuple[list[dict], dict]:
     """Rows and extras with those of ``old`` (a results document) for the methods not in
     ``rows`` kept in front; ``old``'s provenance goes under ``extra["merged"]``."""
@@ -185,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         rows, extra = merge(json.loads(out.read_text()), rows, extra)
     write_results(out, rows, extra=extra)
     print()
-    print(summary_table(rows))
+    print(ro.summary_table(rows))
     return 0
 
 

@@ -45,10 +45,12 @@ class AgentEpisode:
             last one repeats past ``log.num_steps``.
         pusher: ``[S, 2]`` ground-truth pusher centre, likewise.
         initial_poses: ``[n_bodies, 3]`` at the start.
-        first_plan: the first :class:`~wpjax.planning.Plan` (its ``observations`` are the
-            world model's frames).
+        first_plan: the first :class:`~wpjax.planning.Plan` as searched (its
+            ``observations`` are the world model's frames), executed or not
+            (``log.accepted[0]``).
         open_loop_poses: ``[L, n_bodies, 3]`` the first plan's actions replayed on the
             simulator from the start (zero actions past its end).
+        open_loop_pusher: ``[L, 2]`` the pusher along that replay.
     """
 
     log: SegmentedEpisode
@@ -57,6 +59,7 @@ class AgentEpisode:
     initial_poses: Array
     first_plan: Plan
     open_loop_poses: Array
+    open_loop_pusher: Array
 
 
 def plan_spec(agent: Agent, mcts_config: MCTSConfig, image_shape: tuple[int, ...]) -> Plan:
@@ -149,7 +152,8 @@ def agent_episode(
         return jnp.where(log.valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
 
     first = take(log.plans, 0)
-    open_loop, _ = _replay(scene, start.sim, jnp.where(first.valid[:, None], first.actions, 0.0))
+    planned = jnp.where(first.valid[:, None], first.actions, 0.0)  # the plan as searched
+    open_loop, open_pusher = _replay(scene, start.sim, planned)
     return AgentEpisode(
         log=log,
         poses=hold(poses, poses0),
@@ -157,6 +161,7 @@ def agent_episode(
         initial_poses=poses0,
         first_plan=first,
         open_loop_poses=open_loop,
+        open_loop_pusher=open_pusher,
     )
 
 

@@ -343,6 +343,24 @@ def summary_rows(method: str, metrics: dict, **common: Any) -> list[dict]:
     return rows
 
 
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Markdown: one line per method of :func:`summary_rows` rows, success mean ± std per
+    criterion."""
+    crits = list(dict.fromkeys(r["criterion"] for r in rows))
+    heads = [f"≤{th * 100:g} cm" for th in THRESHOLDS_M] + ["coverage ≥95%"]
+    names = dict(zip(crits, heads, strict=False))
+    lines = ["| method | " + " | ".join(names.get(c, c) for c in crits) + " |",
+             "|---|" + "---|" * len(crits)]  # fmt: skip
+    for method in dict.fromkeys(r["method"] for r in rows):
+        by = {r["criterion"]: r for r in rows if r["method"] == method}
+        cells = [f"{100 * by[c]['success_mean']:.0f}% ± {100 * by[c]['success_std']:.0f}"
+                 if c in by else "" for c in crits]  # fmt: skip
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 __all__ = [
     "EPISODE_STEPS",
     "EVAL_START_SEED",
@@ -361,4 +379,5 @@ __all__ = [
     "rollout_episode",
     "run_policy",
     "summary_rows",
+    "summary_table",
 ]

@@ -25,7 +25,7 @@ from wpjax.planning.oracle import (
     tracking_problem,
 )
 from wpjax.planning.runner import RunnerConfig
-from wpjax.planning.segments import segmented_episode
+from wpjax.planning.segments import refuse_unless, segmented_episode
 from wpjax.planning.tree import Array, take
 from wpjax.sim import Scene, SimState
 from wpjax.sim.metrics import wrap_angle
@@ -165,7 +165,8 @@ def oracle_episode(
         env, tracker, make_plan, spec, start, runner_config, key, accept_fn, stop_fn, progress_fn
     )
     obs = ep.observations
-    first = take(ep.plans, 0)
+    plans = jax.vmap(refuse_unless)(ep.plans, ep.accepted)  # refused plans: length 0
+    first = take(plans, 0)
     _, replayed = replay(scene, start, first.actions)
     gap = jnp.linalg.norm(replayed.poses[..., :2] - first.observations.poses[..., :2], axis=-1)
     gap = jnp.max(jnp.where(first.valid[:, None], gap, 0.0))
@@ -182,7 +183,7 @@ def oracle_episode(
         num_plans=ep.num_plans,
         num_drift_stops=ep.num_drift_stops,
         stopped_at_success=ep.stopped,
-        plans=ep.plans,
+        plans=plans,
         plan_start=ep.plan_start,
         plan_steps=ep.plan_steps,
         open_loop_poses=replayed.poses,

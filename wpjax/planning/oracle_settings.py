@@ -19,8 +19,9 @@ from wpjax.planning.runner import RunnerConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class OracleBudgets:
-    """Search and tracking budgets of the oracle (each is a command-line flag, see ``HELP``)."""
+class PlannerBudgets:
+    """Search, tracking and closed-loop budgets of MCTS + CEM-MPC, whatever the model (each is
+    a command-line flag, see ``HELP``); :func:`planner_configs` turns them into configs."""
 
     children: int = 8
     expansions: int = 48
@@ -32,9 +33,6 @@ class OracleBudgets:
     min_visits: int = 0
     fast: bool = True
     answer: str = "path_return"
-    chunk_steps: int = 8
-    prior_knots: int = 3
-    toward_prob: float = 0.6
     mpc_window: int = 4
     mpc_knots: int = 2
     mpc_samples: int = 16
@@ -47,6 +45,15 @@ class OracleBudgets:
     exec_steps: int = 2
     replan_threshold: float = 0.03
     max_replans: int = 9
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleBudgets(PlannerBudgets):
+    """:class:`PlannerBudgets` plus the oracle's random chunk prior."""
+
+    chunk_steps: int = 8
+    prior_knots: int = 3
+    toward_prob: float = 0.6
 
 
 HELP = {
@@ -73,7 +80,8 @@ HELP = {
     "mpc_sigma_min": "MPC std floor (m/s)",
     "max_steps": "episode step budget (0.18 s each)",
     "exec_steps": "h_exec, steps executed per MPC update",
-    "replan_threshold": "d_max, drift (m) that ends a plan early",
+    "replan_threshold": "d_max, drift that ends a plan early (oracle: m; agent: RMS image "
+    "difference in [0, 1] units)",
     "max_replans": "plans after the first",
 }
 
@@ -86,6 +94,33 @@ TINY_BUDGETS = OracleBudgets(
     max_steps=16, max_replans=1,
 )  # fmt: skip
 """CPU-check sizes (``--tiny``)."""
+
+
+def planner_configs(b: PlannerBudgets, action_limit: float) -> tuple[MCTSConfig, RunnerConfig]:
+    """The MCTS and closed-loop (CEM included) settings of ``b``.
+
+    Args:
+        b: the budgets.
+        action_limit: the scene's per-component action limit (m/s), for the MPC.
+
+    Raises:
+        ValueError: from the configs' own checks, for inconsistent budgets.
+    """
+    mcts = MCTSConfig(
+        num_children=b.children, num_expansions=b.expansions,
+        max_iterations=b.expansions if b.iterations is None else b.iterations,
+        num_sim_rollouts=b.sim_rollouts, sim_horizon=b.sim_horizon, ucb_c=b.ucb_c,
+        min_visits=b.min_visits, simulate_all_children=b.fast, max_depth=b.max_depth,
+        max_plan_chunks=b.max_depth, answer=b.answer,
+    )  # fmt: skip
+    cem = CEMConfig(
+        window=b.mpc_window, num_knots=b.mpc_knots, num_samples=b.mpc_samples,
+        num_zero_mean=b.mpc_zero_mean, num_elites=b.mpc_elites, num_iterations=b.mpc_iterations,
+        sigma_init=b.mpc_sigma, sigma_min=b.mpc_sigma_min, action_limit=action_limit,
+    )  # fmt: skip
+    runner = RunnerConfig(max_steps=b.max_steps, exec_steps=b.exec_steps,
+                          replan_threshold=b.replan_threshold, max_replans=b.max_replans, cem=cem)
+    return mcts, runner
 
 
 def oracle_configs(
@@ -106,33 +141,24 @@ def oracle_configs(
     Raises:
         ValueError: from the configs' own checks, for inconsistent budgets.
     """
-    mcts = MCTSConfig(
-        num_children=b.children, num_expansions=b.expansions,
-        max_iterations=b.expansions if b.iterations is None else b.iterations,
-        num_sim_rollouts=b.sim_rollouts, sim_horizon=b.sim_horizon, ucb_c=b.ucb_c,
-        min_visits=b.min_visits, simulate_all_children=b.fast, max_depth=b.max_depth,
-        max_plan_chunks=b.max_depth, answer=b.answer,
-    )  # fmt: skip
-    cem = CEMConfig(
-        window=b.mpc_window, num_knots=b.mpc_knots, num_samples=b.mpc_samples,
-        num_zero_mean=b.mpc_zero_mean, num_elites=b.mpc_elites, num_iterations=b.mpc_iterations,
-        sigma_init=b.mpc_sigma, sigma_min=b.mpc_sigma_min, action_limit=action_limit,
-    )  # fmt: skip
-    runner = RunnerConfig(max_steps=b.max_steps, exec_steps=b.exec_steps,
-                          replan_threshold=b.replan_threshold, max_replans=b.max_replans, cem=cem)
+    mcts, runner = planner_configs(b, action_limit)
     oracle = OracleConfig(chunk_steps=b.chunk_steps, prior_knots=b.prior_knots,
                           toward_prob=b.toward_prob, stop_pos_m=stop_pos_m,
                           stop_yaw_rad=stop_yaw_rad)  # fmt: skip
     return mcts, runner, oracle
 
 
-def add_budget_flags(p: argparse.ArgumentParser) -> None:
-    """Adds one ``--flag`` per budget (default ``None``: take it from :func:`budgets_from_args`)."""
-    base = OracleBudgets()
-    for f in dataclasses.fields(OracleBudgets):
-        default = getattr(base, f.name)
+def add_budget_flags(
+    p: argparse.ArgumentParser,
+    defaults: PlannerBudgets = DEFAULT_BUDGETS,
+    tiny: PlannerBudgets = TINY_BUDGETS,
+) -> None:
+    """Adds one ``--flag`` per field of ``defaults`` (default ``None``: take it from
+    :func:`budgets_from_args`); the help shows the default and the ``--tiny`` value."""
+    for f in dataclasses.fields(defaults):
+        default = getattr(defaults, f.name)
         flag = "--" + f.name.replace("_", "-")
-        help_ = f"{HELP[f.name]} (default {default}, tiny {getattr(TINY_BUDGETS, f.name)})"
+        help_ = f"{HELP[f.name]} (default {default}, tiny {getattr(tiny, f.name)})"
         if isinstance(default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_)
         elif f.name == "answer":
@@ -142,12 +168,17 @@ def add_budget_flags(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, type=typ, default=None, help=help_)
 
 
-def budgets_from_args(args: argparse.Namespace, tiny: bool = False) -> OracleBudgets:
+def budgets_from_args(
+    args: argparse.Namespace,
+    tiny: bool = False,
+    defaults: PlannerBudgets = DEFAULT_BUDGETS,
+    tiny_budgets: PlannerBudgets = TINY_BUDGETS,
+) -> PlannerBudgets:
     """The budgets of the flags of :func:`add_budget_flags`, over the default or tiny ones."""
-    base = TINY_BUDGETS if tiny else OracleBudgets()
+    base = tiny_budgets if tiny else defaults
     over = {
         f.name: getattr(args, f.name)
-        for f in dataclasses.fields(OracleBudgets)
+        for f in dataclasses.fields(base)
         if getattr(args, f.name, None) is not None
     }
     return dataclasses.replace(base, **over)

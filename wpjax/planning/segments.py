@@ -48,8 +48,9 @@ class SegmentedEpisode:
         num_plans: ``[] int32`` plans searched (segments run).
         num_drift_stops: ``[] int32`` segments ended by a drift above ``d_max``.
         stopped: ``[] bool`` ended by ``stop_fn``.
-        plans: :class:`~wpjax.planning.Plan` ``[P, ...]``, every plan as executed (zeros
-            unused; a plan refused by ``accept_fn`` has length 0).
+        plans: :class:`~wpjax.planning.Plan` ``[P, ...]``, every plan as searched (zeros
+            unused), also those ``accept_fn`` refused.
+        accepted: ``[P] bool`` whether each plan was executed (false for unused slots).
         plan_start: environment state ``[P, ...]`` each plan started from.
         plan_steps: ``[P] int32`` steps executed while following each plan.
     """
@@ -65,8 +66,19 @@ class SegmentedEpisode:
     num_drift_stops: Array
     stopped: Array
     plans: Plan
+    accepted: Array
     plan_start: PyTree
     plan_steps: Array
+
+
+def refuse_unless(plan: Plan, use: Array) -> Plan:
+    """``plan`` when ``use``, else the same plan emptied (length 0, nothing valid)."""
+    return dataclasses.replace(
+        plan,
+        valid=plan.valid & use,
+        length=jnp.where(use, plan.length, 0),
+        num_chunks=jnp.where(use, plan.num_chunks, 0),
+    )
 
 
 def _zeros(spec: PyTree) -> PyTree:
@@ -142,6 +154,7 @@ def segmented_episode(
         observations=_stack(obs0, s_max),
         plan_id=jnp.full((s_max,), -1, jnp.int32),
         plans=_stack(_zeros(plan_spec), n_plans),
+        accepted=jnp.zeros((n_plans,), bool),
         plan_start=_stack(start, n_plans),
         plan_steps=jnp.zeros((n_plans,), jnp.int32),
     )
@@ -151,15 +164,9 @@ def segmented_episode(
 
     def body(c: dict) -> dict:
         k_plan, k_track = jax.random.split(jax.random.fold_in(key, c["seg"]))
-        pl = plan_fn(k_plan, env.model_state_fn(env.params, c["state"]))
-        if accept_fn is not None:
-            use = accept_fn(pl)
-            pl = dataclasses.replace(
-                pl,
-                valid=pl.valid & use,
-                length=jnp.where(use, pl.length, 0),
-                num_chunks=jnp.where(use, pl.num_chunks, 0),
-            )
+        searched = plan_fn(k_plan, env.model_state_fn(env.params, c["state"]))
+        use = jnp.ones((), bool) if accept_fn is None else accept_fn(searched)
+        pl = refuse_unless(searched, use)
         ep = run_episode(env, tracker, stop_plan, pl, c["state"], seg_cfg, k_track)
         n = ep.num_steps
         idx = c["steps"] + jnp.arange(seg_len)
@@ -181,7 +188,8 @@ def segmented_episode(
             actions=put(c["actions"], ep.actions),
             observations=jax.tree.map(put, c["observations"], ep.observations),
             plan_id=put(c["plan_id"], jnp.full((seg_len,), seg, jnp.int32)),
-            plans=jax.tree.map(lambda b, x: b.at[seg].set(x), c["plans"], pl),
+            plans=jax.tree.map(lambda b, x: b.at[seg].set(x), c["plans"], searched),
+            accepted=c["accepted"].at[seg].set(use),
             plan_start=jax.tree.map(lambda b, x: b.at[seg].set(x), c["plan_start"], c["state"]),
             plan_steps=c["plan_steps"].at[seg].set(n),
         )
@@ -207,9 +215,10 @@ def segmented_episode(
         num_drift_stops=c["drift_stops"],
         stopped=c["stopped"],
         plans=c["plans"],
+        accepted=c["accepted"],
         plan_start=c["plan_start"],
         plan_steps=c["plan_steps"],
     )
 
 
-__all__ = ["SegmentedEpisode", "segmented_episode"]
+__all__ = ["SegmentedEpisode", "refuse_unless", "segmented_episode"]

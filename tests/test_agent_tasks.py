@@ -1,0 +1,72 @@
+"""Evaluation problems of the agent: held-out starts with their histories, goal images."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wpjax.agent.tasks import goal_image, held_out_starts
+from wpjax.data import load_dataset, train_test_split_episodes, write_dataset
+from wpjax.sim import make_scene
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    """Synthetic episodes whose every field encodes (episode, step), to check the slicing."""
+    eps = []
+    for e, n in enumerate((12, 9, 15, 7, 11)):
+        t = np.arange(n)
+        code = (100 * e + t).astype(np.float32)
+        frames = np.zeros((n, 4, 4, 3), np.uint8)
+        frames[..., 0] = (e * 40 + t)[:, None, None]
+        eps.append({"frames": frames,
+                    "actions": np.stack([code, -code], -1),
+                    "qpos": np.repeat(code[:, None], 6, 1),
+                    "qvel": np.repeat(-code[:, None], 5, 1)})  # fmt: skip
+    path = tmp_path_factory.mktemp("play") / "play"
+    write_dataset(path, eps, {"kind": "play"})
+    return load_dataset(path)
+
+
+def test_starts_come_from_held_out_episodes_with_their_history(ds):
+    h = 3
+    s = held_out_starts(ds, 6, seed=5, history=h, held_out_fraction=0.4, split_seed=1)
+    _, test = train_test_split_episodes(ds.num_episodes, 0.4, 1)
+    assert len(s) == 6 and set(s.episode) <= set(test.tolist())
+    assert len({(int(e), int(t)) for e, t in zip(s.episode, s.step, strict=True)}) == 6
+    for b in range(6):
+        e, t = int(s.episode[b]), int(s.step[b])
+        assert h <= t < ds.episode_lengths[e]
+        np.testing.assert_array_equal(s.sim.qpos[b], 100 * e + t)  # the state at step t
+        np.testing.assert_array_equal(s.frames[b, :, 0, 0, 0], e * 40 + np.arange(t - h + 1, t + 1))
+        # actions[i] led to frames[i]: the actions of steps t-h .. t-1
+        np.testing.assert_array_equal(s.actions[b, :, 0], 100 * e + np.arange(t - h, t))
+    again = held_out_starts(ds, 6, seed=5, history=h, held_out_fraction=0.4, split_seed=1)
+    np.testing.assert_array_equal(again.step, s.step)
+    other = held_out_starts(ds, 6, seed=6, history=h, held_out_fraction=0.4, split_seed=1)
+    assert not np.array_equal(other.step, s.step) or not np.array_equal(other.episode, s.episode)
+    sub = s.take(np.array([4, 1]))
+    np.testing.assert_array_equal(sub.step, s.step[[4, 1]])
+
+
+def test_starts_refuse_impossible_requests(ds):
+    with pytest.raises(ValueError, match="eligible"):
+        held_out_starts(ds, 500, seed=0, history=3, held_out_fraction=0.4)
+    with pytest.raises(ValueError, match="num and history"):
+        held_out_starts(ds, 0, seed=0, history=3)
+
+
+def test_goal_image_shows_the_t_at_the_goal_and_a_clear_pusher():
+    scene = make_scene("push_t", resolution=32)
+    for k in range(3):
+        start = scene.reset(jax.random.PRNGKey(k))
+        img = goal_image(scene, start)
+        assert img.shape == (32, 32, 3) and img.dtype == jnp.uint8
+    # A start whose pusher sits on the goal T: the goal image moves the pusher off it.
+    on_t = scene.state_from_poses(scene.goal, scene.goal[0, :2])
+    img = goal_image(scene, on_t)
+    t_only = scene.renderer.render(scene.goal, jnp.array([9.0, 9.0]))  # pusher off the board
+    assert not np.array_equal(np.asarray(img), np.asarray(t_only))  # the pusher is drawn...
+    masks = scene.masks(scene.state_from_poses(scene.goal, jnp.array([9.0, 9.0])))
+    diff = np.any(np.asarray(img) != np.asarray(t_only), axis=-1)
+    assert not np.any(diff & (np.asarray(masks[0]) > 0.5))  # ...but not over the T

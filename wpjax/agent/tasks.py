@@ -1,0 +1,222 @@
+"""Planning problems for the agent: start states from held-out play data, goal images, and the
+reward of each method (geometric, progress, masked latent) as a potential.
+
+Starts (:func:`held_out_starts`): states of held-out play episodes (the episode split of the
+world model's training, ``train_test_split_episodes(E, held_out_fraction, split_seed)``), at
+uniformly drawn steps ``t >= h`` (so a real history of ``h`` frames and actions exists), by a
+documented seed. Each start brings the simulator state ``(qpos_t, qvel_t)`` (restored exactly),
+the frames ``t − h + 1 … t`` and the actions that led to them.
+
+Goal image (:func:`goal_image`): the T at the goal pose with the pusher where it is at the start
+when that is clear of the goal T (more than its radius + 1 cm from the goal T's outline), else
+at the board corner nearest the start's pusher that is clear. The image-conditioned rewards
+compare with it; the geometric reward compares tracked poses with the goal poses directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wpjax.agent.core import ValueFn, state_value
+from wpjax.data import Dataset, train_test_split_episodes
+from wpjax.sim import Scene, SimState
+from wpjax.sim.geometry import object_sdf
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class StartSet:
+    """Start states with their camera histories (host arrays, leading axis ``[B]``).
+
+    Attributes:
+        sim: :class:`~wpjax.sim.SimState` ``[B, ...]``.
+        frames: uint8 ``[B, h, H, W, C]``, oldest first; the last is the start's frame.
+        actions: ``[B, h, A]``, ``actions[:, i]`` led to ``frames[:, i]``.
+        episode: ``[B]`` the held-out episode of each start.
+        step: ``[B]`` its step in that episode.
+        seed: the seed that drew them.
+    """
+
+    sim: SimState
+    frames: np.ndarray
+    actions: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    seed: int
+
+    def __len__(self) -> int:
+        return int(self.episode.shape[0])
+
+    def take(self, idx: np.ndarray) -> StartSet:
+        """The starts at ``idx``."""
+        idx = np.asarray(idx)
+        return StartSet(
+            sim=jax.tree.map(lambda x: np.asarray(x)[idx], self.sim),
+            frames=self.frames[idx],
+            actions=self.actions[idx],
+            episode=self.episode[idx],
+            step=self.step[idx],
+            seed=self.seed,
+        )
+
+
+def held_out_starts(
+    ds: Dataset,
+    num: int,
+    seed: int,
+    history: int,
+    held_out_fraction: float = 0.1,
+    split_seed: int = 0,
+) -> StartSet:
+    """``num`` starts from the held-out episodes of ``ds`` (module docstring).
+
+    Start ``i`` is episode ``held_out[e_i]`` at step ``t_i`` with ``(e, t)`` drawn by
+    ``np.random.default_rng(seed)``: ``e`` uniform over held-out episodes, ``t`` uniform in
+    ``[h, length − 1]``; without repeats of a pair.
+
+    Raises:
+        ValueError: when the dataset lacks a field or holds too few eligible steps.
+    """
+    for f in ("frames", "actions", "qpos", "qvel"):
+        if not ds.has(f):
+            raise ValueError(f"{ds.path}: the starts need field {f!r}, missing")
+    if num < 1 or history < 1:
+        raise ValueError(f"held_out_starts: num and history must be >= 1, got {num}, {history}")
+    _, test = train_test_split_episodes(ds.num_episodes, held_out_fraction, split_seed)
+    lengths = ds.episode_lengths[test]
+    eligible = np.maximum(lengths - history, 0)  # steps t in [h, L - 1]
+    if eligible.sum() < num:
+        raise ValueError(f"{ds.path}: {eligible.sum()} eligible held-out steps for {num} starts")
+    rng = np.random.default_rng(seed)
+    chosen: set[tuple[int, int]] = set()
+    while len(chosen) < num:
+        e = int(rng.integers(len(test)))
+        if eligible[e] == 0:
+            continue
+        chosen.add((e, int(rng.integers(history, lengths[e]))))
+    pairs = sorted(chosen, key=lambda p: (p[0], p[1]))
+    order = np.random.default_rng(seed + 1).permutation(len(pairs))  # not sorted by episode
+    pairs = [pairs[i] for i in order]
+    episode = np.array([test[e] for e, _ in pairs], np.int64)
+    step = np.array([t for _, t in pairs], np.int64)
+    g = ds.episode_starts[episode] + step  # global index of each start
+    frames = np.stack([ds["frames"][i - history + 1 : i + 1] for i in g])
+    actions = np.stack([ds["actions"][i - history : i] for i in g]).astype(np.float32)
+    sim = SimState(qpos=np.asarray(ds["qpos"][g], np.float32),
+                   qvel=np.asarray(ds["qvel"][g], np.float32))  # fmt: skip
+    return StartSet(sim=sim, frames=frames, actions=actions, episode=episode, step=step, seed=seed)
+
+
+def goal_image(scene: Scene, start: SimState, goal: Array | None = None) -> Array:
+    """The goal frame of a start (module docstring): uint8 ``[H, W, C]``."""
+    goal = scene.goal if goal is None else jnp.asarray(goal)
+    c = scene.config
+    clear = c.pusher_radius + 0.01
+    lim = c.board_half - c.pusher_radius - 0.005
+    here = scene.pusher(start)
+    corners = jnp.array([[sx * lim, sy * lim] for sx in (-1, 1) for sy in (-1, 1)])
+    cands = jnp.concatenate([here[None], corners[jnp.argsort(
+        jnp.linalg.norm(corners - here, axis=-1))]])  # fmt: skip
+    d, _ = object_sdf(scene.table, scene.n_objects, cands, goal, jnp.zeros(2))  # [n_obj, 5]
+    ok = jnp.min(d, axis=0) > clear
+    pusher = cands[jnp.argmax(ok)]
+    return scene.render(scene.state_from_poses(goal, pusher))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RewardMethod:
+    """One reward of the table as the agent needs it.
+
+    Attributes:
+        name: the method's name (``"geometric"``, ``"progress"``, ``"latent_masked"``).
+        value_fn: ``φ(params, frames [T, H, W, C], goal) -> [T]``.
+        params: the reward's parameters.
+        goal_fn: ``goal_fn(params, start_frame [H, W, C], goal_frame [H, W, C], goal_poses)``
+            → the goal pytree ``value_fn`` takes (computed once per problem).
+    """
+
+    name: str
+    value_fn: ValueFn
+    params: Any
+    goal_fn: Callable[[Any, Array, Array, Array], Any]
+
+
+def geometric_method(tracker, tracker_params, config=None) -> RewardMethod:
+    """The pose tracker's geometric reward; the goal is the goal poses."""
+    from wpjax.rewards import GeometricRewardConfig, geometric_reward
+
+    reward = geometric_reward(tracker, config or GeometricRewardConfig())
+    return RewardMethod(
+        "geometric",
+        state_value(reward, 2),
+        tracker_params,
+        lambda p, start, goal_frame, goal_poses: jnp.asarray(goal_poses, jnp.float32),
+    )
+
+
+def progress_method(progress, progress_params) -> RewardMethod:
+    """The progress (video) reward; the goal is the start frame and the goal frame."""
+    from wpjax.rewards import ProgressGoal
+
+    return RewardMethod(
+        "progress",
+        state_value(progress.reward, 2),
+        progress_params,
+        lambda p, start, goal_frame, goal_poses: ProgressGoal(start=start, goal=goal_frame),
+    )
+
+
+def latent_masked_method(encode, encoder_params, scene: Scene) -> RewardMethod:
+    """The masked latent distance (objects only: the pusher is masked out); the goal is the
+    embedding of the masked goal frame."""
+    from wpjax.rewards import LatentRewardConfig, latent_reward, scene_segmenter
+
+    reward = latent_reward(encode, LatentRewardConfig(masked=True),
+                           scene_segmenter(scene.object_names))  # fmt: skip
+    return RewardMethod(
+        "latent_masked",
+        state_value(reward, 2),
+        encoder_params,
+        lambda p, start, goal_frame, goal_poses: reward.embed(p, goal_frame[None])[0],
+    )
+
+
+
+
+def _budgets():
+    from wpjax.planning.oracle_settings import PlannerBudgets
+
+    default = PlannerBudgets(expansions=32, replan_threshold=0.08, max_replans=4)
+    tiny = PlannerBudgets(
+        children=3, expansions=3, sim_rollouts=1, sim_horizon=1, max_depth=2, mpc_samples=4,
+        mpc_zero_mean=0, mpc_elites=2, mpc_iterations=1, max_steps=16, max_replans=1,
+        replan_threshold=0.08,
+    )  # fmt: skip
+    return default, tiny
+
+
+AGENT_BUDGETS, TINY_AGENT_BUDGETS = _budgets()
+"""The agent's MCTS + MPC budgets: the oracle's (:mod:`wpjax.planning.oracle_settings`) with 32
+expansions instead of 48 (each world-model step is 3 U-Net calls), at most 5 plans, and a drift
+threshold of 0.08 RMS image difference ([0, 1] units: about what a T displaced by a few cm
+changes in a 64-px frame); and CPU-check sizes."""
+
+
+__all__ = [
+    "AGENT_BUDGETS",
+    "TINY_AGENT_BUDGETS",
+    "RewardMethod",
+    "StartSet",
+    "geometric_method",
+    "goal_image",
+    "held_out_starts",
+    "latent_masked_method",
+    "progress_method",
+]
