@@ -178,3 +178,20 @@ def test_portable_path_keeps_no_absolute_path_of_another_machine(tmp_path, monke
     assert portable_path(tmp_path / "runs" / "wm") == "runs/wm"
     assert portable_path("runs/wm") == "runs/wm"
     assert portable_path("/scratch/elsewhere/wm_push_t") == "wm_push_t"
+
+
+def test_params_stored_in_bfloat16_load_back_in_the_model_dtypes(tmp_path):
+    params = {"w": jnp.linspace(-1, 1, 12, dtype=jnp.float32).reshape(3, 4),
+              "n": {"0": jnp.arange(3, dtype=jnp.int32)}}  # fmt: skip
+    path = ck.save_params(tmp_path / "p", params, {"kind": "x"}, storage_dtype="bfloat16")
+    info = json.loads((path / "config.json").read_text())
+    assert info["storage_dtype"] == "bfloat16" and info["kind"] == "x"
+    back = ck.load_params(path, params)
+    assert back["w"].dtype == jnp.float32 and back["n"]["0"].dtype == jnp.int32
+    np.testing.assert_allclose(np.asarray(back["w"]), np.asarray(params["w"]), rtol=4e-3)
+    np.testing.assert_array_equal(np.asarray(back["n"]["0"]), [0, 1, 2])
+    wrong = {"w": jnp.zeros((4, 3), jnp.float32), "n": {"0": jnp.zeros(3, jnp.int32)}}
+    with pytest.raises(ck.CheckpointError, match=r"w: expected bfloat16\[4, 3\]"):
+        ck.load_params(path, wrong)
+    with pytest.raises(ck.CheckpointError, match="floating"):
+        ck.save_params(tmp_path / "q", params, {}, storage_dtype="int8")

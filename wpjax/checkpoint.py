@@ -22,6 +22,7 @@ import dataclasses
 import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -214,14 +215,14 @@ def _pure(params: Any) -> Any:
     return nnx.to_pure_dict(params) if isinstance(params, nnx.State) else params
 
 
+def _path_name(path: Any) -> str:
+    """``"a/0/kernel"`` of a pytree key path (keys as strings: Orbax stores int keys so)."""
+    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+
+
 def _flat(tree: Any) -> dict[str, Any]:
-    """``{"a/0/kernel": leaf}``: leaves by path, keys as strings (Orbax stores int keys so)."""
-
-    def name(k: Any) -> str:
-        return str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k))))
-
-    leaves = jax.tree_util.tree_leaves_with_path(tree)
-    return {"/".join(name(k) for k in path): leaf for path, leaf in leaves}
+    """``{"a/0/kernel": leaf}``: leaves by path."""
+    return {_path_name(p): leaf for p, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def _mismatches(want: dict[str, Any], got: dict[str, Any]) -> str:
@@ -239,8 +240,16 @@ def _mismatches(want: dict[str, Any], got: dict[str, Any]) -> str:
     return "; ".join(sorted(problems)[:10]) + more if problems else ""
 
 
+STORAGE_KEY = "storage_dtype"
+"""``config.json`` key naming the dtype floating parameters are stored in (when not their own)."""
+
+
 def save_params(
-    path: str | os.PathLike, params: Any, config: dict[str, Any], overwrite: bool = False
+    path: str | os.PathLike,
+    params: Any,
+    config: dict[str, Any],
+    overwrite: bool = False,
+    storage_dtype: str | None = None,
 ) -> Path:
     """Writes an inference-only checkpoint: ``path/config.json`` and ``path/params/``.
 
@@ -251,8 +260,21 @@ def save_params(
         params: parameters (an ``nnx.State`` is stored as its plain nested dict).
         config: JSON-able dict stored as ``config.json`` (what is needed to rebuild the model).
         overwrite: replace an existing ``path``.
+        storage_dtype: store every floating array in this dtype (``"bfloat16"`` halves a
+            float32 checkpoint; :func:`load_params` casts back to the model's dtypes), recorded
+            in ``config.json`` under :data:`STORAGE_KEY`; ``None`` stores them as they are.
     """
     path = Path(path).absolute()
+    if storage_dtype is not None:
+        dt = np.dtype(jax.numpy.dtype(storage_dtype))
+        if not jax.numpy.issubdtype(dt, jax.numpy.floating):
+            raise CheckpointError(f"storage_dtype must be a floating dtype, got {storage_dtype}")
+        config = {**config, STORAGE_KEY: str(dt)}
+        params = jax.tree.map(
+            lambda x: np.asarray(x).astype(dt) if np.issubdtype(np.asarray(x).dtype,
+                                                                np.floating) else x,
+            _pure(params),
+        )  # fmt: skip
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path}: already exists (pass overwrite=True to replace it)")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -317,7 +339,7 @@ def load_params(path: str | os.PathLike, like: Any) -> Any:
             differs from ``like`` (all mismatches are listed).
     """
     path = Path(path).absolute()
-    read_params_config(path)
+    info = read_params_config(path)
     params_dir = path / PARAMS_DIR
     if not params_dir.is_dir():
         raise CheckpointError(f"{params_dir}: missing parameters directory")
@@ -327,12 +349,68 @@ def load_params(path: str | os.PathLike, like: Any) -> Any:
     except Exception as e:  # noqa: BLE001
         msg = f"{params_dir}: cannot read parameters ({type(e).__name__}: {e})"
         raise CheckpointError(msg) from e
-    if problems := _mismatches(_flat(_pure(like)), _flat(loaded)):
+    want = _flat(_pure(like))
+    stored = info.get(STORAGE_KEY)
+    if stored is not None:  # floats stored narrower (save_params(storage_dtype=...))
+        dt = np.dtype(jax.numpy.dtype(stored))
+        want = {k: jax.ShapeDtypeStruct(v.shape, dt)
+                if jax.numpy.issubdtype(v.dtype, jax.numpy.floating) else v
+                for k, v in want.items()}  # fmt: skip
+    if problems := _mismatches(want, _flat(loaded)):
         raise CheckpointError(
             f"{params_dir}: parameters do not match the model built from the config: {problems}"
         )
+    if stored is not None:  # back to the model's own dtypes
+        dtypes = {k: v.dtype for k, v in _flat(_pure(like)).items()}
+        loaded = jax.tree_util.tree_map_with_path(
+            lambda p, x: np.asarray(x).astype(dtypes[_path_name(p)]), loaded)
     if isinstance(like, nnx.State):
         out = jax.tree.map(lambda x: x, like)  # a copy to fill in
         nnx.replace_by_pure_dict(out, jax.tree.map(jax.numpy.asarray, loaded))
         return out
     return jax.tree.map(jax.numpy.asarray, loaded)
+
+
+def recast_params(
+    src: str | os.PathLike, dst: str | os.PathLike, storage_dtype: str, overwrite: bool = False
+) -> Path:
+    """Copies the inference checkpoint ``src`` to ``dst`` with its floating parameters stored as
+    ``storage_dtype`` (e.g. ``"bfloat16"``, to ship a float32 model in half the bytes).
+
+    Raises:
+        CheckpointError: a missing or unreadable ``src``, or ``src`` already stored narrower.
+    """
+    src = Path(src).absolute()
+    info = read_params_config(src)
+    if STORAGE_KEY in info:
+        raise CheckpointError(f"{src}: already stored as {info[STORAGE_KEY]}")
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            arrays = ckpt.restore(src / PARAMS_DIR)
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{src / PARAMS_DIR}: cannot read parameters ({e})") from e
+    return save_params(dst, arrays, info, overwrite=overwrite, storage_dtype=storage_dtype)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m wpjax.checkpoint",
+                                description="Copy an inference checkpoint with its floating "
+                                "parameters stored in a narrower dtype.")  # fmt: skip
+    p.add_argument("src", help="checkpoint directory (config.json + params/)")
+    p.add_argument("dst", help="directory to write")
+    p.add_argument("--dtype", default="bfloat16", help="storage dtype (default bfloat16)")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        out = recast_params(args.src, args.dst, args.dtype, args.overwrite)
+    except CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
