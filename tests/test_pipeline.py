@@ -1,0 +1,51 @@
+"""The push-T pipeline command: its stages, their order, skipping and errors (no training)."""
+
+import pytest
+
+from train import push_t_pipeline as pp
+
+
+def test_stages_run_in_dependency_order_with_their_documented_commands(tmp_path):
+    st = pp.stages(tmp_path, tiny=False, minutes=pp.MINUTES)
+    names = [s.name for s in st]
+    assert names == ["play", "world_model", "prior", "tracker", "encoder", "progress", "demos",
+                     "diffusion_policy", "act", "table"]  # fmt: skip
+    pos = {n: i for i, n in enumerate(names)}
+    for s in st:
+        assert all(pos[n] < pos[s.name] for n in s.needs), s.name
+    wm = st[1].command
+    assert wm[:3] == ["train/world_model.py", "--config", "configs/world_model_push_t.py"]
+    assert "train.max_minutes=15.0" in wm and str(tmp_path / "data" / "push_t_play") in wm
+    tiny = pp.stages(tmp_path, tiny=True, minutes=pp.TINY_MINUTES)
+    assert all("_push_t.py" not in " ".join(s.command) for s in tiny)
+    assert "--tiny" in tiny[-1].command
+
+
+def test_dry_run_prints_and_complete_stages_are_skipped(tmp_path, capsys):
+    done = tmp_path / "prior" / "params"
+    done.mkdir(parents=True)
+    (done / "config.json").write_text("{}")
+    assert pp.main(["--root", str(tmp_path), "--dry-run", "--stages", "prior", "tracker"]) == 0
+    out = capsys.readouterr().out
+    assert "prior: complete" in out and "tracker: train/tracker.py" in out
+    assert "world_model" not in out
+    assert pp.main(["--root", str(tmp_path), "--dry-run", "--stages", "prior",
+                    "--redo", "prior"]) == 0  # fmt: skip
+    assert "prior: train/prior.py" in capsys.readouterr().out
+
+
+def test_a_stage_whose_inputs_are_missing_stops_the_pipeline(tmp_path, capsys):
+    assert pp.main(["--root", str(tmp_path), "--stages", "world_model"]) == 2
+    assert "needs ['play'] first" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--stages", "nope"], "unknown stages"),
+    (["--minutes", "world_model=x"], "not a number"),
+    (["--minutes", "demos=3"], "unknown trainer"),
+    (["--minutes", "prior=0"], "must be > 0"),
+])  # fmt: skip
+def test_bad_arguments_are_named(tmp_path, capsys, argv, match):
+    with pytest.raises(SystemExit):
+        pp.parse_args(["--root", str(tmp_path), *argv])
+    assert match in capsys.readouterr().err

@@ -1,0 +1,175 @@
+r"""The whole push-T pipeline, one command: play data → world model, prior, tracker, encoder,
+progress reward, demonstrations → Diffusion Policy, ACT → the table.
+
+    python train/push_t_pipeline.py --root runs/push_t            # everything (one H100)
+    python train/push_t_pipeline.py --root runs/push_t --stages prior encoder
+    python train/push_t_pipeline.py --tiny --root runs/push_t_tiny  # a CPU check, minutes
+    python train/push_t_pipeline.py --root runs/push_t --dry-run  # print the commands
+
+Each stage is the documented command of its model (``train/<model>.py --config
+configs/<model>_push_t.py``, ``python -m wpjax.data.generate``, ``python -m
+wpjax.baselines.demos``, ``eval/push_t_table.py``), run as its own process, with its outputs
+under ``--root``: ``data/push_t_play``, ``data/push_t_demos``, ``wm``, ``prior``, ``tracker``,
+``encoder``, ``progress``, ``dp``, ``act`` and ``push_t_table.json``.
+
+Resumable: a stage whose output is complete (a dataset's ``meta.json``, a run's
+``params/config.json``, the table's JSON) is skipped; an interrupted trainer resumes from its
+last checkpoint when the pipeline runs again (the trainers do that by themselves); an
+interrupted demonstration run keeps its finished rounds. ``--redo STAGE`` runs a finished
+stage again (a trainer then continues from its checkpoint for another ``--minutes`` budget).
+
+Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
+H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5, progress 4, 100
+demonstrations ~14 (two rounds of 64 starts), Diffusion Policy 4, ACT 4, the table ~10: about
+an hour in all, most of it the world model and the demonstrations. Not measured as a whole
+yet; each stage's own docstring gives its measured or estimated cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One step of the pipeline.
+
+    Attributes:
+        name: its name on the command line.
+        command: the argument list after the Python executable.
+        done: the file whose existence marks the stage complete.
+        needs: stages whose outputs it reads.
+    """
+
+    name: str
+    command: list[str]
+    done: Path
+    needs: tuple[str, ...] = ()
+
+
+MINUTES = dict(world_model=15.0, prior=4.0, tracker=4.0, encoder=5.0, progress=4.0,
+               diffusion_policy=4.0, act=4.0)  # fmt: skip
+TINY_MINUTES = {k: 2.0 for k in MINUTES}
+
+
+def stages(root: Path, tiny: bool, minutes: dict[str, float]) -> list[Stage]:
+    """The stages in the order they run."""
+    play, demos = root / "data" / "push_t_play", root / "data" / "push_t_demos"
+    suffix = "tiny" if tiny else "push_t"
+    gen = (["--hours", "0.02", "--resolution", "16", "--envs", "2"] if tiny
+           else ["--hours", "4", "--resolution", "64", "--envs", "64"])  # fmt: skip
+
+    def train(model: str, config: str, out: str, data: Path | None) -> list[str]:
+        cmd = [f"train/{model}.py", "--config", f"configs/{config}_{suffix}.py"]
+        if data is not None:
+            cmd += ["--data", str(data)]
+        return cmd + ["--out", str(root / out), f"train.max_minutes={minutes[model]}"]
+
+    def run(name, model, config, out, data, needs=()):
+        return Stage(name, train(model, config, out, data), root / out / "params" / "config.json",
+                     needs)  # fmt: skip
+
+    # Tiny budgets rarely reach 2.5 cm: the CPU check accepts any episode (it tests plumbing).
+    demo_args = (["--tiny", "--num", "2", "--success-cm", "100", "--success-yaw", "4"] if tiny
+                 else ["--num", "100"])  # fmt: skip
+    table = ["eval/push_t_table.py", "--data", str(play),
+             "--world-model", str(root / "wm" / "params"),
+             "--prior", str(root / "prior" / "params"),
+             "--tracker", str(root / "tracker" / "params"),
+             "--progress", str(root / "progress" / "params"),
+             "--encoder", str(root / "encoder" / "params"),
+             "--policy", f"diffusion_policy={root / 'dp'}", "--policy", f"act={root / 'act'}",
+             "--out", str(root / "push_t_table.json")] + (["--tiny"] if tiny else [])  # fmt: skip
+    return [
+        Stage("play", ["-m", "wpjax.data.generate", "--scene", "push_t", "--seed", "0", *gen,
+                       "--out", str(play)], play / "meta.json"),  # fmt: skip
+        run("world_model", "world_model", "world_model", "wm", play, ("play",)),
+        run("prior", "prior", "prior", "prior", play, ("play",)),
+        run("tracker", "tracker", "tracker", "tracker", None),
+        run("encoder", "encoder", "encoder", "encoder", play, ("play",)),
+        run("progress", "progress", "progress", "progress", play, ("play",)),
+        Stage("demos", ["-m", "wpjax.baselines.demos", *demo_args, "--seed", "200",
+                        "--out", str(demos)], demos / "meta.json"),  # fmt: skip
+        run("diffusion_policy", "diffusion_policy", "diffusion_policy", "dp", demos, ("demos",)),
+        run("act", "act", "act", "act", demos, ("demos",)),
+        Stage("table", table, root / "push_t_table.json",
+              ("play", "world_model", "prior", "tracker", "encoder", "progress",
+               "diffusion_policy", "act")),  # fmt: skip
+    ]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python train/push_t_pipeline.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--root", type=Path, required=True, help="directory of every output")
+    p.add_argument("--tiny", action="store_true", help="tiny configs and data (a CPU check)")
+    p.add_argument("--stages", nargs="*", default=None, help="run only these (in order)")
+    p.add_argument("--redo", nargs="*", default=[], help="run these even if complete")
+    p.add_argument("--minutes", nargs="*", default=[], metavar="STAGE=M",
+                   help=f"trainer budgets in minutes (defaults {MINUTES})")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    args = p.parse_args(argv)
+    minutes = dict(TINY_MINUTES if args.tiny else MINUTES)
+    for spec in args.minutes:
+        name, _, value = spec.partition("=")
+        if name not in minutes:
+            p.error(f"--minutes {spec}: unknown trainer {name!r}; known: {sorted(minutes)}")
+        try:
+            minutes[name] = float(value)
+        except ValueError:
+            p.error(f"--minutes {spec}: {value!r} is not a number")
+        if minutes[name] <= 0:
+            p.error(f"--minutes {spec}: must be > 0")
+    args.all = stages(args.root, args.tiny, minutes)
+    names = [s.name for s in args.all]
+    for opt in ("stages", "redo"):
+        unknown = [s for s in (getattr(args, opt) or []) if s not in names]
+        if unknown:
+            p.error(f"--{opt}: unknown stages {unknown}; known: {names}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    chosen = set(args.stages) if args.stages is not None else {s.name for s in args.all}
+    by_name = {s.name: s for s in args.all}
+    t_start = time.monotonic()
+    for stage in args.all:
+        if stage.name not in chosen:
+            continue
+        if stage.done.exists() and stage.name not in args.redo:
+            print(f"[pipeline] {stage.name}: complete ({stage.done}), skipped", flush=True)
+            continue
+        missing = [n for n in stage.needs if not by_name[n].done.exists()]
+        cmd = [sys.executable, *stage.command]
+        print(f"[pipeline] {stage.name}: {shlex.join(cmd[1:])}", flush=True)
+        if args.dry_run:
+            continue
+        if missing:
+            print(f"[pipeline] {stage.name}: needs {missing} first (run those stages)",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        if stage.name == "demos" and stage.name in args.redo:
+            cmd.append("--overwrite")
+        t0 = time.monotonic()
+        rc = subprocess.run(cmd, cwd=ROOT).returncode
+        took = (time.monotonic() - t0) / 60
+        if rc != 0:
+            print(f"[pipeline] {stage.name}: failed (exit {rc}) after {took:.1f} min; fix it and "
+                  f"run the pipeline again: finished stages are skipped", file=sys.stderr)
+            return rc
+        print(f"[pipeline] {stage.name}: done in {took:.1f} min "
+              f"({(time.monotonic() - t_start) / 60:.1f} min so far)", flush=True)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
