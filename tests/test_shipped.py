@@ -51,3 +51,19 @@ def test_world_model_load_rejects_other_checkpoints(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"prior": {}}))
     with pytest.raises(CheckpointError, match="not a world-model checkpoint"):
         world_model.load(tmp_path)
+
+
+def test_shipped_prior_loads_and_samples_chunks_within_the_limit():
+    from wpjax import prior as prior_lib
+
+    path = ROOT / "prior_push_t"
+    info = json.loads((path / "config.json").read_text())
+    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
+    prior, params = prior_lib.load(path)
+    state = world_model.init_state(
+        jnp.full((4, 64, 64, 3), 200, jnp.uint8), jnp.zeros((4, 2), jnp.float32)
+    )
+    chunks = jax.jit(prior.sample, static_argnums=3)(params, state, jax.random.PRNGKey(0), 5)
+    limit = prior.config.action_limit
+    assert chunks.shape == (5, prior.chunk, 2)
+    assert bool(jnp.all(jnp.abs(chunks) <= limit + 1e-6)) and bool(jnp.all(jnp.isfinite(chunks)))
