@@ -49,7 +49,7 @@ import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax.baselines import rollout as ro  # noqa: E402
 from wpjax.checkpoint import CheckpointError  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
-from wpjax.results import write_results  # noqa: E402
+from wpjax.results import merge_methods, write_results  # noqa: E402
 from wpjax.sim import make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
 
@@ -96,21 +96,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         specs.append((method, path or None))
     args.specs = specs
     return args
-
-
-def merge(old: dict, rows: list[dict], extra: dict) -> tuple[list[dict], dict]:
-    """Rows and extras with those of ``old`` (a results document) for the methods not in
-    ``rows`` kept in front; ``old``'s provenance goes under ``extra["merged"]``."""
-    now = {r["method"] for r in rows}
-    kept = [r for r in old.get("rows", []) if r.get("method") not in now]
-    if not kept:
-        return rows, extra
-    extra = dict(extra)
-    for key in ("per_start", "policies"):
-        extra[key] = [r for r in old.get(key, []) if r.get("method") not in now] + extra[key]
-    merged = {"provenance": old.get("provenance"), "methods": sorted({r["method"] for r in kept})}
-    extra["merged"] = old.get("merged", []) + [merged]
-    return kept + rows, extra
 
 
 def write_gif(path: Path, frames: np.ndarray, dt: float) -> None:
@@ -167,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                         "seed": args.seed, "policy_seed": args.policy_seed,
                         "tiny": args.tiny}}  # fmt: skip
     if args.merge and out.is_file():
-        rows, extra = merge(json.loads(out.read_text()), rows, extra)
+        rows, extra = merge_methods(json.loads(out.read_text()), rows, extra,
+                                    ("per_start", "policies"))
     write_results(out, rows, extra=extra)
     print()
     print(ro.summary_table(rows))

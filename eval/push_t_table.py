@@ -34,7 +34,9 @@ rad; and ≥95% coverage):
 3. ``closed_loop``: the episode on the simulator (MPC tracking, re-planning).
 
 Output (``--out``, default ``eval/results/push_t_table.json``): ``rows`` one per method ×
-protocol × criterion (:func:`wpjax.baselines.rollout.summary_rows`); ``per_start`` per method,
+protocol × criterion (:func:`wpjax.baselines.rollout.summary_rows`; ``source`` names the
+method, ``--merge`` keeps the other methods' results of an earlier run on the same starts, so
+the table can be filled one method per run); ``per_start`` per method,
 protocol and start; ``timing`` compile and wall time per method (per problem: the batch's time
 divided by its size); ``reference`` the published numbers (REFERENCE.md). Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
@@ -69,7 +71,7 @@ from wpjax.planning.oracle_settings import (  # noqa: E402
     budgets_from_args,
     planner_configs,
 )
-from wpjax.results import write_results  # noqa: E402
+from wpjax.results import merge_methods, write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
 
@@ -108,6 +110,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--bc-steps", type=int, default=None, help="BC episode steps")
     p.add_argument("--batch", type=int, default=None, help="MCTS problems per call (all)")
     p.add_argument("--figures", type=int, default=4, help="starts in each method's figure")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the other methods' results already in --out (fill the table "
+                   "method by method)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -183,7 +188,7 @@ def tracked_plan_poses(tracker, params, plans) -> np.ndarray:
 def per_start_rows(method: str, protocol: str, metrics: dict, starts: tasks.StartSet) -> list:
     rows = []
     for b in range(len(starts)):
-        row = dict(method=method, protocol=protocol, start=b,
+        row = dict(method=method, source=method, protocol=protocol, start=b,
                    episode=int(starts.episode[b]), step=int(starts.step[b]))  # fmt: skip
         for j, th in enumerate(THRESHOLDS_M):
             row[f"success_{th * 100:g}cm"] = float(np.mean(metrics["success"][:, b, j]))
@@ -244,8 +249,8 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
     }
     metrics = {k: {m: v[None] for m, v in ro.episode_metrics(scene, p).items()}
                for k, p in judged.items()}  # fmt: skip
-    timing = dict(method=name, problems=n, batch=batch, compile_s=compile_s, wall_s=wall_s,
-                  wall_s_per_problem=wall_s / n,
+    timing = dict(method=name, source=name, problems=n, batch=batch, compile_s=compile_s,
+                  wall_s=wall_s, wall_s_per_problem=wall_s / n,
                   steps_mean=float(ep.log.num_steps.mean()),
                   plans_mean=float(ep.log.num_plans.mean()),
                   plan_length_mean=float(ep.first_plan.length.mean()))  # fmt: skip
@@ -305,8 +310,8 @@ def main(argv: list[str] | None = None) -> int:
                 timing.append(out["timing"])
                 for protocol, m in out["metrics"].items():
                     label = f"{name} ({protocol})"
-                    rows += [dict(r, protocol=protocol, reward=name.split("_", 1)[1])
-                             for r in ro.summary_rows(label, m)]  # fmt: skip
+                    rows += [dict(r, protocol=protocol, reward=name.split("_", 1)[1],
+                                  source=name) for r in ro.summary_rows(label, m)]  # fmt: skip
                     per_start += per_start_rows(name, protocol, m, starts)
         if starts is None:
             starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, 4,
@@ -322,9 +327,10 @@ def main(argv: list[str] | None = None) -> int:
                                       max_steps=bc_steps, policy_seed=args.policy_seed,
                                       starts=sims)  # fmt: skip
             wall = time.perf_counter() - t0
-            rows += [dict(r, protocol="closed_loop") for r in ro.summary_rows(method, m)]
+            rows += [dict(r, protocol="closed_loop", source=method)
+                     for r in ro.summary_rows(method, m)]  # fmt: skip
             per_start += per_start_rows(method, "closed_loop", m, starts)
-            timing.append(dict(method=method, problems=len(starts), runs=args.runs,
+            timing.append(dict(method=method, source=method, problems=len(starts), runs=args.runs,
                                steps=bc_steps, wall_s=wall))  # fmt: skip
     except (CheckpointError, ConfigError, ValueError) as e:
         raise SystemExit(f"push_t_table: {e}") from e
@@ -349,6 +355,17 @@ def main(argv: list[str] | None = None) -> int:
         ),  # fmt: skip
         reference=REFERENCE,
     )
+    if args.merge and args.out.is_file():
+        import json
+
+        old = json.loads(args.out.read_text())
+        if old.get("config", {}).get("start_seed") != args.start_seed or old.get(
+                "config", {}).get("num_starts") != len(starts):  # fmt: skip
+            raise SystemExit(f"--merge: {args.out} holds other starts (seed "
+                             f"{old.get('config', {}).get('start_seed')}, "
+                             f"{old.get('config', {}).get('num_starts')} starts)")
+        rows, extra = merge_methods(old, rows, extra, ("per_start", "timing"), field="source")
+        extra["figures"] = sorted(set(old.get("figures", [])) | set(figures))
     write_results(args.out, rows, extra=extra)
     print(ro.summary_table(rows))
     return 0

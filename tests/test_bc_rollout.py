@@ -17,6 +17,7 @@ from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax.baselines import diffusion_policy as dpl
 from wpjax.baselines import rollout as ro
+from wpjax.results import merge_methods
 from wpjax.sim import make_scene
 from wpjax.sim.metrics import push_t_summary
 
@@ -183,12 +184,14 @@ def test_eval_cli_writes_the_table(dp_run, tmp_path, capsys):
     assert "| method | ≤2.5 cm | ≤5 cm | ≤7.5 cm | ≤10 cm | coverage ≥95% |" in text
     # --merge keeps the other methods' rows (and says where they came from)
     new = [dict(r, method="act") for r in rows]
-    merged, extra = eval_script.merge(doc, new, {"per_start": [], "policies": [{"method": "act"}]})
+    keys = ("per_start", "policies")
+    merged, extra = merge_methods(doc, new, {"per_start": [], "policies": [{"method": "act"}]},
+                                  keys)  # fmt: skip
     assert [r["method"] for r in merged] == ["diffusion_policy"] * 5 + ["act"] * 5
     assert extra["merged"][0] == {"provenance": doc["provenance"],
                                   "methods": ["diffusion_policy"]}  # fmt: skip
     assert len(extra["per_start"]) == 2 and len(extra["policies"]) == 2
-    again, _ = eval_script.merge(doc, rows, {"per_start": [], "policies": []})
+    again, _ = merge_methods(doc, rows, {"per_start": [], "policies": []}, keys)
     assert again == rows  # re-evaluating a method replaces its rows
     gif = tmp_path / "x.gif"
     eval_script.write_gif(gif, np.zeros((2, 3, H, H, 3), np.uint8), 0.18)

@@ -99,3 +99,32 @@ def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
 
 
 _COMMIT_AT_START = git_commit()
+
+
+def merge_methods(old: dict[str, Any], rows: list[dict[str, Any]], extra: dict[str, Any],
+                  keys: Sequence[str] = (), field: str = "method") -> tuple[list, dict]:
+    """Rows and extras with those of ``old`` (a results document) for the methods not
+    evaluated now kept in front, so one table can be filled method by method.
+
+    Args:
+        old: the existing document (``{"provenance", "rows", ...}``).
+        rows: the new rows; ``row[field]`` names each row's method.
+        extra: the new document's other keys.
+        keys: keys of ``extra`` holding lists of per-method records (``record[field]``),
+            merged the same way.
+        field: the record field that names the method.
+
+    Returns:
+        ``(rows, extra)``; ``old``'s provenance and kept methods go under ``extra["merged"]``.
+    """
+    now = {r[field] for r in rows}
+    kept = [r for r in old.get("rows", []) if r.get(field) not in now]
+    if not kept:
+        return rows, extra
+    extra = dict(extra)
+    for key in keys:
+        extra[key] = [r for r in old.get(key, []) if r.get(field) not in now] + extra.get(key, [])
+    merged = {"provenance": old.get("provenance"),
+              "methods": sorted({str(r.get(field)) for r in kept})}
+    extra["merged"] = old.get("merged", []) + [merged]
+    return kept + rows, extra
