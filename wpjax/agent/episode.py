@@ -28,7 +28,7 @@ from wpjax.agent.core import Agent, AgentFrame, AgentParams, EnvState
 from wpjax.planning.cem import CEMConfig
 from wpjax.planning.mcts import MCTSConfig, Plan, plan
 from wpjax.planning.runner import RunnerConfig
-from wpjax.planning.segments import SegmentedEpisode, segmented_episode
+from wpjax.planning.segments import SegmentedEpisode, hold_last, segmented_episode
 from wpjax.planning.tree import Array, rollout, take
 from wpjax.sim import Scene, SimState
 
@@ -143,21 +143,15 @@ def agent_episode(
         env, tracker, plan_fn, spec, start, runner_config, key, accept_fn, None, progress_fn
     )
     poses, pusher = _replay(scene, start.sim, log.actions)
-    steps = log.num_steps
-    last = jnp.maximum(steps - 1, 0)
     poses0, pusher0 = scene.poses(start.sim), scene.pusher(start.sim)
-
-    def hold(buf: Array, initial: Array) -> Array:
-        fill = jnp.where(steps > 0, buf[last], initial)
-        return jnp.where(log.valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
 
     first = take(log.plans, 0)
     planned = jnp.where(first.valid[:, None], first.actions, 0.0)  # the plan as searched
     open_loop, open_pusher = _replay(scene, start.sim, planned)
     return AgentEpisode(
         log=log,
-        poses=hold(poses, poses0),
-        pusher=hold(pusher, pusher0),
+        poses=hold_last(poses, poses0, log.num_steps),
+        pusher=hold_last(pusher, pusher0, log.num_steps),
         initial_poses=poses0,
         first_plan=first,
         open_loop_poses=open_loop,

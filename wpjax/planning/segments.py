@@ -81,6 +81,14 @@ def refuse_unless(plan: Plan, use: Array) -> Plan:
     )
 
 
+def hold_last(buf: Array, initial: Array, steps: Array) -> Array:
+    """``buf [S, ...]`` with entries from ``steps`` on replaced by entry ``steps − 1`` (by
+    ``initial`` when ``steps = 0``): a log whose world rests after its last step."""
+    valid = jnp.arange(buf.shape[0]) < steps
+    fill = jnp.where(steps > 0, buf[jnp.maximum(steps - 1, 0)], initial)
+    return jnp.where(valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
+
+
 def _zeros(spec: PyTree) -> PyTree:
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), spec)
 
@@ -197,15 +205,9 @@ def segmented_episode(
     c = lax.while_loop(cond, body, carry0)
     steps = jnp.minimum(c["steps"], s_max)
     valid = jnp.arange(s_max) < steps
-    last = jnp.maximum(steps - 1, 0)
-
-    def hold(buf: Array, initial: Array) -> Array:  # repeat the last valid entry
-        fill = jnp.where(steps > 0, buf[last], initial)
-        return jnp.where(valid.reshape((-1,) + (1,) * (buf.ndim - 1)), buf, fill[None])
-
     return SegmentedEpisode(
         actions=c["actions"],
-        observations=jax.tree.map(hold, c["observations"], obs0),
+        observations=jax.tree.map(lambda b, x: hold_last(b, x, steps), c["observations"], obs0),
         plan_id=c["plan_id"],
         valid=valid,
         initial_observation=obs0,
@@ -221,4 +223,4 @@ def segmented_episode(
     )
 
 
-__all__ = ["SegmentedEpisode", "refuse_unless", "segmented_episode"]
+__all__ = ["SegmentedEpisode", "hold_last", "refuse_unless", "segmented_episode"]
