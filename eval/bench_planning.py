@@ -1,0 +1,182 @@
+r"""Speed of planning in the learned world model: a batch of MCTS plans, and one MPC update.
+
+    python eval/bench_planning.py                               # the committed run (GPU)
+    python eval/bench_planning.py --tiny --out runs/bench_planning_tiny.json   # a CPU check
+
+Models: the shipped push-T world model, play prior and pose tracker (geometric reward;
+``--world-model``, ``--prior``, ``--tracker``). Problems: ``--batch`` random push-T starts
+(``scene.reset`` of ``split(PRNGKey(--seed), B)``) after 8 steps of the play policy, which fill
+the world model's history. Rows:
+
+- ``mcts``: one batched, jitted MCTS search per problem at the table's budget
+  (:data:`wpjax.agent.tasks.AGENT_BUDGETS`, or the budget flags); ``wall_s`` for the whole
+  batch and per problem. ``outside_world_model_frac`` is the share of that time spent outside
+  world-model calls, measured by running the identical search with the world model's step
+  replaced by a stand-in of the same shapes that does no work (it repeats the last frame):
+  ``wall(stand-in) / wall(real)``. Target (issue 7): 100 plans in ≤ 5 minutes.
+- ``mpc``: one CEM-MPC control update (``--mpc-samples`` 16 candidates × ``--mpc-iterations``
+  10 here, a 4-step window; the other budgets are the table's) in the world model, for one
+  problem and for the batch. Target: ≤ 50 ms for one.
+
+Each timing is the best of ``--repeats`` runs after a compile (reported as ``compile_s``).
+Output: ``eval/results/bench_planning.json`` (DESIGN §5 shape) and a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+from wpjax import agent as ag  # noqa: E402
+from wpjax.agent.plan import CKPT, warm_start  # noqa: E402
+from wpjax.agent.tasks import AGENT_BUDGETS, TINY_AGENT_BUDGETS, geometric_method  # noqa: E402
+from wpjax.planning import CEMConfig, plan, track  # noqa: E402
+from wpjax.planning.oracle_settings import (  # noqa: E402
+    add_budget_flags,
+    budgets_from_args,
+    planner_configs,
+)
+from wpjax.results import write_results  # noqa: E402
+from wpjax.sim import make_scene  # noqa: E402
+from wpjax.world_model import WorldModelState  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH_BUDGETS = dataclasses.replace(AGENT_BUDGETS, mpc_samples=16, mpc_zero_mean=0,
+                                    mpc_iterations=10)  # the issue's MPC update: 16 × 10
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python eval/bench_planning.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--world-model", type=Path, default=CKPT / "world_model_push_t")
+    p.add_argument("--prior", type=Path, default=CKPT / "prior_push_t")
+    p.add_argument("--tracker", type=Path, default=CKPT / "tracker_push_t")
+    p.add_argument("--batch", type=int, default=None, help="problems (default 100, tiny 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 3, tiny 1)")
+    p.add_argument("--tiny", action="store_true", help="CPU-check sizes")
+    p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
+    add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
+    args = p.parse_args(argv)
+    args.batch = args.batch or (2 if args.tiny else 100)
+    args.repeats = args.repeats or (1 if args.tiny else 3)
+    if min(args.batch, args.repeats) < 1:
+        p.error("--batch and --repeats must be >= 1")
+    args.budgets = budgets_from_args(args, args.tiny, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
+    return args
+
+
+def timed(fn, *xs, repeats: int) -> tuple[float, float]:
+    """``(compile + first run s, best of repeats s)``."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*xs))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*xs))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def stand_in(agent: ag.Agent) -> ag.Agent:
+    """The same agent with a world model whose step does no work (repeats the last frame)."""
+    wm = agent.world_model
+
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class NullModel:
+        config: object = wm.config
+
+        @property
+        def history(self) -> int:
+            return wm.history
+
+        def step(self, params, state, action, key):
+            del params, key
+            frame = state.frames[-1]
+            actions = jnp.concatenate([state.actions[1:], action[None].astype(jnp.float32)])
+            frames = jnp.concatenate([state.frames[1:], frame[None]])
+            return WorldModelState(frames=frames, actions=actions), frame
+
+    return ag.Agent(NullModel(), agent.prior, agent.value_fn, agent.config)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+    from wpjax.rewards import GeometricRewardConfig, load_tracker
+
+    wm, wm_params = wm_lib.load(args.world_model)
+    prior, prior_params = prior_lib.load(args.prior)
+    tracker, t_params = load_tracker(args.tracker)
+    scene = make_scene("push_t", resolution=int(tracker.image_shape[0]))
+    limit = float(scene.action_limit)
+    method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
+    agent = ag.Agent(wm, prior, method.value_fn, ag.AgentConfig(action_limit=limit))
+    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=t_params)
+    mcts, _ = planner_configs(args.budgets, limit)
+    b = args.batch
+    print(f"bench_planning: {b} problems on {jax.devices()[0].platform}; {mcts}", flush=True)
+
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), b)
+    warm = jax.jit(jax.vmap(lambda k: warm_start(scene, scene.reset(k), 8, k, wm.history)))
+    sims, frames, actions = warm(keys)
+    roots = jax.vmap(lambda f, a: agent.initial_state(params, f, a, scene.goal))(frames, actions)
+
+    def search_fn(a: ag.Agent):
+        def one(root, key):
+            return plan(a.planning_problem(params, root), mcts, key).length
+        return jax.jit(jax.vmap(one))
+
+    rows = []
+    pkeys = jax.random.split(jax.random.PRNGKey(1), b)
+    c_full, t_full = timed(search_fn(agent), roots, pkeys, repeats=args.repeats)
+    c_null, t_null = timed(search_fn(stand_in(agent)), roots, pkeys, repeats=args.repeats)
+    rows.append(dict(what="mcts", batch=b, wall_s=t_full, wall_s_per_problem=t_full / b,
+                     compile_s=c_full - t_full, stand_in_wall_s=t_null,
+                     outside_world_model_frac=t_null / t_full,
+                     expansions=mcts.num_expansions, children=mcts.num_children,
+                     sim_rollouts=mcts.num_sim_rollouts, sim_horizon=mcts.sim_horizon,
+                     chunk=agent.chunk, target_s_for_100=300.0,
+                     meets_target=bool(t_full / b * 100 <= 300.0)))  # fmt: skip
+    print(f"  mcts: {t_full:.2f} s for {b} ({t_full / b:.3f} s each), outside the world model "
+          f"{100 * t_null / t_full:.0f}%", flush=True)
+
+    bu = args.budgets
+    cem = CEMConfig(window=bu.mpc_window, num_knots=bu.mpc_knots, num_samples=bu.mpc_samples,
+                    num_zero_mean=bu.mpc_zero_mean, num_elites=bu.mpc_elites,
+                    num_iterations=bu.mpc_iterations, sigma_init=bu.mpc_sigma,
+                    sigma_min=bu.mpc_sigma_min, action_limit=limit)  # fmt: skip
+    tp = agent.tracking_problem(params)
+    w = cem.window  # reference: the last frame repeated (what a resting plan would show)
+    frame_spec = ag.AgentFrame(image=jnp.repeat(frames[:, -1:], w, axis=1),
+                               value=jnp.zeros((b, w)), prev_value=jnp.zeros((b, w)))  # fmt: skip
+    nominal = jnp.zeros((b, w, 2))
+
+    def mpc(root, nom, ref, key):
+        return track(tp, root, nom, ref, cem, key).actions
+
+    for n in sorted({1, b}):
+        sub = jax.tree.map(lambda x, n=n: x[:n], (roots, nominal, frame_spec, pkeys))
+        c, t = timed(jax.jit(jax.vmap(mpc)), *sub, repeats=args.repeats)
+        rows.append(dict(what="mpc", batch=n, wall_s=t, ms_per_update=1000 * t,
+                         compile_s=c - t, samples=cem.num_samples + cem.num_zero_mean,
+                         iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
+                         meets_target=bool(1000 * t <= 50.0) if n == 1 else None))  # fmt: skip
+        print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)
+    write_results(args.out, rows, extra=dict(budgets=dataclasses.asdict(args.budgets)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
