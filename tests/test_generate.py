@@ -4,23 +4,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tiny_play
 from PIL import Image
+from tiny_play import ENVS, SEED, STEPS
 
 from wpjax.data import load_dataset
 from wpjax.data import view as view_mod
 from wpjax.data.generate import generate_play
 from wpjax.sim import make_scene
 
-STEPS, ENVS = 12, 2
-HOURS = STEPS * ENVS * 0.18 / 3600.0
-
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("play")
-    path = generate_play("push_t", root / "play", hours=HOURS, seed=3, envs=ENVS, chunk=5,
-                         scene_overrides={"resolution": 16}, progress=False)
-    return load_dataset(path)
+def dataset(play_push_t16):
+    """The session's shared play dataset (generated in one chunk per episode)."""
+    return load_dataset(play_push_t16)
 
 
 def test_layout_and_metadata(dataset):
@@ -28,7 +25,7 @@ def test_layout_and_metadata(dataset):
     assert dataset["frames"].shape == (ENVS * STEPS, 16, 16, 3)
     assert dataset["actions"].dtype == np.float32
     md = dataset.metadata
-    assert md["scene"] == "push_t" and md["seed"] == 3 and md["resolution"] == 16
+    assert md["scene"] == "push_t" and md["seed"] == SEED and md["resolution"] == 16
     assert abs(md["dt"] - 0.18) < 1e-9
     a = np.asarray(dataset["actions"])
     assert np.abs(a).max() <= md["action_limit"] + 1e-6
@@ -49,8 +46,8 @@ def test_stored_state_restores_exactly(dataset):
 
 
 def test_chunk_size_does_not_change_data(dataset, tmp_path):
-    other = generate_play("push_t", tmp_path / "b", hours=HOURS, seed=3, envs=ENVS, chunk=12,
-                          scene_overrides={"resolution": 16}, progress=False)
+    # chunks of 5: four full ones and a short last one, against one chunk per episode
+    other = tiny_play.generate(tmp_path / "b", chunk=5)
     b = load_dataset(other)
     np.testing.assert_array_equal(b["frames"], dataset["frames"])
     np.testing.assert_allclose(b["qpos"], dataset["qpos"], atol=1e-6)
@@ -60,7 +57,7 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="positive"):
         generate_play("push_t", tmp_path / "x", hours=0.0)
     with pytest.raises(ValueError, match="unknown scene option"):
-        generate_play("push_t", tmp_path / "x", hours=HOURS, scene_overrides={"res": 16})
+        generate_play("push_t", tmp_path / "x", hours=tiny_play.HOURS, scene_overrides={"res": 16})
     assert not (tmp_path / "x").exists()
 
 

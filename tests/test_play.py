@@ -11,8 +11,8 @@ from wpjax.sim import make_scene
 from wpjax.sim.play import PlayConfig, init_play_state, play_step
 
 
-@functools.cache
-def play_rollout(name, batch=2, steps=80, seed=0):
+def play_program(name, batch=2, steps=80):
+    """A fresh scene and the jitted play rollout: ``run(key)`` -> poses, contacts, actions."""
     sc = make_scene(name, resolution=16)
     cfg = PlayConfig()
 
@@ -31,6 +31,12 @@ def play_rollout(name, batch=2, steps=80, seed=0):
 
         return jax.vmap(one)(jax.random.split(key, batch))
 
+    return sc, run
+
+
+@functools.cache
+def play_rollout(name, batch=2, steps=80, seed=0):
+    sc, run = play_program(name, batch, steps)
     return sc, [np.asarray(x) for x in run(jax.random.PRNGKey(seed))]
 
 
@@ -48,10 +54,18 @@ def test_play_is_smooth_purposeful_and_bounded():
 
 
 def test_play_is_deterministic_per_key():
-    a = play_rollout("push_cubes", steps=20)[1][2]
-    play_rollout.cache_clear()
-    b = play_rollout("push_cubes", steps=20)[1][2]
-    np.testing.assert_array_equal(a, b)
+    """A fresh scene and trace lower to the very same program (so nothing but the key feeds
+    the randomness), and that program, compiled once, repeats itself for a key."""
+    sc, run = play_program("push_cubes", steps=20)
+    key = jax.random.PRNGKey(0)
+    lowered = run.lower(key)
+    _, fresh = play_program("push_cubes", steps=20)
+    assert fresh.lower(key).as_text() == lowered.as_text()
+    compiled = lowered.compile()
+    a = np.asarray(compiled(key)[2])
+    np.testing.assert_array_equal(a, np.asarray(compiled(key)[2]))
+    assert not np.allclose(a, np.asarray(compiled(jax.random.PRNGKey(1))[2]))
+    assert a.shape == (2, 20, 2) and np.abs(a).max() <= sc.action_limit + 1e-6
 
 
 def test_play_statistics_on_known_tracks():

@@ -14,13 +14,11 @@ from wpjax import config as C
 from wpjax import prior as prior_lib
 from wpjax import train_loop as tl
 from wpjax.data import DatasetError, sample_windows
-from wpjax.data.generate import generate_play
 from wpjax.diffusion import num_network_calls
 from wpjax.world_model import init_state
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = str(ROOT / "configs" / "prior_tiny.py")
-STEPS = 24  # per episode; 2 episodes: one trained on, one held out
 H = 16
 CFG = C.load_config(TINY).model  # history 2, action history 1, chunk 4
 LIMIT = CFG.action_limit
@@ -110,28 +108,26 @@ def test_push_t_config_matches_the_contract():
 
 
 def test_a_few_train_steps_reduce_the_loss():
-    """Synthetic play: the chunk repeats the last action, whose sign is drawn in the frame."""
-    prior, params = prior_lib.ActionPrior.create(CFG, jax.random.key(1, impl="unsafe_rbg"))
+    """Synthetic play: the chunk repeats the last action, whose sign is drawn in the frame.
+    (The training script's compiled programs for the tiny config, shared with the CLI tests.)"""
+    cfg = C.load_config(TINY)
+    prog = script.build(CFG, cfg.optim, 0, cfg.train.seed, tuple(jax.local_devices()))
     rng = np.random.default_rng(0)
-    b, t = 16, 1 + CFG.net.chunk
+    b, t = cfg.train.batch_size, 1 + CFG.net.chunk
     v = rng.uniform(-LIMIT, LIMIT, (b, 1, 2)).astype(np.float32)
     actions = np.repeat(v, t, axis=1)  # [B, 5, 2]
     frames = np.where(v[:, :, None, None, :1] > 0, 255, 0).astype(np.uint8)
     frames = np.broadcast_to(frames, (b, 2, H, H, 3)).copy()
-    batch = {"frames": frames, "actions": actions}
-    opt, sched = tl.make_optimizer(tl.OptimConfig(lr=1e-2, warmup_steps=0), 40)
-    mesh = tl.data_mesh(jax.devices()[:1])
-    state = tl.init_state(jax.tree.map(jnp.copy, params), opt, mesh, 0)
-    step = tl.make_train_step(prior.loss, opt, sched, mesh, 0)
-    loss = jax.jit(prior.loss)
+    batch = tl.shard_batch({"frames": frames, "actions": actions}, prog.mesh)
+    state = tl.init_state(jax.tree.map(jnp.copy, prog.params), prog.optimizer, prog.mesh, 0)
     keys = [jax.random.key(100 + i) for i in range(4)]
-    before = np.mean([loss(params, batch, k) for k in keys])
+    before = np.mean([prog.eval_step(state.params, batch, k) for k in keys])
     p, o = state.params, state.opt_state
     for i in range(40):
-        p, o, _ = step(p, o, tl.shard_batch(batch, mesh), np.int32(i))
-    after = np.mean([loss(p, batch, k) for k in keys])
+        p, o, _ = prog.train_step(p, o, batch, np.int32(i))
+    after = np.mean([prog.eval_step(p, batch, k) for k in keys])
     print(f"loss {before:.4f} -> {after:.4f}")
-    assert after < 0.75 * before  # (0.56 × measured)
+    assert after < 0.75 * before  # (measured: 0.52 × before)
 
 
 def test_sample_windows_lengths_reads_a_prefix():
@@ -152,12 +148,8 @@ def test_sample_windows_lengths_reads_a_prefix():
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    path = tmp_path_factory.mktemp("play") / "push_t"
-    hours = STEPS * 2 * 0.18 / 3600
-    generate_play("push_t", path, hours=hours, envs=2, chunk=STEPS,
-                  scene_overrides={"resolution": H}, progress=False)  # fmt: skip
-    return str(path)
+def data(play_push_t16):
+    return play_push_t16  # tiny_play.py: 2 episodes (one trained on, one held out), 16×16
 
 
 def run(data, out, *overrides, resume=False):

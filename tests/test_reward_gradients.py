@@ -5,7 +5,9 @@ A tiny random world model rolls out two steps from a fixed history with
 tiny encoder, progress on a tiny progress model) scores the generated frames; ``jax.grad`` of
 the summed reward with respect to the actions must be finite, non-zero, and agree with central
 finite differences (``quantization="none"``: a smooth function of the actions). The
-straight-through rollout must reproduce :meth:`WorldModel.rollout`'s frames.
+straight-through rollout must reproduce :meth:`WorldModel.rollout`'s frames and pass finite,
+non-zero gradients to the actions (checked once, on a fixed linear function of its frames:
+the straight-through estimator is the world model's, whatever scores the frames).
 """
 
 import dataclasses
@@ -83,10 +85,19 @@ REWARDS = {"geometric": tracker_reward, "latent": latent, "progress": progress}
 def test_straight_through_rollout_matches_rollout(world):
     wm, params, state, actions = world
     _, frames = jax.jit(wm.rollout)(params, state, actions, jax.random.key(1))
-    x = jax.jit(wm.rollout_float)(params, state, actions, jax.random.key(1))
+    w = jnp.asarray(np.random.default_rng(8).normal(size=(T, H, H, 3)), jnp.float32)
+
+    def linear(a):  # a fixed linear function of the frames (default: straight-through)
+        x = wm.rollout_float(params, state, a, jax.random.key(1))
+        return jnp.vdot(w, x), x
+
+    (_, x), g_st = jax.jit(jax.value_and_grad(linear, has_aux=True))(actions)  # one program
     assert x.dtype == jnp.float32 and x.shape == (T, H, H, 3)
     diff = np.abs(np.asarray(wm_lib.float_to_frames(x), np.int32) - np.asarray(frames, np.int32))
     assert diff.max() <= 1 and (diff > 0).mean() < 0.01  # rare rounding flips between programs
+    # gradients pass through the quantisation to the actions
+    assert g_st.shape == actions.shape and np.isfinite(g_st).all()
+    assert float(jnp.abs(g_st).max()) > 0.0
     with pytest.raises(ValueError, match="quantization"):
         wm.rollout_float(params, state, actions, jax.random.key(1), quantization="round")
     with pytest.raises(ValueError, match="actions must be"):
@@ -99,19 +110,19 @@ def test_reward_gradient_through_rollout_matches_finite_differences(world, name)
     reward = REWARDS[name]()
     weights = jnp.asarray([1.0, -0.7])
 
-    def total(a, quantization):
-        x = wm.rollout_float(params, state, a, jax.random.key(1), quantization=quantization)
+    def smooth(a):
+        x = wm.rollout_float(params, state, a, jax.random.key(1), quantization="none")
         return jnp.dot(weights, reward(x, a))
 
-    smooth = jax.jit(lambda a: total(a, "none"))
-    g = jax.jit(jax.grad(smooth))(actions)
-    g_st = jax.jit(jax.grad(lambda a: total(a, "straight_through")))(actions)
-    assert np.isfinite(g).all() and np.isfinite(g_st).all()
+    value_and_grad = jax.jit(jax.value_and_grad(smooth))  # one program for values and gradient
+    value, g = value_and_grad(actions)
+    assert np.isfinite(float(value)) and np.isfinite(g).all()
     assert float(jnp.abs(g).max()) > 0.0
     rng = np.random.default_rng(7)
     for _ in range(2):  # directional derivatives along random directions
         d = jnp.asarray(rng.normal(size=actions.shape), jnp.float32)
         d = d / jnp.linalg.norm(d)
         eps = 1e-3
-        fd = (float(smooth(actions + eps * d)) - float(smooth(actions - eps * d))) / (2 * eps)
+        up, down = (float(value_and_grad(actions + sign * eps * d)[0]) for sign in (1, -1))
+        fd = (up - down) / (2 * eps)
         assert float(jnp.vdot(g, d)) == pytest.approx(fd, rel=0.05, abs=1e-4)

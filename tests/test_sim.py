@@ -99,25 +99,32 @@ def test_pushing_one_cube_moves_another():
 
 
 @functools.cache
-def random_pushing(name, steps=40, batch=4):
-    """Drive the pusher with full-speed random actions, switching every 4 steps."""
+def _batch_stepper(name):
+    """Jitted: a batch of states driven by ``actions [steps, batch, 2]`` (one compile per scene
+    and shape: the random-pushing and the batching checks share it)."""
     sc = scene(name)
 
     @jax.jit
-    def run(key):
-        k0, k1 = jax.random.split(key)
-        s0 = jax.vmap(sc.reset)(jax.random.split(k0, batch))
-        acts = jax.random.uniform(k1, (steps // 4, batch, 2), minval=-1, maxval=1)
-        acts = jnp.repeat(acts, 4, axis=0) * sc.action_limit
-
+    def run(s0, actions):
         def body(s, a):
             s = jax.vmap(sc.step)(s, a)
             return s, (jax.vmap(sc.poses)(s), s)
 
-        _, (poses, states) = jax.lax.scan(body, s0, acts)
+        _, (poses, states) = jax.lax.scan(body, s0, actions)
         return poses, states
 
-    return run(jax.random.PRNGKey(1))
+    return run
+
+
+@functools.cache
+def random_pushing(name, steps=40, batch=4):
+    """Drive the pusher with full-speed random actions, switching every 4 steps."""
+    sc = scene(name)
+    k0, k1 = jax.random.split(jax.random.PRNGKey(1))
+    s0 = jax.jit(jax.vmap(sc.reset))(jax.random.split(k0, batch))
+    acts = jax.random.uniform(k1, (steps // 4, batch, 2), minval=-1, maxval=1)
+    acts = jnp.repeat(acts, 4, axis=0) * sc.action_limit
+    return _batch_stepper(name)(s0, acts)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -167,10 +174,13 @@ def test_step_is_deterministic_and_batchable(name):
     s1, s2 = stepper(name, 1)(s, a), stepper(name, 1)(s, a)
     np.testing.assert_array_equal(s1.qpos, s2.qpos)
     np.testing.assert_array_equal(s1.qvel, s2.qvel)
-    # A batch of identical states steps to identical results.
-    batch = jax.tree.map(lambda x: jnp.stack([x, x, x]), s)
-    out = jax.jit(jax.vmap(sc.step))(batch, jnp.stack([a, a, a]))
-    np.testing.assert_array_equal(out.qpos[0], out.qpos[2])
+    # A batch of identical states steps to identical results (the vmapped, scanned program of
+    # the random-pushing checks; its first step).
+    batch = jax.tree.map(lambda x: jnp.stack([x] * 4), s)
+    _, states = _batch_stepper(name)(batch, jnp.broadcast_to(a, (40, 4, 2)))
+    out = jax.tree.map(lambda x: x[0], states)
+    np.testing.assert_array_equal(out.qpos[0], out.qpos[3])
+    np.testing.assert_array_equal(out.qvel[0], out.qvel[3])
     np.testing.assert_allclose(out.qpos[0], s1.qpos, atol=1e-6)
 
 

@@ -16,12 +16,10 @@ from PIL import Image
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax.data import DatasetError
-from wpjax.data.generate import generate_play
 from wpjax.world_model import WorldModel
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = str(ROOT / "configs" / "world_model_tiny.py")
-STEPS = 24  # per episode; 2 episodes: one trained on, one held out
 
 
 def load_script():
@@ -37,12 +35,8 @@ script = load_script()
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    path = tmp_path_factory.mktemp("play") / "push_t"
-    hours = STEPS * 2 * 0.18 / 3600
-    generate_play("push_t", path, hours=hours, envs=2, chunk=STEPS,
-                  scene_overrides={"resolution": 16}, progress=False)  # fmt: skip
-    return str(path)
+def data(play_push_t16):
+    return play_push_t16  # tiny_play.py: 2 episodes (one trained on, one held out), 16×16
 
 
 def run(data, out, *overrides, resume=False):
