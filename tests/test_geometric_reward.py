@@ -83,8 +83,8 @@ def test_reward_on_frames_shapes_goal_frame_jit_and_vmap(tiny):
     r_frame = jax.jit(reward)(params, frames, actions, frames[2])
     assert float(r_frame[2]) == pytest.approx(0.0, abs=1e-5)
     assert int(jnp.argmax(r_frame)) == 2
-    # vmap over a batch of trajectories.
-    rb = jax.vmap(reward, in_axes=(None, 0, 0, None))(
+    # vmap over a batch of trajectories (jitted: one program, not op by op).
+    rb = jax.jit(jax.vmap(reward, in_axes=(None, 0, 0, None)))(
         params, jnp.stack([frames, frames[::-1]]), jnp.zeros((2, 4, 2)), goal)
     np.testing.assert_allclose(rb[0], r, rtol=1e-5)
     np.testing.assert_allclose(rb[1], r[::-1], rtol=1e-5)
@@ -103,12 +103,16 @@ def test_gradients_are_finite_and_match_finite_differences(tiny):
     def total(x, a):
         return jnp.sum(w * reward(params, x, a, goal))
 
-    gx, ga = jax.jit(jax.grad(total, argnums=(0, 1)))(x, actions)
+    value_and_grad = jax.jit(jax.value_and_grad(total, argnums=(0, 1)))  # values and gradient
+    _, (gx, ga) = value_and_grad(x, actions)
     assert bool(jnp.all(jnp.isfinite(gx))) and bool(jnp.all(jnp.isfinite(ga)))
     assert float(jnp.abs(gx).max()) > 0.0
     np.testing.assert_allclose(ga, -w[:, None] * 2 * CFG.action_weight * actions /
                                CFG.action_limit**2, rtol=1e-5)
-    f = jax.jit(total)
+
+    def f(x, a):
+        return value_and_grad(x, a)[0]
+
     rng = np.random.default_rng(2)
     for _ in range(3):  # directional derivatives along random directions
         v = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
@@ -118,5 +122,5 @@ def test_gradients_are_finite_and_match_finite_differences(tiny):
         assert float(jnp.vdot(gx, v)) == pytest.approx(fd, rel=0.05, abs=1e-3)
     # Also at the goal itself (softened norms: a finite, zero gradient of the pose term).
     at_goal = tracker.poses(params, x[:1])[0]
-    g0 = jax.grad(lambda x: reward(params, x, jnp.zeros((1, 2)), at_goal)[0])(x[:1])
+    g0 = jax.jit(jax.grad(lambda x: reward(params, x, jnp.zeros((1, 2)), at_goal)[0]))(x[:1])
     assert bool(jnp.all(jnp.isfinite(g0))) and float(jnp.abs(g0).max()) < 1e-3

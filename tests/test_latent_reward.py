@@ -1,7 +1,6 @@
 """The latent-distance reward: distances, goal forms, masking, gradients, and the monotonicity
 evaluation's pieces, on tiny random encoders and rendered push-T frames."""
 
-import functools
 import importlib.util
 from pathlib import Path
 
@@ -39,19 +38,14 @@ def scene32():
     return make_scene("push_t", resolution=32)
 
 
-@functools.cache
-def _renderer(scene):
-    """One jitted renderer per scene (compiled once per batch size, shared by the tests)."""
+def render(scene, poses, pushers):
+    """uint8 frames and visible masks of T poses ``[N, 3]`` with pushers ``[N, 2]``."""
     def one(p, q):
         state = scene.state_from_poses(p[None], q)
         return scene.render(state), scene.masks(state)
 
-    return jax.jit(jax.vmap(one))
-
-
-def render(scene, poses, pushers):
-    """uint8 frames and visible masks of T poses ``[N, 3]`` with pushers ``[N, 2]``."""
-    return _renderer(scene)(jnp.asarray(poses, jnp.float32), jnp.asarray(pushers, jnp.float32))
+    return jax.jit(jax.vmap(one))(jnp.asarray(poses, jnp.float32), jnp.asarray(pushers,
+                                                                               jnp.float32))
 
 
 @pytest.fixture(scope="module")
@@ -165,12 +159,11 @@ def _fd_check(f, x, key, h=1e-2, rtol=3e-2):
     """Directional derivative of f at x along a random direction: jax.grad vs central FD."""
     v = jax.random.normal(key, x.shape)
     v = v / jnp.max(jnp.abs(v))
-    value_and_grad = jax.jit(jax.value_and_grad(f))  # one program for the values and gradient
-    _, g = value_and_grad(x)
+    g = jax.jit(jax.grad(f))(x)
     assert bool(jnp.all(jnp.isfinite(g)))
     analytic = float(jnp.sum(g * v))
-    up, down = value_and_grad(x + h * v)[0], value_and_grad(x - h * v)[0]
-    numeric = float((up - down) / (2 * h))
+    fj = jax.jit(f)
+    numeric = float((fj(x + h * v) - fj(x - h * v)) / (2 * h))
     assert analytic == pytest.approx(numeric, rel=rtol, abs=1e-4)
 
 

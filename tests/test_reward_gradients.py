@@ -2,12 +2,12 @@
 
 A tiny random world model rolls out two steps from a fixed history with
 :meth:`WorldModel.rollout_float`; each reward (geometric on a tiny tracker, latent distance on a
-tiny encoder, progress on a tiny progress model) scores the generated frames; ``jax.grad`` of
-the summed reward with respect to the actions must be finite, non-zero, and agree with central
-finite differences (``quantization="none"``: a smooth function of the actions). The
-straight-through rollout must reproduce :meth:`WorldModel.rollout`'s frames and pass finite,
-non-zero gradients to the actions (checked once, on a fixed linear function of its frames:
-the straight-through estimator is the world model's, whatever scores the frames).
+tiny encoder, progress on a tiny progress model; the last two with ``-m slow``) scores the
+generated frames; ``jax.grad`` of the summed reward with respect to the actions must be finite,
+non-zero, and agree with central finite differences (``quantization="none"``: a smooth function
+of the actions). The straight-through rollout must reproduce :meth:`WorldModel.rollout`'s frames
+and pass finite, non-zero gradients to the actions (checked once, on a fixed linear function of
+its frames: the straight-through estimator is the world model's, whatever scores the frames).
 """
 
 import dataclasses
@@ -104,7 +104,14 @@ def test_straight_through_rollout_matches_rollout(world):
         wm.rollout_float(params, state, actions[:, :1], jax.random.key(1))
 
 
-@pytest.mark.parametrize("name", sorted(REWARDS))
+# Each reward's own gradient is checked against finite differences in its module (test_geometric_
+# reward, test_latent_reward, test_progress_reward); through the rollout, one reward in the default
+# run checks the composition, the other two run with ``-m slow`` (~12 s of compiling each).
+@pytest.mark.parametrize("name", [
+    "geometric",
+    pytest.param("latent", marks=pytest.mark.slow),
+    pytest.param("progress", marks=pytest.mark.slow),
+])  # fmt: skip
 def test_reward_gradient_through_rollout_matches_finite_differences(world, name):
     wm, params, state, actions = world
     reward = REWARDS[name]()

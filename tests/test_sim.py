@@ -116,13 +116,24 @@ def _batch_stepper(name):
     return run
 
 
+PUSH_KEY, RESET_KEY = jax.random.split(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+
+
+@functools.cache
+def resets(name):
+    """One jitted, vmapped reset per scene: 4 starts for the random pushing (keys from
+    ``PUSH_KEY[0]``), then 32 for the reset checks (keys from ``RESET_KEY``)."""
+    sc = scene(name)
+    keys = jnp.concatenate([jax.random.split(PUSH_KEY[0], 4), jax.random.split(RESET_KEY, 32)])
+    return jax.jit(jax.vmap(sc.reset))(keys)
+
+
 @functools.cache
 def random_pushing(name, steps=40, batch=4):
     """Drive the pusher with full-speed random actions, switching every 4 steps."""
     sc = scene(name)
-    k0, k1 = jax.random.split(jax.random.PRNGKey(1))
-    s0 = jax.jit(jax.vmap(sc.reset))(jax.random.split(k0, batch))
-    acts = jax.random.uniform(k1, (steps // 4, batch, 2), minval=-1, maxval=1)
+    s0 = jax.tree.map(lambda x: x[:batch], resets(name))
+    acts = jax.random.uniform(PUSH_KEY[1], (steps // 4, batch, 2), minval=-1, maxval=1)
     acts = jnp.repeat(acts, 4, axis=0) * sc.action_limit
     return _batch_stepper(name)(s0, acts)
 
@@ -187,7 +198,7 @@ def test_step_is_deterministic_and_batchable(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_reset_is_valid(name):
     sc = scene(name)
-    states = jax.jit(jax.vmap(sc.reset))(jax.random.split(jax.random.PRNGKey(2), 32))
+    states = jax.tree.map(lambda x: x[4:], resets(name))  # 32 starts
     poses = jax.vmap(sc.poses)(states)
     pusher = jax.vmap(sc.pusher)(states)
     assert np.abs(np.asarray(pusher)).max() < sc.config.board_half - sc.config.pusher_radius

@@ -16,7 +16,6 @@ from wpjax import train_loop as tl
 from wpjax.rewards.tracker import (
     Tracker,
     TrackerConfig,
-    TrackerLossConfig,
     decode_outputs,
     encode_poses,
     load_tracker,
@@ -33,7 +32,6 @@ from wpjax.rewards.tracker_data import (
     poses_valid,
     pusher_clearance,
     synthetic_batch,
-    synthetic_loss,
     tracker_scene,
 )
 from wpjax.segment import t_pose_from_frame
@@ -192,23 +190,6 @@ def test_poses_shapes_and_errors():
         TrackerConfig(scene="push_chain")
 
 
-def test_a_few_training_steps_reduce_the_loss():
-    tracker, params = tiny()
-    loss_fn = synthetic_loss(tracker, DATA, TrackerLossConfig())
-    optimizer, schedule = tl.make_optimizer(tl.OptimConfig(lr=1e-2, warmup_steps=1), 30)
-    mesh = tl.data_mesh()
-    state = tl.init_state(params, optimizer, mesh, 0)
-    step = tl.make_train_step(loss_fn, optimizer, schedule, mesh, 0)
-    batch = tl.shard_batch({"seed": np.arange(8, dtype=np.uint32)}, mesh)  # one fixed batch
-    p, o = state.params, state.opt_state
-    losses = []
-    for i in range(30):
-        p, o, m = step(p, o, batch, np.int32(i))
-        losses.append(float(m["loss"]))
-    first, last = losses[0], float(jax.jit(loss_fn)(p, batch, jax.random.key(0)))
-    assert np.isfinite(last) and last < 0.6 * first
-
-
 def load_script():
     spec = importlib.util.spec_from_file_location("train_tracker", ROOT / "train" / "tracker.py")
     module = importlib.util.module_from_spec(spec)
@@ -216,8 +197,27 @@ def load_script():
     return module
 
 
+script = load_script()  # one module: its cached programs are shared by the tests below
+
+
+def test_a_few_training_steps_reduce_the_loss():
+    """The training script's compiled programs for the tiny config (shared with the CLI test)."""
+    cfg = C.load_config(TINY)
+    _, params, optimizer, mesh, step, _ = script.build(
+        cfg.model, cfg.data, cfg.loss, cfg.optim, 0, cfg.train.seed, tuple(jax.local_devices()))
+    state = tl.init_state(jax.tree.map(jnp.copy, params), optimizer, mesh, 0)
+    batch = tl.shard_batch({"seed": np.arange(cfg.train.batch_size, dtype=np.uint32)},
+                           mesh)  # one fixed batch  # fmt: skip
+    p, o = state.params, state.opt_state
+    losses = []
+    for i in range(40):
+        p, o, m = step(p, o, batch, np.int32(i))
+        losses.append(float(m["loss"]))  # the loss of the parameters before this update
+    first, last = losses[0], losses[-1]
+    assert np.isfinite(losses).all() and last < 0.6 * first  # (measured: 0.40 × first)
+
+
 def test_train_script_writes_a_loadable_run_and_resumes(tmp_path):
-    script = load_script()
     out = tmp_path / "run"
     assert script.main(["--config", TINY, "--out", str(out), "train.progress=false"]) == 0
     for name in ("config.json", "metrics.jsonl", "params/config.json"):

@@ -112,56 +112,55 @@ def test_resume_flag_needs_a_checkpoint(data, tmp_path):
 
 
 SHARDED = """
-import jax, jax.numpy as jnp, numpy as np, json, sys
-from wpjax import train_loop as tl, world_model as wm_lib
-from wpjax.nn import DenoiserConfig
+import importlib.util, sys
+import jax, numpy as np
+from wpjax import config as C, train_loop as tl
 assert jax.device_count() == 2, jax.devices()
-cfg = wm_lib.WorldModelConfig(denoiser=DenoiserConfig(history=2, levels=(8,), cond_dim=16))
-wm, params = wm_lib.WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
-rng = np.random.default_rng(0)
-batch = {"frames": rng.integers(0, 256, (4, 4, 8, 8, 3), dtype=np.uint8),
-         "actions": rng.standard_normal((4, 4, 2)).astype(np.float32)}
-opt, sched = tl.make_optimizer(tl.OptimConfig(lr=1e-3, warmup_steps=0), 10)
-out = {}
-for n in (1, 2):
-    mesh = tl.data_mesh(jax.devices()[:n])
-    state = tl.init_state(jax.tree.map(jnp.copy, params), opt, mesh, 0)
-    b = tl.shard_batch(batch, mesh)
-    assert len(b["frames"].sharding.device_set) == n
-    new, _, m = tl.make_train_step(wm.loss, opt, sched, mesh, 0)(
-        state.params, state.opt_state, b, np.int32(0))
-    assert all(len(x.sharding.device_set) == n for x in jax.tree.leaves(new))
-    out[n] = {"loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
-              "params": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(new)]}
-# the whole script, unchanged, on both devices (batch 4 = 2 per device)
-import importlib.util
 spec = importlib.util.spec_from_file_location("train_world_model", sys.argv[1])
 script = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(script)
 script.main(["--config", sys.argv[2], "--data", sys.argv[3], "--out", sys.argv[4],
              "train.steps=2", "train.progress=false"])
-json.dump(out, sys.stdout)
+# the programs it ran (the cached build): a data-parallel mesh over both devices
+cfg = C.load_config(sys.argv[2])
+steps = 2 if cfg.optim.schedule == "cosine" else 0
+prog = script.build(cfg.model, cfg.optim, steps, cfg.train.seed, tuple(jax.local_devices()))
+assert script.build.cache_info().hits == 1 and prog.mesh.devices.size == 2
+b = tl.shard_batch({"x": np.zeros((cfg.train.batch_size, 1), np.float32)}, prog.mesh)["x"]
+assert len(b.sharding.device_set) == 2  # batch 4 = 2 per device
+assert {s.data.shape for s in b.addressable_shards} == {(cfg.train.batch_size // 2, 1)}
 """
 
 
-def test_sharded_step_matches_one_device(data, tmp_path):
-    """Two virtual CPU devices (a subprocess, so the XLA flag applies): same loss, same update;
-    and the script runs unchanged on them."""
+def read_log(out):
+    return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_sharded_training_matches_one_device(data, tmp_path):
+    """The script, unchanged, on two virtual CPU devices (a subprocess, so the XLA flag applies):
+    the same losses, gradient norms and parameters as on one device, 2 steps each."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    run(data, one, "train.steps=2")  # in this process: one device (the programs above)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["XLA_FLAGS"] = (
         "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false "
-        "--xla_backend_optimization_level=0"  # compiles ~4x faster; numerics are unchanged
+        "--xla_backend_optimization_level=0"  # compiles ~4x faster; agrees within the tolerances
     )
-    script_path, out_dir = ROOT / "train" / "world_model.py", tmp_path / "run"
-    argv = [sys.executable, "-c", textwrap.dedent(SHARDED), script_path, TINY, data, out_dir]
+    script_path = ROOT / "train" / "world_model.py"
+    argv = [sys.executable, "-c", textwrap.dedent(SHARDED), script_path, TINY, data, two]
     proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.splitlines()[-1])
-    assert ck.Checkpointer(out_dir / "checkpoints").steps() == [2]
-    assert (out_dir / "samples" / "step_0000002.png").is_file()
-    one, two = out["1"], out["2"]
-    print(f"loss 1 device {one['loss']:.7f}, 2 devices {two['loss']:.7f}")
-    np.testing.assert_allclose(two["loss"], one["loss"], rtol=1e-5)
-    np.testing.assert_allclose(two["grad_norm"], one["grad_norm"], rtol=1e-4)
-    for x, y in zip(one["params"], two["params"], strict=True):
-        np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+    assert ck.Checkpointer(two / "checkpoints").steps() == [2]
+    assert (two / "samples" / "step_0000002.png").is_file()
+    log_one, log_two = read_log(one), read_log(two)
+    assert [r["step"] for r in log_two] == [1, 2] and "held_out_loss" in log_two[1]
+    for a, b in zip(log_one, log_two, strict=True):  # (logged to 6 significant digits)
+        print(f"step {a['step']}: loss 1 device {a['loss']}, 2 devices {b['loss']}")
+        np.testing.assert_allclose(b["loss"], a["loss"], rtol=1e-5)
+        np.testing.assert_allclose(b["grad_norm"], a["grad_norm"], rtol=1e-4)
+        if "held_out_loss" in a:
+            np.testing.assert_allclose(b["held_out_loss"], a["held_out_loss"], rtol=1e-5)
+    assert log_one[1]["lr"] > 0  # the second step updates the parameters
+    for x, y in zip(jax.tree.leaves(final_params(one)), jax.tree.leaves(final_params(two)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
