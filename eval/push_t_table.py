@@ -74,6 +74,7 @@ from wpjax.planning.oracle_settings import (  # noqa: E402
 from wpjax.results import merge_methods, write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
+from wpjax.slice_cache import SliceCache, SliceCacheError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "eval" / "results" / "push_t_table.json"
@@ -110,6 +111,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--bc-steps", type=int, default=None, help="BC episode steps")
     p.add_argument("--batch", type=int, default=None, help="MCTS problems per call (all)")
     p.add_argument("--figures", type=int, default=4, help="starts in each method's figure")
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="keep each finished slice of --batch problems in DIR and reuse it on the "
+                   "next run with the same settings (a run cut off by a time limit resumes)")
     p.add_argument("--merge", action="store_true",
                    help="keep the other methods' results already in --out (fill the table "
                    "method by method)")
@@ -198,6 +202,33 @@ def per_start_rows(method: str, protocol: str, metrics: dict, starts: tasks.Star
     return rows
 
 
+def files_digest(path: Path, content: bool) -> str:
+    """A hash of the files under ``path``: their names and sizes, and with ``content`` their
+    bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
+    for q in files:
+        h.update(f"{q.relative_to(path) if path.is_dir() else q.name}:{q.stat().st_size};".encode())
+        if content:
+            h.update(q.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_settings(name: str, args, n: int, batch: int) -> dict:
+    """What a method's episodes depend on, for :class:`wpjax.slice_cache.SliceCache`."""
+    stamp = {}
+    for k in ("data", "world_model", "prior", "tracker", "progress", "encoder"):
+        p = getattr(args, k)
+        if p is not None:  # checkpoints by content; the (large) dataset by file names and sizes
+            stamp[k] = [Path(p).name, files_digest(Path(p), content=k != "data")]
+    return dict(method=name, checkpoints=stamp, num_starts=n, batch=batch,
+                start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
+                split_seed=args.split_seed, plan_seed=args.plan_seed,
+                budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+
+
 def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params) -> dict:
     method = reward_method(name, args, scene)
     agent = ag.Agent(wm, prior, method.value_fn,
@@ -216,7 +247,10 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
     key = jax.random.PRNGKey(args.plan_seed)
     keys = jax.random.split(key, n)
     build = jax.jit(jax.vmap(env_start))
-    compiled, compile_s, wall_s, parts = None, 0.0, 0.0, []
+    cache = None
+    if args.resume is not None:
+        cache = SliceCache(args.resume, name, cache_settings(name, args, n, batch))
+    compiled, like, compile_s, wall_s, parts, reused = None, None, 0.0, 0.0, [], 0
     print(f"{name}: {n} problems in slices of {batch}", flush=True)
     for i in range(0, n, batch):
         idx = np.minimum(np.arange(i, i + batch), n - 1)  # pad the last slice
@@ -224,6 +258,20 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
         env = build(jax.tree.map(jnp.asarray, part.sim), jnp.asarray(part.frames),
                     jnp.asarray(part.actions))  # fmt: skip
         k = keys[i]
+        keep = min(batch, n - i)
+        if cache is not None:
+            if like is None:
+                like = jax.eval_shape(
+                    lambda p, e, k: ag.run_agent(agent, scene, p, e, mcts, None, runner, k),
+                    params, env, k)  # fmt: skip
+            hit = cache.load(i // batch, like)
+            if hit is not None:
+                tree, meta = hit
+                wall_s += float(meta["wall_s"])
+                reused += 1
+                parts.append(jax.tree.map(lambda x, keep=keep: x[:keep], tree))
+                print(f"  slice {i // batch}: reused {cache.path(i // batch)}", flush=True)
+                continue
         if compiled is None:
             t0 = time.perf_counter()
             compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, k,
@@ -232,10 +280,12 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
             print(f"  compiled in {compile_s:.1f} s", flush=True)
         progress.start(batch * runner.max_steps)
         t0 = time.perf_counter()
-        ep = jax.block_until_ready(compiled(params, env, k))
-        wall_s += time.perf_counter() - t0
-        keep = min(batch, n - i)
-        parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], jax.device_get(ep)))
+        ep = jax.device_get(jax.block_until_ready(compiled(params, env, k)))
+        took = time.perf_counter() - t0
+        wall_s += took
+        if cache is not None:
+            cache.save(i // batch, ep, dict(wall_s=took, compile_s=compile_s))
+        parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], ep))
     ep = jax.tree.map(lambda *x: np.concatenate(x), *parts)
     print(f"  ran in {wall_s:.1f} s ({wall_s / n:.2f} s per problem)", flush=True)
 
@@ -250,7 +300,7 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
     metrics = {k: {m: v[None] for m, v in ro.episode_metrics(scene, p).items()}
                for k, p in judged.items()}  # fmt: skip
     timing = dict(method=name, source=name, problems=n, batch=batch, compile_s=compile_s,
-                  wall_s=wall_s, wall_s_per_problem=wall_s / n,
+                  slices_reused=reused, wall_s=wall_s, wall_s_per_problem=wall_s / n,
                   steps_mean=float(ep.log.num_steps.mean()),
                   plans_mean=float(ep.log.num_plans.mean()),
                   plan_length_mean=float(ep.first_plan.length.mean()))  # fmt: skip
@@ -332,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             per_start += per_start_rows(method, "closed_loop", m, starts)
             timing.append(dict(method=method, source=method, problems=len(starts), runs=args.runs,
                                steps=bc_steps, wall_s=wall))  # fmt: skip
-    except (CheckpointError, ConfigError, ValueError) as e:
+    except (CheckpointError, ConfigError, SliceCacheError, ValueError) as e:
         raise SystemExit(f"push_t_table: {e}") from e
 
     fig_dir = args.out.parent / "figures"
