@@ -35,10 +35,21 @@ rad; and ≥95% coverage):
 
 Output (``--out``, default ``eval/results/push_t_table.json``): ``rows`` one per method ×
 protocol × criterion (:func:`wpjax.baselines.rollout.summary_rows`; ``source`` names the
-method, ``--merge`` keeps the other methods' results of an earlier run on the same starts, so
-the table can be filled one method per run); ``per_start`` per method,
-protocol and start; ``timing`` compile and wall time per method (per problem: the batch's time
-divided by its size); ``reference`` the published numbers (REFERENCE.md). Figures beside it
+method, ``complete`` says whether all starts are in; ``--merge`` keeps the other methods'
+results of an earlier run on the same starts, so the table can be filled one method per run);
+``per_start`` per method, protocol and start (everything the rows are computed from);
+``timing`` compile and wall time per method (per problem: the batch's time divided by its
+size), the wall time of each slice and a ``settings_digest``; ``reference`` the published
+numbers (REFERENCE.md).
+
+Long runs: the MCTS methods run ``--batch`` problems per jitted call (a slice; the planner key
+of a slice is that of its first start, so a result depends on ``--batch``). The file is
+rewritten after every slice, so a run cut off by a time limit keeps what it finished
+(``complete: false``, ``starts_done``), and ``--resume`` continues it: slices of a method
+already in ``--out`` with the same ``settings_digest`` (a hash of the checkpoints' bytes, the
+dataset's file sizes, starts, seeds, ``--batch`` and budgets) are kept and only the others run;
+with other settings the method starts over. A 100-start method takes about 4 × 255 s plus a
+50 s compile at ``--batch 25`` on one H100. Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
 markdown table (methods × thresholds) is printed.
@@ -71,10 +82,9 @@ from wpjax.planning.oracle_settings import (  # noqa: E402
     budgets_from_args,
     planner_configs,
 )
-from wpjax.results import merge_methods, write_results  # noqa: E402
+from wpjax.results import fingerprint, merge_methods, write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
-from wpjax.slice_cache import SliceCache, SliceCacheError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "eval" / "results" / "push_t_table.json"
@@ -111,9 +121,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--bc-steps", type=int, default=None, help="BC episode steps")
     p.add_argument("--batch", type=int, default=None, help="MCTS problems per call (all)")
     p.add_argument("--figures", type=int, default=4, help="starts in each method's figure")
-    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
-                   help="keep each finished slice of --batch problems in DIR and reuse it on the "
-                   "next run with the same settings (a run cut off by a time limit resumes)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run: keep the finished slices of each method "
+                   "already in --out (same settings), run the others; implies --merge")
     p.add_argument("--merge", action="store_true",
                    help="keep the other methods' results already in --out (fill the table "
                    "method by method)")
@@ -189,16 +199,51 @@ def tracked_plan_poses(tracker, params, plans) -> np.ndarray:
     return out
 
 
-def per_start_rows(method: str, protocol: str, metrics: dict, starts: tasks.StartSet) -> list:
+PROTOCOLS = ("world_model", "open_loop", "closed_loop")
+PER_START_FIELDS = ("best_coverage", "min_err_cm", "final_err_cm", "final_yaw_err_rad")
+
+
+def per_start_rows(method: str, protocol: str, metrics: dict, starts: tasks.StartSet,
+                   offset: int = 0) -> list:
+    """One record per start of ``metrics`` (arrays ``[runs, B, ...]`` of
+    :func:`wpjax.baselines.rollout.episode_metrics`, averaged over runs); ``start`` is the
+    index in the full start set, ``offset`` + the index in ``metrics``."""
     rows = []
-    for b in range(len(starts)):
-        row = dict(method=method, source=method, protocol=protocol, start=b,
-                   episode=int(starts.episode[b]), step=int(starts.step[b]))  # fmt: skip
+    for b in range(metrics["coverage95"].shape[1]):
+        i = offset + b
+        row = dict(method=method, source=method, protocol=protocol, start=i,
+                   episode=int(starts.episode[i]), step=int(starts.step[i]))  # fmt: skip
         for j, th in enumerate(THRESHOLDS_M):
             row[f"success_{th * 100:g}cm"] = float(np.mean(metrics["success"][:, b, j]))
         row["coverage95"] = float(np.mean(metrics["coverage95"][:, b]))
-        row["min_err_cm"] = float(np.mean(metrics["min_err_cm"][:, b]))
+        for k in PER_START_FIELDS:
+            row[k] = float(np.mean(metrics[k][:, b]))
         rows.append(row)
+    return rows
+
+
+def metrics_from_records(records: list[dict]) -> dict:
+    """The ``[1, B, ...]`` metrics of :func:`per_start_rows` records of one protocol (a single
+    run per start, as the MCTS methods have), in start order."""
+    records = sorted(records, key=lambda r: r["start"])
+    success = np.array([[r[f"success_{th * 100:g}cm"] for th in THRESHOLDS_M] for r in records])
+    out = {"success": success[None] > 0.5,
+           "coverage95": np.array([r["coverage95"] for r in records])[None] > 0.5}
+    for k in PER_START_FIELDS:
+        out[k] = np.array([r[k] for r in records])[None]
+    return out
+
+
+def mcts_rows(name: str, records: list[dict], num_starts: int) -> list[dict]:
+    """Summary rows of an MCTS method from its per-start records (every protocol present);
+    ``complete`` says whether all ``num_starts`` starts are in."""
+    rows = []
+    for protocol in dict.fromkeys(r["protocol"] for r in records):
+        m = metrics_from_records([r for r in records if r["protocol"] == protocol])
+        done = int(m["coverage95"].shape[1])
+        rows += [dict(r, protocol=protocol, reward=name.split("_", 1)[1], source=name,
+                      complete=done == num_starts)
+                 for r in ro.summary_rows(f"{name} ({protocol})", m)]  # fmt: skip
     return rows
 
 
@@ -216,25 +261,50 @@ def files_digest(path: Path, content: bool) -> str:
     return h.hexdigest()[:16]
 
 
-def cache_settings(name: str, args, n: int, batch: int) -> dict:
-    """What a method's episodes depend on, for :class:`wpjax.slice_cache.SliceCache`."""
+def settings_digest(name: str, args, n: int, batch: int) -> str:
+    """A hash of everything a method's episodes depend on: checkpoints (by content), the
+    dataset (by file names and sizes), starts, seeds, slice size and budgets."""
     stamp = {}
     for k in ("data", "world_model", "prior", "tracker", "progress", "encoder"):
         p = getattr(args, k)
-        if p is not None:  # checkpoints by content; the (large) dataset by file names and sizes
-            stamp[k] = [Path(p).name, files_digest(Path(p), content=k != "data")]
-    return dict(method=name, checkpoints=stamp, num_starts=n, batch=batch,
-                start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
-                split_seed=args.split_seed, plan_seed=args.plan_seed,
-                budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+        if p is not None:
+            stamp[k] = files_digest(Path(p), content=k != "data")
+    settings = dict(method=name, files=stamp, num_starts=n, batch=batch,
+                    start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
+                    split_seed=args.split_seed, plan_seed=args.plan_seed,
+                    budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+    return fingerprint(settings)
 
 
-def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params) -> dict:
+def resumable(old: dict | None, name: str, digest: str) -> tuple[dict[int, float], list[dict]]:
+    """The finished slices (index → wall seconds) and per-start records of method ``name`` in
+    an earlier document ``old`` written with the same settings (``digest``); none otherwise."""
+    if not old:
+        return {}, []
+    for t in old.get("timing", []):
+        if t.get("source") == name and t.get("settings_digest") == digest:
+            slices = {int(k): float(v) for k, v in t.get("slice_wall_s", {}).items()}
+            records = [r for r in old.get("per_start", []) if r.get("source") == name]
+            return slices, records
+    return {}, []
+
+
+def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
+             old: dict | None, save) -> dict:
+    """All starts of one MCTS method, slice by slice (``--batch`` problems per jitted call).
+
+    After every slice the per-start records and the summary so far are written through
+    ``save(rows, per_start, timing, figures)``, so a run cut off by a time limit keeps its
+    finished slices; with ``--resume`` the slices already in ``old`` (same settings) are
+    kept and only the others run."""
+    from wpjax.rewards import load_tracker
+
     method = reward_method(name, args, scene)
     agent = ag.Agent(wm, prior, method.value_fn,
                      ag.AgentConfig(action_limit=float(scene.action_limit)))  # fmt: skip
     params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
     mcts, runner = planner_configs(args.budgets, float(scene.action_limit))
+    tracker, t_params = load_tracker(args.tracker)
 
     def env_start(sim, frames, actions):
         g_img = tasks.goal_image(scene, sim)
@@ -243,35 +313,53 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
 
     n = len(starts)
     batch = n if args.batch is None else min(args.batch, n)
+    num_slices = -(-n // batch)
+    digest = settings_digest(name, args, n, batch)
+    slice_wall, records = resumable(old if args.resume else None, name, digest)
+    slice_wall = {i: w for i, w in slice_wall.items() if i < num_slices}
+    reused = sorted(slice_wall)
+    kept = {r["start"] // batch for r in records}
+    records = [r for r in records if r["start"] // batch in slice_wall]
+    if set(reused) - kept:
+        raise ValueError(f"--resume: slices {sorted(set(reused) - kept)} of {name} have no "
+                         f"per-start records in {args.out}")  # fmt: skip
     progress = Progress()
-    key = jax.random.PRNGKey(args.plan_seed)
-    keys = jax.random.split(key, n)
+    keys = jax.random.split(jax.random.PRNGKey(args.plan_seed), n)
     build = jax.jit(jax.vmap(env_start))
-    cache = None
-    if args.resume is not None:
-        cache = SliceCache(args.resume, name, cache_settings(name, args, n, batch))
-    compiled, like, compile_s, wall_s, parts, reused = None, None, 0.0, 0.0, [], 0
-    print(f"{name}: {n} problems in slices of {batch}", flush=True)
-    for i in range(0, n, batch):
+    compiled, compile_s, figures = None, 0.0, []
+    stats = {"num_steps": [], "num_plans": [], "plan_length": []}
+    old_timing = next((t for t in (old or {}).get("timing", [])
+                       if t.get("source") == name and reused), {})  # fmt: skip
+    for k in stats:
+        if old_timing.get(f"{k}_by_slice"):
+            stats[k] = [[i, v] for i, v in old_timing[f"{k}_by_slice"] if i in slice_wall]
+    print(f"{name}: {n} problems in {num_slices} slices of {batch}"
+          + (f"; slices {reused} kept from {args.out}" if reused else ""), flush=True)  # fmt: skip
+
+    def timing() -> dict:
+        wall = sum(slice_wall.values())
+        done = sum(min(batch, n - i * batch) for i in slice_wall)
+        flat = {k: [x for _, v in stats[k] for x in v] for k in stats}
+        return dict(method=name, source=name, problems=n, batch=batch, settings_digest=digest,
+                    complete=done == n, starts_done=done, compile_s=compile_s, wall_s=wall,
+                    wall_s_per_problem=wall / max(done, 1),
+                    slice_wall_s={str(i): w for i, w in sorted(slice_wall.items())},
+                    steps_mean=float(np.mean(flat["num_steps"])) if done else None,
+                    steps_max=int(np.max(flat["num_steps"])) if done else None,
+                    plans_mean=float(np.mean(flat["num_plans"])) if done else None,
+                    plan_length_mean=float(np.mean(flat["plan_length"])) if done else None,
+                    **{f"{k}_by_slice": stats[k] for k in stats})  # fmt: skip
+
+    for s in range(num_slices):
+        if s in slice_wall:
+            continue
+        i = s * batch
+        keep = min(batch, n - i)
         idx = np.minimum(np.arange(i, i + batch), n - 1)  # pad the last slice
         part = starts.take(idx)
         env = build(jax.tree.map(jnp.asarray, part.sim), jnp.asarray(part.frames),
                     jnp.asarray(part.actions))  # fmt: skip
         k = keys[i]
-        keep = min(batch, n - i)
-        if cache is not None:
-            if like is None:
-                like = jax.eval_shape(
-                    lambda p, e, k: ag.run_agent(agent, scene, p, e, mcts, None, runner, k),
-                    params, env, k)  # fmt: skip
-            hit = cache.load(i // batch, like)
-            if hit is not None:
-                tree, meta = hit
-                wall_s += float(meta["wall_s"])
-                reused += 1
-                parts.append(jax.tree.map(lambda x, keep=keep: x[:keep], tree))
-                print(f"  slice {i // batch}: reused {cache.path(i // batch)}", flush=True)
-                continue
         if compiled is None:
             t0 = time.perf_counter()
             compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, k,
@@ -281,30 +369,33 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params)
         progress.start(batch * runner.max_steps)
         t0 = time.perf_counter()
         ep = jax.device_get(jax.block_until_ready(compiled(params, env, k)))
-        took = time.perf_counter() - t0
-        wall_s += took
-        if cache is not None:
-            cache.save(i // batch, ep, dict(wall_s=took, compile_s=compile_s))
-        parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], ep))
-    ep = jax.tree.map(lambda *x: np.concatenate(x), *parts)
-    print(f"  ran in {wall_s:.1f} s ({wall_s / n:.2f} s per problem)", flush=True)
-
-    from wpjax.rewards import load_tracker
-
-    tracker, t_params = load_tracker(args.tracker)
-    judged = {
-        "world_model": tracked_plan_poses(tracker, t_params, ep.first_plan),
-        "open_loop": ep.open_loop_poses,
-        "closed_loop": ep.poses,
-    }
-    metrics = {k: {m: v[None] for m, v in ro.episode_metrics(scene, p).items()}
-               for k, p in judged.items()}  # fmt: skip
-    timing = dict(method=name, source=name, problems=n, batch=batch, compile_s=compile_s,
-                  slices_reused=reused, wall_s=wall_s, wall_s_per_problem=wall_s / n,
-                  steps_mean=float(ep.log.num_steps.mean()),
-                  plans_mean=float(ep.log.num_plans.mean()),
-                  plan_length_mean=float(ep.first_plan.length.mean()))  # fmt: skip
-    return dict(metrics=metrics, episode=ep, timing=timing, chunk=agent.chunk)
+        slice_wall[s] = time.perf_counter() - t0
+        ep = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], ep)
+        judged = {
+            "world_model": tracked_plan_poses(tracker, t_params, ep.first_plan),
+            "open_loop": ep.open_loop_poses,
+            "closed_loop": ep.poses,
+        }
+        for protocol, poses in judged.items():
+            m = {key: v[None] for key, v in ro.episode_metrics(scene, poses).items()}
+            records += per_start_rows(name, protocol, m, starts, offset=i)
+        records.sort(key=lambda r: (PROTOCOLS.index(r["protocol"]), r["start"]))
+        stats["num_steps"].append([s, np.asarray(ep.log.num_steps).tolist()])
+        stats["num_plans"].append([s, np.asarray(ep.log.num_plans).tolist()])
+        stats["plan_length"].append([s, np.asarray(ep.first_plan.length).tolist()])
+        if s == 0 and args.figures > 0:
+            path = args.out.parent / "figures" / f"{args.out.stem}_{name}.png"
+            plan_figure(path, scene, ep, agent.chunk, args.figures)
+            figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
+        closed = [r for r in records if r["protocol"] == "closed_loop"]
+        print(f"  slice {s + 1}/{num_slices}: {keep} problems in {slice_wall[s]:.1f} s; "
+              f"closed loop so far ({len(closed)} starts): success at 5 cm "
+              f"{np.mean([r['success_5cm'] for r in closed]):.0%}", flush=True)  # fmt: skip
+        save(mcts_rows(name, records, n), records, [timing()], figures)
+    t = timing()
+    print(f"  ran in {t['wall_s']:.1f} s ({t['wall_s_per_problem']:.2f} s per problem)",
+          flush=True)  # fmt: skip
+    return dict(rows=mcts_rows(name, records, n), per_start=records, timing=t, figures=figures)
 
 
 def plan_figure(path: Path, scene, ep, chunk: int, count: int) -> None:
@@ -335,6 +426,25 @@ def plan_figure(path: Path, scene, ep, chunk: int, count: int) -> None:
     print(f"wrote {path}")
 
 
+def read_old(args, num_starts: int) -> dict | None:
+    """The existing ``--out`` document for ``--merge``/``--resume`` (None without either, or
+    when there is none); it must hold the same starts."""
+    import json
+
+    if not (args.merge or args.resume) or not args.out.is_file():
+        return None
+    try:
+        old = json.loads(args.out.read_text())
+    except (OSError, ValueError) as e:
+        msg = f"--merge/--resume: {args.out} is not a readable results file ({e})"
+        raise SystemExit(msg) from e
+    cfg = old.get("config", {})
+    if cfg.get("start_seed") != args.start_seed or cfg.get("num_starts") != num_starts:
+        raise SystemExit(f"--merge/--resume: {args.out} holds other starts (seed "
+                         f"{cfg.get('start_seed')}, {cfg.get('num_starts')} starts)")
+    return old
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -343,30 +453,52 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--data: {e}") from e
     res = int(ds["frames"].shape[1])
     scene = make_scene("push_t", resolution=res)
-    rows, per_start, timing, results = [], [], [], {}
-    starts = None
+    rows, per_start, timing, figures = [], [], [], []
+    history = 4
+    if args.methods:
+        from wpjax import world_model as wm_lib
+
+        try:
+            wm, wm_params = wm_lib.load(args.world_model)
+        except (CheckpointError, ConfigError, ValueError) as e:
+            raise SystemExit(f"--world-model: {e}") from e
+        history = wm.history
+    starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, history,
+                                   args.held_out_fraction, args.split_seed)  # fmt: skip
+    old = read_old(args, len(starts))
+    config = dict(
+        num_starts=len(starts), start_seed=args.start_seed,
+        held_out_fraction=args.held_out_fraction, split_seed=args.split_seed,
+        plan_seed=args.plan_seed, policy_seed=args.policy_seed, runs=args.runs,
+        budgets=dataclasses.asdict(args.budgets),
+        goal="scene.goal (T at the board centre)",
+    )  # fmt: skip
+
+    def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
+        """Everything so far (finished methods and the one in progress) to ``--out``."""
+        all_rows = rows + new_rows
+        extra = dict(per_start=per_start + new_per_start, timing=timing + new_timing,
+                     figures=figures + new_figures, config=config, reference=REFERENCE)  # fmt: skip
+        if old is not None:
+            all_rows, extra = merge_methods(old, all_rows, extra, ("per_start", "timing"),
+                                            field="source")  # fmt: skip
+            extra["figures"] = sorted(set(old.get("figures", [])) | set(extra["figures"]))
+        write_results(args.out, all_rows, extra=extra, echo=echo)
+        return all_rows
+
     try:
         if args.methods:
             from wpjax import prior as prior_lib
-            from wpjax import world_model as wm_lib
 
-            wm, wm_params = wm_lib.load(args.world_model)
             prior, prior_params = prior_lib.load(args.prior)
-            starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, wm.history,
-                                           args.held_out_fraction, args.split_seed)  # fmt: skip
             for name in args.methods:
-                out = run_mcts(name, args, scene, wm, prior_params, prior, starts, wm_params)
-                results[name] = out
+                out = run_mcts(name, args, scene, wm, prior_params, prior, starts, wm_params,
+                               old, lambda *a: write(*a, echo=False))  # fmt: skip
+                rows += out["rows"]
+                per_start += out["per_start"]
                 timing.append(out["timing"])
-                for protocol, m in out["metrics"].items():
-                    label = f"{name} ({protocol})"
-                    rows += [dict(r, protocol=protocol, reward=name.split("_", 1)[1],
-                                  source=name) for r in ro.summary_rows(label, m)]  # fmt: skip
-                    per_start += per_start_rows(name, protocol, m, starts)
-        if starts is None:
-            starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, 4,
-                                           args.held_out_fraction, args.split_seed)  # fmt: skip
-        longest = max((int(r["episode"].log.num_steps.max()) for r in results.values()),
+                figures += out["figures"]
+        longest = max((t["steps_max"] for t in timing if t.get("steps_max") is not None),
                       default=args.budgets.max_steps)  # fmt: skip
         bc_steps = args.bc_steps or longest
         sims = SimState(qpos=jnp.asarray(starts.sim.qpos), qvel=jnp.asarray(starts.sim.qvel))
@@ -377,47 +509,15 @@ def main(argv: list[str] | None = None) -> int:
                                       max_steps=bc_steps, policy_seed=args.policy_seed,
                                       starts=sims)  # fmt: skip
             wall = time.perf_counter() - t0
-            rows += [dict(r, protocol="closed_loop", source=method)
+            rows += [dict(r, protocol="closed_loop", source=method, complete=True)
                      for r in ro.summary_rows(method, m)]  # fmt: skip
             per_start += per_start_rows(method, "closed_loop", m, starts)
             timing.append(dict(method=method, source=method, problems=len(starts), runs=args.runs,
-                               steps=bc_steps, wall_s=wall))  # fmt: skip
-    except (CheckpointError, ConfigError, SliceCacheError, ValueError) as e:
+                               steps=bc_steps, wall_s=wall, complete=True))  # fmt: skip
+    except (CheckpointError, ConfigError, ValueError) as e:
         raise SystemExit(f"push_t_table: {e}") from e
-
-    fig_dir = args.out.parent / "figures"
-    figures = []
-    for name, r in results.items():
-        if args.figures > 0:
-            path = fig_dir / f"{args.out.stem}_{name}.png"
-            plan_figure(path, scene, r["episode"], r["chunk"], args.figures)
-            figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
-    extra = dict(
-        per_start=per_start,
-        timing=timing,
-        figures=figures,
-        config=dict(
-            num_starts=len(starts), start_seed=args.start_seed,
-            held_out_fraction=args.held_out_fraction, split_seed=args.split_seed,
-            plan_seed=args.plan_seed, policy_seed=args.policy_seed, runs=args.runs,
-            budgets=dataclasses.asdict(args.budgets),
-            goal="scene.goal (T at the board centre)",
-        ),  # fmt: skip
-        reference=REFERENCE,
-    )
-    if args.merge and args.out.is_file():
-        import json
-
-        old = json.loads(args.out.read_text())
-        if old.get("config", {}).get("start_seed") != args.start_seed or old.get(
-                "config", {}).get("num_starts") != len(starts):  # fmt: skip
-            raise SystemExit(f"--merge: {args.out} holds other starts (seed "
-                             f"{old.get('config', {}).get('start_seed')}, "
-                             f"{old.get('config', {}).get('num_starts')} starts)")
-        rows, extra = merge_methods(old, rows, extra, ("per_start", "timing"), field="source")
-        extra["figures"] = sorted(set(old.get("figures", [])) | set(figures))
-    write_results(args.out, rows, extra=extra)
-    print(ro.summary_table(rows))
+    all_rows = write([], [], [], [])
+    print(ro.summary_table(all_rows))
     return 0
 
 

@@ -1,7 +1,6 @@
 """ACT: chunks and the prior interface, the CVAE loss, temporal ensembling, training, the CLI."""
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from scripts import load_script
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax import train_loop as tl
@@ -23,13 +23,6 @@ ROOT = Path(__file__).resolve().parent.parent
 TINY = str(ROOT / "configs" / "act_tiny.py")
 CFG = C.load_config(TINY).model  # chunk 8, exec 4, ensemble window 4, latent 4, 1 frame
 LIMIT, K, L, H = CFG.action_limit, CFG.net.chunk, CFG.net.latent_dim, 16
-
-
-def load_script(name, path):
-    spec = importlib.util.spec_from_file_location(name, ROOT / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 script = load_script("train_act", "train/act.py")

@@ -4,7 +4,6 @@ MJX compiles slowly on the CPU: the runner checks share one scripted policy whos
 switch it between "rest" (known outcomes) and a ramp that reads its observation.
 """
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from scripts import load_script
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax.baselines import diffusion_policy as dpl
@@ -24,13 +24,6 @@ from wpjax.sim.metrics import push_t_summary
 ROOT = Path(__file__).resolve().parent.parent
 H, STEPS, EXEC = 16, 8, 3  # 8 steps: queries at 0, 3, 6 (the last one cut)
 SCENE = make_scene("push_t", resolution=H)
-
-
-def load_script(name, path):
-    spec = importlib.util.spec_from_file_location(name, ROOT / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def scripted_act(params, obs, key):

@@ -1,6 +1,5 @@
 """Diffusion Policy: sampling contract, batching, training, padded windows, EMA, the train CLI."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import numpy as np
 import optax
 import pytest
 
+from scripts import load_script
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax import train_loop as tl
@@ -23,13 +23,6 @@ TINY = str(ROOT / "configs" / "diffusion_policy_tiny.py")
 CFG = C.load_config(TINY).model  # horizons 2 / 16 / 8
 LIMIT = CFG.action_limit
 H = 16
-
-
-def load_script(name, path):
-    spec = importlib.util.spec_from_file_location(name, ROOT / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 script = load_script("train_diffusion_policy", "train/diffusion_policy.py")

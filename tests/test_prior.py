@@ -1,6 +1,5 @@
 """The play action prior: sampling contract, batching, training, the training CLI and the eval."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -9,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from scripts import load_script
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax import prior as prior_lib
@@ -22,13 +22,6 @@ TINY = str(ROOT / "configs" / "prior_tiny.py")
 H = 16
 CFG = C.load_config(TINY).model  # history 2, action history 1, chunk 4
 LIMIT = CFG.action_limit
-
-
-def load_script(name, path):
-    spec = importlib.util.spec_from_file_location(name, ROOT / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 script = load_script("train_prior", "train/prior.py")

@@ -2,7 +2,6 @@
 learning on synthetic monotone videos, the training CLI and the evaluation script."""
 
 import dataclasses
-import importlib.util
 import json
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import optax
 import pytest
 from PIL import Image
 
+from scripts import load_script
 from wpjax import config as C
 from wpjax import train_loop as tl
 from wpjax.data import DatasetError, write_dataset
@@ -27,13 +27,6 @@ TINY = str(ROOT / "configs" / "progress_tiny.py")
 STEPS = 24  # per episode; 2 episodes: one trained on, one held out
 H = 16
 CFG = C.load_config(TINY).model
-
-
-def load_script(name, path):
-    spec = importlib.util.spec_from_file_location(name, ROOT / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 train_script = load_script("train_progress", "train/progress.py")

@@ -8,6 +8,7 @@ date; rows are flat records whose field names carry units (``steps_per_s``, ``er
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import os
 import shlex
@@ -83,8 +84,10 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None =
 
 
 def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
-                  command: str | None = None, extra: dict[str, Any] | None = None) -> Path:
-    """Write rows with provenance to ``path`` atomically and print them as a table."""
+                  command: str | None = None, extra: dict[str, Any] | None = None,
+                  echo: bool = True) -> Path:
+    """Write rows with provenance to ``path`` atomically and (with ``echo``) print them as a
+    table."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc: dict[str, Any] = {"provenance": provenance(command), "rows": rows}
@@ -93,9 +96,17 @@ def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         json.dump(doc, f, indent=2, allow_nan=False)
         f.write("\n")
-    print(format_table(rows))
-    print(f"wrote {path}")
+    if echo:
+        print(format_table(rows))
+        print(f"wrote {path}")
     return path
+
+
+def fingerprint(settings: dict[str, Any]) -> str:
+    """12 hex digits identifying ``settings`` (JSON with sorted keys; ``str`` of anything
+    else), to tell whether stored results were made with the same settings."""
+    text = json.dumps(settings, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 _COMMIT_AT_START = git_commit()

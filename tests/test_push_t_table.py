@@ -1,0 +1,89 @@
+"""The push-T table script's bookkeeping: summary rows rebuilt from per-start records equal the
+ones computed from the metric arrays, and resuming keeps only slices made with the same
+settings. (The table's episodes themselves are covered by test_agent.)"""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+
+from scripts import load_script
+from wpjax.agent.tasks import StartSet
+from wpjax.baselines import rollout as ro
+from wpjax.sim.metrics import THRESHOLDS_M
+
+table = load_script("push_t_table", "eval/push_t_table.py")
+
+
+def _metrics(n: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    best = rng.uniform(0.5, 1.0, (1, n))
+    return {
+        "success": rng.uniform(size=(1, n, len(THRESHOLDS_M))) < 0.5,
+        "best_coverage": best,
+        "coverage95": best >= 0.95,
+        "min_err_cm": rng.uniform(0, 5, (1, n)),
+        "final_err_cm": rng.uniform(0, 9, (1, n)),
+        "final_yaw_err_rad": rng.uniform(0, 3, (1, n)),
+    }
+
+
+def _starts(n: int) -> StartSet:
+    return StartSet(sim=None, frames=None, actions=None, episode=np.arange(n) + 10,
+                    step=np.arange(n) * 3, seed=7)  # fmt: skip
+
+
+def test_rows_from_records_match_rows_from_arrays():
+    n = 7
+    starts = _starts(n)
+    m = _metrics(n, 0)
+    # records of two slices (4 + 3 starts), in a shuffled order
+    first = {k: v[:, :4] for k, v in m.items()}
+    second = {k: v[:, 4:] for k, v in m.items()}
+    records = table.per_start_rows("mcts_geometric", "closed_loop", second, starts, offset=4)
+    records += table.per_start_rows("mcts_geometric", "closed_loop", first, starts)
+    assert [r["start"] for r in records] == [4, 5, 6, 0, 1, 2, 3]
+    assert records[0]["episode"] == 14 and records[0]["step"] == 12
+    got = table.mcts_rows("mcts_geometric", records, num_starts=n)
+    want = ro.summary_rows("mcts_geometric (closed_loop)", m)
+    assert len(got) == len(want) == len(THRESHOLDS_M) + 1
+    for g, w in zip(got, want, strict=True):
+        assert g["complete"] and g["protocol"] == "closed_loop" and g["reward"] == "geometric"
+        for k, v in w.items():
+            assert g[k] == pytest.approx(v), k
+    partial = table.mcts_rows("mcts_geometric", records[:3], num_starts=n)
+    assert not partial[0]["complete"] and partial[0]["starts"] == 3
+
+
+def _args(tmp_path, **kw):
+    ckpt = tmp_path / "prior"
+    ckpt.mkdir(exist_ok=True)
+    (ckpt / "params").write_bytes(kw.pop("prior_bytes", b"abc"))
+    data = tmp_path / "data"
+    data.mkdir(exist_ok=True)
+    (data / "frames.npy").write_bytes(b"0" * 10)
+    base = dict(data=data, world_model=None, prior=ckpt, tracker=None, progress=None,
+                encoder=None, start_seed=7, held_out_fraction=0.1, split_seed=0, plan_seed=1,
+                budgets=table.tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    base.update(kw)
+    return types.SimpleNamespace(**base)
+
+
+def test_settings_digest_and_resumable(tmp_path):
+    d = table.settings_digest("mcts_geometric", _args(tmp_path), 100, 25)
+    assert d == table.settings_digest("mcts_geometric", _args(tmp_path), 100, 25)
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path), 100, 50)
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path, plan_seed=2), 100, 25)
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
+                                      100, 25)  # fmt: skip
+    records = [dict(source="mcts_geometric", protocol="closed_loop", start=i) for i in range(4)]
+    old = {"timing": [dict(source="mcts_geometric", settings_digest=d,
+                           slice_wall_s={"0": 12.5})],
+           "per_start": records + [dict(source="act", protocol="closed_loop", start=0)]}  # fmt: skip
+    slices, kept = table.resumable(old, "mcts_geometric", d)
+    assert slices == {0: 12.5} and kept == records
+    assert table.resumable(old, "mcts_geometric", "other") == ({}, [])
+    assert table.resumable(old, "mcts_progress", d) == ({}, [])
+    assert table.resumable(None, "mcts_geometric", d) == ({}, [])
