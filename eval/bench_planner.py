@@ -18,6 +18,13 @@ Figures: ``wall_ms`` (one batched search, median of ``repeats``), ``sims_per_s``
 simulations / s), ``expansions_per_s`` and ``us_per_expansion`` (per batched call: the issue's
 target is ours per expansion ≤ mctx's per simulation at equal batch; an mctx simulation expands
 one node). Results go to ``eval/results/bench_planner.json`` (``--out``) in the DESIGN §5 shape.
+
+``--oracle-batch`` adds rows ``oracle-plan``: the wall time of one MCTS plan per problem for a
+batch of push-T problems with the true MJX scene as the model (the budgets of the committed
+oracle evaluation, :data:`wpjax.planning.oracle_settings.DEFAULT_BUDGETS`: 48 expansions of 8
+children, 2 rollouts of 2 chunks of 8 steps; starts ``scene.reset`` of
+``split(PRNGKey(0), batch)``), with the sim steps per second that implies. The tree search's
+own share is the trivial-model rows' time at the same batch and expansions.
 """
 
 from __future__ import annotations
@@ -145,6 +152,52 @@ def bench_mctx(batch: int, iters: int, k: int, repeats: int) -> dict:
     )
 
 
+def bench_oracle(batch: int, repeats: int, budgets=None) -> dict:
+    """One MCTS plan per problem for ``batch`` push-T problems on the true sim (``budgets``:
+    an :class:`~wpjax.planning.oracle_settings.OracleBudgets`, default the committed
+    oracle evaluation's)."""
+    from wpjax.planning import plan
+    from wpjax.planning.oracle import planning_problem
+    from wpjax.planning.oracle_settings import DEFAULT_BUDGETS, oracle_configs
+    from wpjax.sim import make_scene
+
+    b = DEFAULT_BUDGETS if budgets is None else budgets
+    scene = make_scene("push_t")
+    mcts, _, oracle = oracle_configs(b, float(scene.action_limit))
+    starts = jax.jit(jax.vmap(scene.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+
+    @jax.jit
+    def run(starts, keys):
+        plans = jax.vmap(lambda s, k: plan(planning_problem(scene, s, oracle), mcts, k))(
+            starts, keys
+        )
+        return plans.length, jnp.sum(plans.rewards, -1)
+
+    wall, first = _time(run, starts, keys, repeats=repeats)
+    length, ret = jax.device_get(run(starts, keys))
+    # sequential sim steps of one plan: every iteration samples one chunk per child and rolls
+    # out M_sim rollouts of H_sim chunks (fast variant: all children at once)
+    steps_per_iter = b.chunk_steps * (1 + b.sim_horizon)
+    sim_steps = mcts.max_iterations * batch * mcts.num_children * (
+        b.chunk_steps + b.sim_rollouts * b.sim_horizon * b.chunk_steps
+    )
+    return dict(
+        method="oracle-plan",
+        batch=batch,
+        iterations=mcts.max_iterations,
+        num_children=mcts.num_children,
+        wall_ms=wall * 1e3,
+        compile_s=first - wall,
+        s_per_plan=wall / batch,
+        sequential_sim_steps=mcts.max_iterations * steps_per_iter,
+        ms_per_sequential_step=wall * 1e3 / (mcts.max_iterations * steps_per_iter),
+        sim_steps_per_s=sim_steps / wall,
+        plan_length_mean=float(np.mean(length)),
+        plan_return_mean=float(np.mean(ret)),
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 8, 64, 256, 1024])
@@ -152,6 +205,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--children", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-mctx", action="store_true", help="skip the mctx rows")
+    parser.add_argument("--oracle-batch", type=int, nargs="*", default=[],
+                        help="batches of the push-T oracle plan rows (GPU: 1 20 100)")  # fmt: skip
     parser.add_argument("--out", default="eval/results/bench_planner.json")
     args = parser.parse_args(argv)
     device = jax.devices()[0]
@@ -180,6 +235,13 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['us_per_expansion']:>10.1f}{r['us_per_sim']:>10.1f}{r['compile_s']:>10.2f}",
                 flush=True,
             )
+    for b in args.oracle_batch:
+        r = bench_oracle(b, args.repeats)
+        rows.append(r)
+        print(f"oracle-plan batch {b}: {r['wall_ms'] / 1e3:.2f} s per batched plan "
+              f"({r['s_per_plan']:.3f} s per problem), {r['ms_per_sequential_step']:.2f} ms per "
+              f"sequential sim step, {r['sim_steps_per_s']:.3g} sim steps/s, compile "
+              f"{r['compile_s']:.1f} s", flush=True)  # fmt: skip
     write_results(args.out, rows)
 
 
