@@ -166,3 +166,44 @@ def test_distances_and_bad_histories(setup):
     with pytest.raises(ValueError, match=r"uint8 \[2, H, W, 3\]"):
         agent.initial_state(params, jnp.zeros((H + 1, RES, RES, 3), jnp.uint8),
                             jnp.zeros((H + 1, 2)), setup["goal_img"])  # fmt: skip
+
+
+def test_external_environment_reproduces_the_sim_episode(setup):
+    """The same agent executed through ``External`` around the Gymnasium view of the same
+    scene: every committed action reaches the environment once, in order, the logged frames
+    are the environment's observations, and the episode is the one ``run_agent`` ran on the
+    scene from the same start with the same key."""
+    import gymnasium as gym
+
+    from wpjax.agent import external_episode
+    from wpjax.envs import External, SceneEnv
+
+    class Recorder(gym.Wrapper):
+        def reset(self, **kw):
+            self.actions, self.frames = [], []
+            return self.env.reset(**kw)
+
+        def step(self, action):
+            out = self.env.step(action)
+            self.actions.append(np.asarray(action))
+            self.frames.append(np.asarray(out[0]))
+            return out
+
+    ep, starts = setup["ep"], setup["starts"]
+    env = Recorder(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
+    ext = External(env, observe=lambda env, last: np.asarray(last[0]))
+    sim0 = jax.tree.map(lambda x: np.asarray(x[0]), starts.sim)
+    ext.reset(options={"qpos": sim0.qpos, "qvel": sim0.qvel})
+    key = jax.random.split(jax.random.PRNGKey(1), 2)[0]  # run_agent's key of start 0
+    a0 = jax.tree.map(lambda x: x[0], starts.agent)
+    log = jax.device_get(external_episode(
+        setup["agent"], ext, setup["params"], a0.model.frames, a0.model.actions, a0.goal,
+        setup["mcts"], setup["runner"], key, min_plan_return=None))  # fmt: skip
+    n = int(log.num_steps)
+    assert n == int(ep.log.num_steps[0]) and ext.steps == n == len(env.actions)
+    np.testing.assert_allclose(np.stack(env.actions), log.actions[:n], atol=1e-6)
+    np.testing.assert_array_equal(np.stack(env.frames), log.observations.image[:n])
+    np.testing.assert_allclose(log.actions[:n], ep.log.actions[0, :n], atol=1e-4)
+    assert int(log.num_plans) == int(ep.log.num_plans[0])
+    with pytest.raises(RuntimeError, match="call reset"):
+        External(env).render(None)

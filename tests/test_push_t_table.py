@@ -79,9 +79,9 @@ def test_settings_digest_and_resumable(tmp_path):
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
     records = [dict(source="mcts_geometric", protocol="closed_loop", start=i) for i in range(4)]
-    old = {"timing": [dict(source="mcts_geometric", settings_digest=d,
-                           slice_wall_s={"0": 12.5})],
-           "per_start": records + [dict(source="act", protocol="closed_loop", start=0)]}  # fmt: skip
+    other = dict(source="act", protocol="closed_loop", start=0)
+    old = {"timing": [dict(source="mcts_geometric", settings_digest=d, slice_wall_s={"0": 12.5})],
+           "per_start": records + [other]}  # fmt: skip
     slices, kept = table.resumable(old, "mcts_geometric", d)
     assert slices == {0: 12.5} and kept == records
     assert table.resumable(old, "mcts_geometric", "other") == ({}, [])

@@ -13,7 +13,13 @@ from wpjax.agent.core import (
     image_drift,
     state_value,
 )
-from wpjax.agent.episode import AgentEpisode, agent_episode, plan_spec, run_agent
+from wpjax.agent.episode import (
+    AgentEpisode,
+    agent_episode,
+    external_episode,
+    plan_spec,
+    run_agent,
+)
 
 __all__ = [
     "Agent",
@@ -27,6 +33,7 @@ __all__ = [
     "image_distance",
     "image_drift",
     "plan_spec",
+    "external_episode",
     "run_agent",
     "state_value",
 ]

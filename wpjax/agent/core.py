@@ -52,6 +52,10 @@ from wpjax.world_model import WorldModel, WorldModelState, init_state
 
 Array = jax.Array
 PyTree = Any
+World = Any
+"""What the agent acts in: a :class:`~wpjax.sim.Scene` or an object with pure
+``step(state, action)`` and ``render(state)`` (:class:`wpjax.envs.External`)."""
+
 ValueFn = Callable[[PyTree, Array, PyTree], Array]
 """``value_fn(reward_params, frames uint8 [T, H, W, C], goal) -> φ [T]``."""
 
@@ -94,11 +98,12 @@ class EnvState:
     """The world and the agent's view of it.
 
     Attributes:
-        sim: the simulator's state (the ground truth).
+        sim: the world's state: the simulator's :class:`~wpjax.sim.SimState` (the ground
+            truth), or an external environment's :class:`~wpjax.envs.ExternalState`.
         agent: the history of camera frames and executed actions, as an :class:`AgentState`.
     """
 
-    sim: SimState
+    sim: SimState | Any
     agent: AgentState
 
 
@@ -263,12 +268,12 @@ class Agent:
         )
 
     @functools.lru_cache(maxsize=8)  # noqa: B019 (the agent is identity-hashed and long-lived)
-    def _env_fns(self, scene: Scene) -> dict[str, Callable]:
+    def _env_fns(self, world: World) -> dict[str, Callable]:
         value_fn = self.value_fn
 
         def env_step(params: AgentParams, state: EnvState, action: Array) -> EnvState:
-            sim = scene.step(state.sim, action)
-            image = scene.render(sim)
+            sim = world.step(state.sim, action)
+            image = world.render(sim)
             a = state.agent
             model = WorldModelState(
                 frames=jnp.concatenate([a.model.frames[1:], image[None]]),
@@ -288,10 +293,15 @@ class Agent:
 
         return dict(env_step=env_step, observe_fn=observe_fn, model_state_fn=model_state_fn)
 
-    def environment(self, scene: Scene, params: AgentParams) -> Environment:
-        """The runner's environment: ``scene`` stepped, rendered and pushed into the history;
-        the drift is :func:`image_drift`."""
-        f = self._env_fns(scene)
+    def environment(self, world: World, params: AgentParams) -> Environment:
+        """The runner's environment: ``world`` stepped, rendered and pushed into the history;
+        the drift is :func:`image_drift`.
+
+        ``world`` is a :class:`~wpjax.sim.Scene` (pure, batchable) or any object with pure
+        ``step(state, action) -> state`` and ``render(state) -> uint8 [H, W, C]``, e.g. a
+        :class:`wpjax.envs.External` around another package's environment (its ``render`` is
+        an ordered host callback that executes the committed action)."""
+        f = self._env_fns(world)
         return Environment(
             step_fn=f["env_step"],
             observe_fn=f["observe_fn"],
@@ -302,21 +312,24 @@ class Agent:
 
     def env_state(
         self,
-        scene: Scene,
+        world: World,
         params: AgentParams,
-        sim: SimState,
+        sim: PyTree,
         frames: Array,
         actions: Array,
         goal: PyTree,
     ) -> EnvState:
-        """The environment state of ``sim`` seen through the history ``frames``/``actions``
-        (:meth:`initial_state`); ``frames[-1]`` must be ``scene.render(sim)``."""
-        shape = (scene.config.resolution, scene.config.resolution, 3 * scene.config.n_views)
-        if tuple(jnp.shape(frames)[1:]) != shape:
-            raise ValueError(
-                f"env_state: {scene.name} renders {list(shape)} frames, the history holds "
-                f"{list(jnp.shape(frames)[1:])}"
-            )
+        """The environment state of ``sim`` (the world's state) seen through the history
+        ``frames``/``actions`` (:meth:`initial_state`); ``frames[-1]`` must be
+        ``world.render(sim)``."""
+        if isinstance(world, Scene):
+            cfg = world.config
+            shape = (cfg.resolution, cfg.resolution, 3 * cfg.n_views)
+            if tuple(jnp.shape(frames)[1:]) != shape:
+                raise ValueError(
+                    f"env_state: {world.name} renders {list(shape)} frames, the history holds "
+                    f"{list(jnp.shape(frames)[1:])}"
+                )
         return EnvState(sim=sim, agent=self.initial_state(params, frames, actions, goal))
 
 
@@ -328,6 +341,7 @@ __all__ = [
     "AgentState",
     "EnvState",
     "ValueFn",
+    "World",
     "image_distance",
     "image_drift",
     "state_value",

@@ -96,6 +96,32 @@ def _replay(scene: Scene, sim: SimState, actions: Array) -> tuple[Array, Array]:
     return poses, pusher
 
 
+def _segments(
+    agent: Agent,
+    world,
+    params: AgentParams,
+    start: EnvState,
+    mcts_config: MCTSConfig,
+    runner_config: RunnerConfig,
+    key: Array,
+    min_plan_return: float | None,
+    progress_fn: Callable[[Array, Array], None] | None,
+) -> SegmentedEpisode:
+    """The agent's segmented closed loop in ``world`` (see :func:`agent_episode`)."""
+    env, tracker = agent.environment(world, params), agent.tracking_problem(params)
+
+    def plan_fn(k: Array, state) -> Plan:
+        return plan(agent.planning_problem(params, state), mcts_config, k)
+
+    accept_fn = None
+    if min_plan_return is not None:
+        accept_fn = lambda pl: jnp.sum(pl.rewards) > min_plan_return  # noqa: E731
+    spec = plan_spec(agent, mcts_config, start.agent.model.frames.shape[1:])
+    return segmented_episode(
+        env, tracker, plan_fn, spec, start, runner_config, key, accept_fn, None, progress_fn
+    )
+
+
 def agent_episode(
     agent: Agent,
     scene: Scene,
@@ -130,18 +156,8 @@ def agent_episode(
     Returns:
         The :class:`AgentEpisode`.
     """
-    env, tracker = agent.environment(scene, params), agent.tracking_problem(params)
-
-    def plan_fn(k: Array, state) -> Plan:
-        return plan(agent.planning_problem(params, state), mcts_config, k)
-
-    accept_fn = None
-    if min_plan_return is not None:
-        accept_fn = lambda pl: jnp.sum(pl.rewards) > min_plan_return  # noqa: E731
-    spec = plan_spec(agent, mcts_config, start.agent.model.frames.shape[1:])
-    log = segmented_episode(
-        env, tracker, plan_fn, spec, start, runner_config, key, accept_fn, None, progress_fn
-    )
+    log = _segments(agent, scene, params, start, mcts_config, runner_config, key,
+                    min_plan_return, progress_fn)  # fmt: skip
     poses, pusher = _replay(scene, start.sim, log.actions)
     poses0, pusher0 = scene.poses(start.sim), scene.pusher(start.sim)
 
@@ -216,4 +232,51 @@ def run_agent(
     return jax.vmap(lambda s, k: one(s, key=k))(starts, jax.random.split(key, b))
 
 
-__all__ = ["AgentEpisode", "agent_episode", "plan_spec", "run_agent"]
+def external_episode(
+    agent: Agent,
+    external,
+    params: AgentParams,
+    frames: Array,
+    actions: Array,
+    goal,
+    mcts_config: MCTSConfig,
+    runner_config: RunnerConfig,
+    key: Array,
+    min_plan_return: float | None = 0.0,
+) -> SegmentedEpisode:
+    """One closed-loop episode of the agent in an external environment (jitted, unbatched).
+
+    The same loop as :func:`agent_episode` (MCTS and CEM-MPC in the world model, re-planning
+    on image drift), executed through ``external`` (a :class:`wpjax.envs.External` just
+    :meth:`~wpjax.envs.External.reset`, whose ``observe`` returns the frames the world model
+    sees): each committed action runs once on the real environment, in order, and
+    ``external.success`` afterwards is the environment's own success signal. There is no
+    ground-truth replay (the environment's state is not known to JAX); ``external.infos`` holds
+    what the environment reported after every step.
+
+    Args:
+        agent: the agent.
+        external: the environment, reset.
+        params: the agent's parameters.
+        frames: ``uint8 [h, H, W, C]`` the history (oldest first; the last is the reset's
+            observation; repeat it for a fresh start).
+        actions: ``[h, A]`` the actions that led to ``frames`` (zeros for a fresh start).
+        goal: the reward's goal.
+        mcts_config, runner_config, key, min_plan_return: as for :func:`agent_episode`.
+
+    Returns:
+        The :class:`~wpjax.planning.segments.SegmentedEpisode`.
+    """
+    from wpjax.envs.external import ExternalState
+
+    start_world = ExternalState(t=jnp.int32(external.steps),
+                                action=jnp.zeros(external.action_dim, jnp.float32))  # fmt: skip
+    start = agent.env_state(external, params, start_world, frames, actions, goal)
+    run = jax.jit(
+        lambda p, s, k: _segments(agent, external, p, s, mcts_config, runner_config, k,
+                                  min_plan_return, None)  # fmt: skip
+    )
+    return run(params, start, key)
+
+
+__all__ = ["AgentEpisode", "agent_episode", "external_episode", "plan_spec", "run_agent"]

@@ -178,19 +178,33 @@ class External:
         return any(bool(i.get("is_success", False)) for i in self.infos)
 
     # ---------------------------------------------------------------- runner side
+    def _check_reset(self, what: str) -> None:
+        if self._specs is None:
+            raise RuntimeError(f"External.{what}: call reset() first")
+
+    def step(self, state: ExternalState, action) -> ExternalState:
+        """Pure: commits ``action`` (the environment executes it when the next observation of
+        the returned state is taken); a world's ``step(state, action)``."""
+        return ExternalState(t=state.t + 1, action=jnp.asarray(action, jnp.float32))
+
+    def render(self, state: ExternalState):
+        """The observation of ``state`` (``observe``'s output, an ordered ``io_callback``); a
+        world's ``render(state)``. Call :meth:`reset` first."""
+        self._check_reset("render()")
+        return io_callback(self._observe_cb, self._specs[0], state.t, state.action, ordered=True)
+
     def environment(self, drift_fn: Callable | None = None) -> Environment:
         """The runner's :class:`~wpjax.planning.Environment` (call :meth:`reset` first)."""
-        if self._specs is None:
-            raise RuntimeError("External.environment(): call reset() first")
-        obs_spec, model_spec = self._specs
+        self._check_reset("environment()")
+        model_spec = self._specs[1]
 
         def step_fn(params, state: ExternalState, action) -> ExternalState:
             del params
-            return ExternalState(t=state.t + 1, action=jnp.asarray(action, jnp.float32))
+            return self.step(state, action)
 
         def observe_fn(params, state: ExternalState):
             del params
-            return io_callback(self._observe_cb, obs_spec, state.t, state.action, ordered=True)
+            return self.render(state)
 
         def model_state_fn(params, state: ExternalState):
             del params

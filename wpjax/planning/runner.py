@@ -244,8 +244,10 @@ def run_episode(
         def execute(carry: tuple, j: Array) -> tuple[tuple, None]:
             state, lg = carry
             on = j < n_exec
-            new = env.step_fn(env.params, state, actions[j])
-            state = jax.tree.map(lambda a, b: jnp.where(on, a, b), new, state)
+            # a step not taken is not computed (unbatched): an external environment's step may
+            # act on the world (wpjax.envs.External); under vmap this is a select, as before
+            state = lax.cond(on, lambda s: env.step_fn(env.params, s, actions[j]),
+                             lambda s: s, state)  # fmt: skip
             i = jnp.minimum(c["steps"] + j, s_max - 1)
             lg = dict(
                 lg,
