@@ -272,11 +272,16 @@ def external_episode(
     start_world = ExternalState(t=jnp.int32(external.steps),
                                 action=jnp.zeros(external.action_dim, jnp.float32))  # fmt: skip
     start = agent.env_state(external, params, start_world, frames, actions, goal)
-    run = jax.jit(
-        lambda p, s, k: _segments(agent, external, p, s, mcts_config, runner_config, k,
-                                  min_plan_return, None)  # fmt: skip
-    )
-    return run(params, start, key)
+    return _external_segments(agent, external, params, start, mcts_config, runner_config, key,
+                              min_plan_return)  # fmt: skip
+
+
+# one compilation per (agent, external, settings): the episodes of one External reuse it
+_external_segments = jax.jit(
+    lambda agent, ext, params, start, mcts, runner, key, min_ret: _segments(
+        agent, ext, params, start, mcts, runner, key, min_ret, None),
+    static_argnums=(0, 1, 4, 5, 7),
+)  # fmt: skip
 
 
 __all__ = ["AgentEpisode", "agent_episode", "external_episode", "plan_spec", "run_agent"]

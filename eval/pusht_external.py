@@ -1,0 +1,230 @@
+r"""WorldPlanner in another package's environment: gym-pusht (pymunk Push-T, LeRobot's benchmark).
+
+Everything happens in gym-pusht: play data is collected there, the world model and the prior
+train on it with the usual commands, and the agent (MCTS + CEM-MPC in the world model,
+re-planning on image drift) acts there through :class:`wpjax.envs.External`; success is the
+environment's own ``info["is_success"]`` (T coverage of the goal zone above 95%, at any step).
+
+    pip install gym-pusht "pymunk<7"
+    python eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300
+    python train/world_model.py --config configs/world_model_push_t.py \
+        --data data/gym_pusht_play --out runs/wm_gym_pusht
+    python train/prior.py --config configs/prior_push_t.py --data data/gym_pusht_play \
+        --out runs/prior_gym_pusht
+    python eval/pusht_external.py evaluate --world-model runs/wm_gym_pusht/params \
+        --prior runs/prior_gym_pusht/params --episodes 50 --out eval/results/gym_pusht.json
+
+A CPU check of the same steps: ``collect --tiny`` (16 episodes of 100 steps at 16 px), the
+``*_tiny.py`` configs, ``evaluate --tiny`` (4 episodes, tiny budgets).
+
+Conventions. gym-pusht's action is the agent's target position on a 512-unit board at 10 Hz;
+wpjax actions are velocities, converted with :class:`wpjax.data.lerobot.PositionToVelocity`
+(``dt`` 0.1 s, 1 unit = 1 mm, so the board is 0.512 m and the 0.2 m/s action limit is 20 units
+per step). Observations are the environment's 96 px ``pixels`` resized to ``--resolution``.
+Play: smooth random velocities (:func:`wpjax.envs.collect_play`), episode ``e`` reset with seed
+``--seed + e``.
+
+Reward: gym-pusht has no pose tracker here (no ground-truth state is used), so the agent plans
+on the raw-pixel latent distance (:func:`wpjax.rewards.pixel_encoder`, 16 × 16) to a goal
+image: the environment reset to the T at its goal pose ``(256, 256, π/4)`` with the agent at
+``--goal-agent`` (a corner, away from the T). The pixel distance also counts the agent's
+disc and is a weak reward; it is the baseline that needs no training.
+
+Evaluation episodes reset with seeds ``--seed`` (1000, fixed, never tuned on) ``+ i``; each
+starts from its first frame repeated ``h`` times with zero actions and runs until gym-pusht's
+300-step limit or success. Output (``--out``): ``rows`` one summary row (success rate, mean
+best coverage, steps, plans, wall time; the first episode's includes the one compilation) and
+``per_episode`` records.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+
+ENV_ID = "gym_pusht/PushT-v0"
+DT, SCALE, ACTION_LIMIT = 0.1, 0.001, 0.2
+GOAL_POSE = (256.0, 256.0, np.pi / 4)
+
+
+def make_external(resolution: int):
+    """gym-pusht as an :class:`~wpjax.envs.External` (pixels resized, velocity actions)."""
+    try:
+        import gym_pusht  # noqa: F401
+        import gymnasium as gym
+    except ImportError as e:
+        msg = f"pusht_external.py needs gym-pusht ({e}): pip install gym-pusht 'pymunk<7'"
+        raise SystemExit(msg) from e
+    from PIL import Image
+
+    from wpjax.data.lerobot import PositionToVelocity
+    from wpjax.envs import External, position_actions
+
+    env = gym.make(ENV_ID, obs_type="pixels_agent_pos", render_mode="rgb_array")
+
+    def pixels(env, last):
+        frame = Image.fromarray(np.asarray(last[0]["pixels"], np.uint8))
+        return np.asarray(frame.resize((resolution, resolution), Image.Resampling.BILINEAR))
+
+    to_env = PositionToVelocity(dt=DT, scale=SCALE)
+    action = position_actions(to_env, lambda env, last: np.asarray(last[0]["agent_pos"]))
+    return External(env, observe=pixels, action=action, action_dim=2)
+
+
+def collect(args) -> None:
+    from wpjax.envs import collect_play
+
+    ext = make_external(args.resolution)
+    out = collect_play(ext, args.out, episodes=args.episodes, steps=args.steps,
+                       action_limit=ACTION_LIMIT, dt=DT, seed=args.seed,
+                       metadata={"env_id": ENV_ID, "action_convention": "velocity m/s, "
+                                 "PositionToVelocity(dt=0.1, scale=0.001)"},
+                       overwrite=args.overwrite)  # fmt: skip
+    print(f"wrote {out}")
+
+
+def goal_image(ext, agent_xy) -> np.ndarray:
+    """The frame of the T exactly on gym-pusht's goal zone (coverage checked) with the agent
+    at ``agent_xy``. gym-pusht's ``reset_to_state`` sets the block's position before its angle,
+    which turns it about its centre of mass and leaves it off the zone (30% coverage), so the
+    angle is set first here."""
+    ext.reset(options={"reset_to_state": [*agent_xy, *GOAL_POSE]})
+    u = ext.env.unwrapped
+    u.block.angle = GOAL_POSE[2]
+    u.block.position = list(GOAL_POSE[:2])
+    u.space.step(u.dt)
+    cov = float(u._get_coverage())
+    if cov < u.success_threshold:
+        raise RuntimeError(f"goal image: the T covers only {cov:.0%} of the goal zone")
+    ext.last = (u.get_obs(), ext.last[1])
+    return ext._observe(ext.env, ext.last)
+
+
+def evaluate(args) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from wpjax import agent as ag
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+    from wpjax.agent import tasks
+    from wpjax.planning.oracle_settings import budgets_from_args, planner_configs
+    from wpjax.results import write_results
+    from wpjax.rewards import latent_reward, pixel_encoder
+
+    wm, wm_params = wm_lib.load(args.world_model)
+    prior, prior_params = prior_lib.load(args.prior)
+    encode, enc_params = pixel_encoder(16)
+    agent = ag.Agent(wm, prior, ag.state_value(latent_reward(encode), 2),
+                     ag.AgentConfig(action_limit=ACTION_LIMIT))  # fmt: skip
+    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=enc_params)
+    budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
+    mcts, runner = planner_configs(budgets, ACTION_LIMIT)
+    ext = make_external(args.resolution)
+    goal = jnp.asarray(goal_image(ext, args.goal_agent))
+    h = agent.history
+    records = []
+    for i in range(args.episodes):
+        seed = args.seed + i
+        ext.reset(seed=seed)
+        first = ext._observe(ext.env, ext.last)
+        if first.shape != tuple(goal.shape):
+            raise SystemExit(f"frames {first.shape} do not match the world model's input")
+        frames = jnp.asarray(np.stack([first] * h))
+        t0 = time.perf_counter()
+        log = jax.device_get(ag.external_episode(
+            agent, ext, params, frames, jnp.zeros((h, 2)), goal, mcts, runner,
+            jax.random.PRNGKey(seed), min_plan_return=args.min_plan_return))  # fmt: skip
+        wall = time.perf_counter() - t0
+        cov = [float(info.get("coverage", 0.0)) for info in ext.infos]
+        records.append(dict(seed=seed, success=ext.success, best_coverage=max(cov),
+                            final_coverage=cov[-1], steps=int(log.num_steps),
+                            env_steps=ext.steps, plans=int(log.num_plans),
+                            wall_s=wall))  # fmt: skip
+        print(f"episode {i} (seed {seed}): success {ext.success}, best coverage "
+              f"{max(cov):.2f}, {int(log.num_steps)} steps, {int(log.num_plans)} plans, "
+              f"{wall:.1f} s", flush=True)  # fmt: skip
+    succ = np.array([r["success"] for r in records], float)
+    row = dict(env=ENV_ID, method="mcts_pixel_distance", episodes=len(records),
+               seed=args.seed, success_rate=float(succ.mean()),
+               best_coverage_mean=float(np.mean([r["best_coverage"] for r in records])),
+               steps_mean=float(np.mean([r["steps"] for r in records])),
+               plans_mean=float(np.mean([r["plans"] for r in records])),
+               wall_s_per_episode=float(np.mean([r["wall_s"] for r in records])))  # fmt: skip
+    write_results(args.out, [row], extra=dict(
+        per_episode=records, budgets=dataclasses.asdict(budgets),
+        goal=dict(pose=list(GOAL_POSE), agent=list(args.goal_agent)),
+        checkpoints=dict(world_model=str(args.world_model), prior=str(args.prior))))  # fmt: skip
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    from wpjax.agent import tasks
+    from wpjax.planning.oracle_settings import add_budget_flags
+
+    p = argparse.ArgumentParser(prog="python eval/pusht_external.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("collect", help="play data in gym-pusht, as a wpjax dataset")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--episodes", type=int, default=None, help="episodes (300; --tiny 16)")
+    c.add_argument("--steps", type=int, default=None, help="steps per episode (300; tiny 100)")
+    c.add_argument("--resolution", type=int, default=None, help="frame size (64; tiny 16)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--overwrite", action="store_true")
+    c.add_argument("--tiny", action="store_true")
+    e = sub.add_parser("evaluate", help="the agent in gym-pusht, its own success signal")
+    e.add_argument("--world-model", type=Path, required=True)
+    e.add_argument("--prior", type=Path, required=True)
+    e.add_argument("--episodes", type=int, default=None, help="episodes (50; --tiny 4)")
+    e.add_argument("--seed", type=int, default=1000, help="first reset seed (fixed)")
+    e.add_argument("--resolution", type=int, default=None,
+                   help="frame size, the training data's (64; --tiny 16)")
+    e.add_argument("--goal-agent", type=float, nargs=2, default=(60.0, 60.0),
+                   help="agent position in the goal image (board units)")
+    e.add_argument("--min-plan-return", type=float, default=0.0,
+                   help="execute a plan only if its predicted return exceeds this (--tiny: "
+                   "every plan, so the untrained check still acts)")
+    e.add_argument("--out", type=Path, default=Path("eval/results/gym_pusht.json"))
+    e.add_argument("--tiny", action="store_true")
+    add_budget_flags(e, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
+    args = p.parse_args(argv)
+    tiny = args.tiny
+    if args.command == "collect":
+        args.episodes = args.episodes or (16 if tiny else 300)
+        args.steps = args.steps or (100 if tiny else 300)
+        args.resolution = args.resolution or (16 if tiny else 64)
+    else:
+        args.episodes = args.episodes or (4 if tiny else 50)
+        args.resolution = args.resolution or (16 if tiny else 64)
+        if tiny:
+            args.min_plan_return = None
+        for name in ("world_model", "prior"):
+            if not getattr(args, name).exists():
+                p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
+    for name in ("episodes", "steps", "resolution"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            p.error(f"--{name} must be >= 1, got {v}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.command == "collect":
+        collect(args)
+    else:
+        evaluate(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
