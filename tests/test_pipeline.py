@@ -49,3 +49,21 @@ def test_bad_arguments_are_named(tmp_path, capsys, argv, match):
     with pytest.raises(SystemExit):
         pp.parse_args(["--root", str(tmp_path), *argv])
     assert match in capsys.readouterr().err
+
+
+def test_a_partial_table_is_not_complete(tmp_path):
+    """The table is rewritten after every slice of starts: it counts as done only when every
+    method in it has all its starts, and the pipeline resumes it."""
+    import json
+
+    table = pp.stages(tmp_path, tiny=False, minutes=pp.MINUTES)[-1]
+    assert table.name == "table" and "--resume" in table.command
+    assert not table.complete()
+    doc = {"rows": [], "timing": [{"source": "mcts_geometric", "complete": False}]}
+    table.done.write_text(json.dumps(doc))
+    assert not table.complete()
+    doc["timing"] = [{"source": "mcts_geometric", "complete": True}, {"source": "act"}]
+    table.done.write_text(json.dumps(doc))
+    assert table.complete()
+    table.done.write_text("{not json")
+    assert not table.complete()

@@ -13,10 +13,12 @@ under ``--root``: ``data/push_t_play``, ``data/push_t_demos``, ``wm``, ``prior``
 ``encoder``, ``progress``, ``dp``, ``act`` and ``push_t_table.json``.
 
 Resumable: a stage whose output is complete (a dataset's ``meta.json``, a run's
-``params/config.json``, the table's JSON) is skipped; an interrupted trainer resumes from its
-last checkpoint when the pipeline runs again (the trainers do that by themselves); an
-interrupted demonstration run keeps its finished rounds. ``--redo STAGE`` runs a finished
-stage again (a trainer then continues from its checkpoint for another ``--minutes`` budget).
+``params/config.json``, the table's JSON with every method complete) is skipped; an
+interrupted trainer resumes from its last checkpoint when the pipeline runs again (the
+trainers do that by themselves); an interrupted demonstration run keeps its finished rounds;
+an interrupted table keeps its finished slices of starts (``--resume``). ``--redo STAGE``
+runs a finished stage again (a trainer then continues from its checkpoint for another
+``--minutes`` budget).
 
 Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
 H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5, progress 4, 100
@@ -54,6 +56,21 @@ class Stage:
     done: Path
     needs: tuple[str, ...] = ()
 
+    def complete(self) -> bool:
+        """Whether the stage's output is complete: ``done`` exists (for the table: and every
+        method in it has all its starts; the table is rewritten after each slice of starts)."""
+        if not self.done.exists():
+            return False
+        if self.name != "table":
+            return True
+        import json
+
+        try:
+            doc = json.loads(self.done.read_text())
+        except (OSError, ValueError):
+            return False
+        return all(t.get("complete", True) for t in doc.get("timing", []))
+
 
 MINUTES = dict(world_model=15.0, prior=4.0, tracker=4.0, encoder=5.0, progress=4.0,
                diffusion_policy=4.0, act=4.0)  # fmt: skip
@@ -87,7 +104,8 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float]) -> list[Stage]:
              "--progress", str(root / "progress" / "params"),
              "--encoder", str(root / "encoder" / "params"),
              "--policy", f"diffusion_policy={root / 'dp'}", "--policy", f"act={root / 'act'}",
-             "--out", str(root / "push_t_table.json")] + (["--tiny"] if tiny else [])  # fmt: skip
+             "--out", str(root / "push_t_table.json"), "--resume"] + (
+                 ["--tiny"] if tiny else [])  # fmt: skip
     return [
         Stage("play", ["-m", "wpjax.data.generate", "--scene", "push_t", "--seed", "0", *gen,
                        "--out", str(play)], play / "meta.json"),  # fmt: skip
@@ -145,10 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     for stage in args.all:
         if stage.name not in chosen:
             continue
-        if stage.done.exists() and stage.name not in args.redo:
+        if stage.complete() and stage.name not in args.redo:
             print(f"[pipeline] {stage.name}: complete ({stage.done}), skipped", flush=True)
             continue
-        missing = [n for n in stage.needs if not by_name[n].done.exists()]
+        missing = [n for n in stage.needs if not by_name[n].complete()]
         cmd = [sys.executable, *stage.command]
         print(f"[pipeline] {stage.name}: {shlex.join(cmd[1:])}", flush=True)
         if args.dry_run:
@@ -159,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if stage.name == "demos" and stage.name in args.redo:
             cmd.append("--overwrite")
+        if stage.name == "table" and stage.name in args.redo:
+            cmd.remove("--resume")  # every slice again
         t0 = time.monotonic()
         rc = subprocess.run(cmd, cwd=ROOT).returncode
         took = (time.monotonic() - t0) / 60
