@@ -206,7 +206,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-mctx", action="store_true", help="skip the mctx rows")
     parser.add_argument("--oracle-batch", type=int, nargs="*", default=[],
-                        help="batches of the push-T oracle plan rows (GPU: 1 20 100)")  # fmt: skip
+                        help="batches of the push-T oracle plan rows (GPU: 1 20 100)")
+    parser.add_argument("--oracle-repeats", type=int, default=2,
+                        help="timed plans per oracle batch (each takes seconds)")  # fmt: skip
     parser.add_argument("--out", default="eval/results/bench_planner.json")
     args = parser.parse_args(argv)
     device = jax.devices()[0]
@@ -236,7 +238,7 @@ def main(argv: list[str] | None = None) -> None:
                 flush=True,
             )
     for b in args.oracle_batch:
-        r = bench_oracle(b, args.repeats)
+        r = bench_oracle(b, args.oracle_repeats)
         rows.append(r)
         print(f"oracle-plan batch {b}: {r['wall_ms'] / 1e3:.2f} s per batched plan "
               f"({r['s_per_plan']:.3f} s per problem), {r['ms_per_sequential_step']:.2f} ms per "
