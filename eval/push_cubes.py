@@ -1,0 +1,272 @@
+r"""Push-cubes: two tasks from the same models, differing only in the reward's mask.
+
+    python eval/push_cubes.py --data data/push_cubes_play --world-model runs/wm_push_cubes/params \
+        --prior runs/prior_push_cubes/params --encoder runs/encoder_push_cubes/params   # GPU
+    python eval/push_cubes.py --tiny --data runs/push_cubes_tiny --world-model … --prior … \
+        --encoder pixel --out runs/push_cubes_tiny.json                            # a CPU check
+
+The agent (:mod:`wpjax.agent`: MCTS over prior chunks in the world model, CEM-MPC tracking,
+execution on the MJX scene, re-planning on image drift) plans on the masked latent distance
+to a goal image (:func:`wpjax.rewards.latent_reward` with ``masked=True``; ``--encoder`` is an
+encoder run of ``train/encoder.py``, or ``pixel`` for the raw-pixel baseline that needs no
+training). The masks come from the scene's object colours
+(:func:`wpjax.rewards.scene_segmenter`), so the task is chosen by which objects are kept:
+
+- ``all``: all three cubes to their configuration in the goal image (mask: every cube);
+- ``one``: move one chosen cube (problem ``i`` chooses cube ``i mod 3``) to its goal and ignore
+  the others (mask: that cube only; the goal image shows the others where they start).
+
+Problems (``--num-problems`` per task, 50; fixed, documented, never tuned on): starts are
+held-out play states (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed`` 11); goal
+poses come from the scene's own start sampler with key ``fold_in(PRNGKey(--goal-seed), i)``
+(seed 12): for ``all`` all three cubes, for ``one`` only the chosen cube's position (its goal
+must lie ≥ 5 cm from where it starts and clear of the other cubes; up to 64 draws). The goal
+image is :func:`wpjax.agent.tasks.goal_image` of those poses.
+
+Measured on the simulator's ground truth after the closed loop: the final position error of
+the cube(s) of interest (the worst of them), success when it is below 3 cm (at the end, and
+at any step), for ``one`` how far the other cubes moved, and whether the planner uses
+cube-cube contacts: the fraction of steps in which a cube of interest moved by more than
+1 mm while the pusher was not touching it, and the fraction of problems in which that
+happened at all. Output (``--out``, default ``eval/results/push_cubes.json``): ``rows`` one
+summary per task, ``per_problem`` records, and a figure per task
+(``figures/<out stem>_<task>.png``: the first plan's world-model frames over the simulator's
+open-loop replay).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+from wpjax import agent as ag  # noqa: E402
+from wpjax.agent import tasks  # noqa: E402
+from wpjax.data import DatasetError, load_dataset  # noqa: E402
+from wpjax.planning.oracle_settings import (  # noqa: E402
+    add_budget_flags,
+    budgets_from_args,
+    planner_configs,
+)
+from wpjax.results import write_results  # noqa: E402
+from wpjax.sim import make_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("all", "one")
+SUCCESS_M = 0.03
+MOVE_M = 0.001  # a step moved a cube if it went further than this
+MIN_GOAL_SHIFT_M = 0.05
+
+
+def goal_poses(scene, start_poses: np.ndarray, task: str, index: int, seed: int):
+    """The goal cube poses ``[3, 3]`` of problem ``index`` and its cubes of interest."""
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
+    sample = jax.jit(lambda k: scene.poses(scene.reset(k)))  # the scene's own start sampler
+    if task == "all":
+        return np.asarray(sample(key)), [0, 1, 2]
+    c = index % 3
+    h = scene.config.cube_half
+    clear = 2.0 * np.sqrt(2.0) * h + 0.005
+    others = [j for j in range(3) if j != c]
+    goal = np.array(start_poses, copy=True)
+    for k in jax.random.split(key, 64):
+        xy = np.asarray(sample(k))[c, :2]
+        if (np.linalg.norm(xy - start_poses[c, :2]) >= MIN_GOAL_SHIFT_M
+                and min(np.linalg.norm(xy - start_poses[j, :2]) for j in others) > clear):
+            goal[c, :2] = xy
+            return goal, [c]
+    raise RuntimeError(f"problem {index}: no clear goal for cube {c} in 64 draws")
+
+
+def contact_moves(scene, sim0, actions, num_steps):
+    """Per step: did each cube move more than ``MOVE_M`` while the pusher did not touch it
+    (bool ``[S, 3]``; steps past ``num_steps`` are False)."""
+
+    def step(state, a):
+        new = scene.step(state, a)
+        moved = jnp.linalg.norm(scene.poses(new)[:, :2] - scene.poses(state)[:, :2], axis=-1)
+        touch = scene.contacts(state) | scene.contacts(new)
+        return new, (moved > MOVE_M) & ~touch
+
+    _, free = jax.lax.scan(step, sim0, actions)
+    return free & (jnp.arange(actions.shape[0]) < num_steps)[:, None]
+
+
+def reward_method(args, scene, cubes: tuple[int, ...]) -> tasks.RewardMethod:
+    """The masked latent distance keeping only ``cubes``."""
+    from wpjax.rewards import LatentRewardConfig, latent_reward, pixel_encoder, scene_segmenter
+
+    if str(args.encoder) == "pixel":
+        encode, params = pixel_encoder(16)
+    else:
+        from wpjax.rewards import load_encoder
+
+        encode, params = load_encoder(args.encoder)
+    names = tuple(scene.object_names[j] for j in cubes)
+    reward = latent_reward(encode, LatentRewardConfig(masked=True), scene_segmenter(names))
+    return tasks.RewardMethod(
+        f"latent_masked[{','.join(names)}]", ag.state_value(reward, 2), params,
+        lambda p, start, goal_frame, goal_poses: reward.embed(p, goal_frame[None])[0])  # fmt: skip
+
+
+def run_group(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key):
+    """One batch of problems sharing the cubes of interest (one reward, one compile: the
+    ``one`` task compiles once per chosen cube); ``wall`` excludes compilation."""
+    method = reward_method(args, scene, cubes)
+    agent = ag.Agent(wm, prior, method.value_fn,
+                     ag.AgentConfig(action_limit=float(scene.action_limit)))  # fmt: skip
+    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
+    mcts, runner = planner_configs(args.budgets, float(scene.action_limit))
+
+    def env_start(sim, frames, actions, goal):
+        g_img = tasks.goal_image(scene, sim, goal)
+        g = method.goal_fn(method.params, frames[-1], g_img, goal)
+        return agent.env_state(scene, params, sim, frames, actions, g)
+
+    env = jax.jit(jax.vmap(env_start))(jax.tree.map(jnp.asarray, starts.sim),
+                                       jnp.asarray(starts.frames), jnp.asarray(starts.actions),
+                                       jnp.asarray(goals))  # fmt: skip
+    t0 = time.perf_counter()
+    compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, key).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ep = jax.device_get(jax.block_until_ready(compiled(params, env, key)))
+    wall = time.perf_counter() - t0
+    print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
+    free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
+        jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
+        jnp.asarray(ep.log.num_steps)))  # fmt: skip
+    return ep, free, wall, agent.chunk
+
+
+def problem_records(task, idx, cubes, goals, starts, ep, free) -> list[dict]:
+    out = []
+    for b, i in enumerate(idx):
+        n = int(ep.log.num_steps[b])
+        err = np.linalg.norm(ep.poses[b][:, cubes, :2] - goals[b][None, cubes, :2], axis=-1)
+        worst = err.max(-1)  # [S] over the cubes of interest
+        start_err = np.linalg.norm(ep.initial_poses[b][cubes, :2] - goals[b][cubes, :2], axis=-1)
+        others = [j for j in range(3) if j not in cubes]
+        moved_others = (np.linalg.norm(ep.poses[b][-1, others, :2]
+                                       - ep.initial_poses[b][others, :2], axis=-1).max()
+                        if others else 0.0)  # fmt: skip
+        free_steps = free[b, :n][:, cubes].any(-1)
+        out.append(dict(task=task, problem=int(i), cubes=[int(c) for c in cubes],
+                        episode=int(starts.episode[b]), step=int(starts.step[b]),
+                        start_err_cm=float(start_err.max() * 100),
+                        final_err_cm=float(worst[-1] * 100), min_err_cm=float(worst.min() * 100),
+                        success_final=bool(worst[-1] < SUCCESS_M),
+                        success_any=bool(worst.min() < SUCCESS_M),
+                        others_moved_cm=float(moved_others * 100),
+                        untouched_move_steps=int(free_steps.sum()), steps=n,
+                        plans=int(ep.log.num_plans[b])))  # fmt: skip
+    return out
+
+
+def summary(task: str, records: list[dict], wall: float) -> dict:
+    r = records
+    steps = sum(x["steps"] for x in r)
+    return dict(scene="push_cubes", task=task, problems=len(r),
+                success_final=float(np.mean([x["success_final"] for x in r])),
+                success_any=float(np.mean([x["success_any"] for x in r])),
+                final_err_cm_median=float(np.median([x["final_err_cm"] for x in r])),
+                start_err_cm_median=float(np.median([x["start_err_cm"] for x in r])),
+                others_moved_cm_median=float(np.median([x["others_moved_cm"] for x in r])),
+                untouched_move_step_frac=sum(x["untouched_move_steps"] for x in r) / max(steps, 1),
+                untouched_move_problem_frac=float(np.mean([x["untouched_move_steps"] > 0
+                                                           for x in r])),
+                steps_mean=steps / len(r), plans_mean=float(np.mean([x["plans"] for x in r])),
+                wall_s=wall, wall_s_per_problem=wall / len(r))  # fmt: skip
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python eval/push_cubes.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--data", type=Path, required=True, help="push-cubes play dataset")
+    p.add_argument("--world-model", type=Path, required=True)
+    p.add_argument("--prior", type=Path, required=True)
+    p.add_argument("--encoder", default="pixel", help="encoder params, or 'pixel' (default)")
+    p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
+    p.add_argument("--num-problems", type=int, default=None, help="per task (50; --tiny 3)")
+    p.add_argument("--start-seed", type=int, default=11)
+    p.add_argument("--goal-seed", type=int, default=12)
+    p.add_argument("--plan-seed", type=int, default=1)
+    p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
+    p.add_argument("--tiny", action="store_true", help="CPU-check sizes")
+    p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
+    add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
+    args = p.parse_args(argv)
+    args.num_problems = args.num_problems or (3 if args.tiny else 50)
+    if args.num_problems < 1:
+        p.error(f"--num-problems must be >= 1, got {args.num_problems}")
+    for name in ("data", "world_model", "prior"):
+        if not getattr(args, name).exists():
+            p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
+    if args.encoder != "pixel" and not Path(args.encoder).exists():
+        p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
+    args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
+                                     tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    return args
+
+
+def main(argv=None) -> int:
+    from push_t_table import plan_figure  # the same figure as the push-T table's
+
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+
+    args = parse_args(argv)
+    try:
+        ds = load_dataset(args.data, verify=False)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}") from e
+    scene = make_scene("push_cubes", resolution=int(ds["frames"].shape[1]))
+    wm, wm_params = wm_lib.load(args.world_model)
+    prior, prior_params = prior_lib.load(args.prior)
+    n = args.num_problems
+    starts = tasks.held_out_starts(ds, n, args.start_seed, wm.history)
+    poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
+    rows, records, figures = [], [], []
+    key = jax.random.PRNGKey(args.plan_seed)
+    for task in args.tasks:
+        made = [goal_poses(scene, poses0[i], task, i, args.goal_seed) for i in range(n)]
+        groups: dict[tuple, list[int]] = {}
+        for i, (_, cubes) in enumerate(made):
+            groups.setdefault(tuple(cubes), []).append(i)
+        task_records, wall = [], 0.0
+        for cubes, idx in groups.items():
+            goals = np.stack([made[i][0] for i in idx])
+            part = starts.take(np.asarray(idx))
+            k = jax.random.fold_in(key, 10 * TASKS.index(task) + (cubes[0] if task == "one" else 9))
+            print(f"{task}: cubes {list(cubes)}, {len(idx)} problems", flush=True)
+            ep, free, w, chunk = run_group(args, scene, wm, wm_params, prior, prior_params,
+                                           part, goals, list(cubes), k)  # fmt: skip
+            wall += w
+            task_records += problem_records(task, idx, list(cubes), goals, part, ep, free)
+            if args.figures > 0 and idx[0] == 0:
+                path = args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
+                plan_figure(path, scene, ep, chunk, args.figures)
+                figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
+        task_records.sort(key=lambda r: r["problem"])
+        records += task_records
+        rows.append(summary(task, task_records, wall))
+    write_results(args.out, rows, extra=dict(
+        per_problem=records, figures=figures,
+        config=dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
+                    plan_seed=args.plan_seed, encoder=str(args.encoder),
+                    budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M,
+                    move_m=MOVE_M, min_goal_shift_m=MIN_GOAL_SHIFT_M)))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

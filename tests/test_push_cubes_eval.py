@@ -1,0 +1,51 @@
+"""The push-cubes evaluation's problem construction and its cube-cube contact measure."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from scripts import load_script
+from wpjax.sim import make_scene
+
+pc = load_script("push_cubes", "eval/push_cubes.py")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("push_cubes", resolution=16)
+
+
+def test_goals_of_the_one_cube_task_move_only_that_cube(scene):
+    starts = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    poses = np.asarray(jax.vmap(scene.poses)(starts))
+    h = scene.config.cube_half
+    for i in range(3):
+        goal, cubes = pc.goal_poses(scene, poses[i], "one", i, seed=12)
+        c = i % 3
+        assert cubes == [c]
+        others = [j for j in range(3) if j != c]
+        np.testing.assert_array_equal(goal[others], poses[i][others])
+        assert np.linalg.norm(goal[c, :2] - poses[i][c, :2]) >= pc.MIN_GOAL_SHIFT_M
+        for j in others:
+            assert np.linalg.norm(goal[c, :2] - goal[j, :2]) > 2 * np.sqrt(2) * h
+        again, _ = pc.goal_poses(scene, poses[i], "one", i, seed=12)
+        np.testing.assert_array_equal(goal, again)  # fixed problems
+    goal, cubes = pc.goal_poses(scene, poses[0], "all", 0, seed=12)
+    assert cubes == [0, 1, 2] and goal.shape == (3, 3)
+    assert np.all(np.abs(goal[:, :2]) < scene.config.board_half)
+
+
+def test_a_cube_pushed_by_another_cube_counts_as_moved_untouched(scene):
+    """The pusher drives cube 0 into cube 1: cube 0 moves while touched, cube 1 moves without
+    the pusher ever touching it, cube 2 (far away) does not move."""
+    h, r = scene.config.cube_half, scene.config.pusher_radius
+    poses = jnp.array([[0.0, 0.0, 0.0], [2 * h + 0.004, 0.0, 0.0], [-0.15, 0.15, 0.0]])
+    state = scene.state_from_poses(poses, jnp.array([-h - r - 0.003, 0.0]))
+    actions = jnp.tile(jnp.array([[0.1, 0.0]]), (8, 1))
+    free = np.asarray(jax.jit(lambda s, a: pc.contact_moves(scene, s, a, 6))(state, actions))
+    assert free.shape == (8, 3)
+    assert free[:, 1].any() and not free[:, 0].any() and not free[:, 2].any()
+    assert not free[6:].any()  # past num_steps
