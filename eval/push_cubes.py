@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -52,11 +51,7 @@ import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
 from wpjax.agent import tasks  # noqa: E402
 from wpjax.data import DatasetError, load_dataset  # noqa: E402
-from wpjax.planning.oracle_settings import (  # noqa: E402
-    add_budget_flags,
-    budgets_from_args,
-    planner_configs,
-)
+from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args  # noqa: E402
 from wpjax.results import write_results  # noqa: E402
 from wpjax.sim import make_scene  # noqa: E402
 
@@ -122,30 +117,14 @@ def run_group(args, scene, wm, wm_params, prior, prior_params, starts, goals, cu
     """One batch of problems sharing the cubes of interest (one reward, one compile: the
     ``one`` task compiles once per chosen cube); ``wall`` excludes compilation."""
     method = reward_method(args, scene, cubes)
-    agent = ag.Agent(wm, prior, method.value_fn,
-                     ag.AgentConfig(action_limit=float(scene.action_limit)))  # fmt: skip
-    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
-    mcts, runner = planner_configs(args.budgets, float(scene.action_limit))
-
-    def env_start(sim, frames, actions, goal):
-        g_img = tasks.goal_image(scene, sim, goal)
-        g = method.goal_fn(method.params, frames[-1], g_img, goal)
-        return agent.env_state(scene, params, sim, frames, actions, g)
-
-    env = jax.jit(jax.vmap(env_start))(jax.tree.map(jnp.asarray, starts.sim),
-                                       jnp.asarray(starts.frames), jnp.asarray(starts.actions),
-                                       jnp.asarray(goals))  # fmt: skip
-    t0 = time.perf_counter()
-    compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, key).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ep = jax.device_get(jax.block_until_ready(compiled(params, env, key)))
-    wall = time.perf_counter() - t0
+    ep, compile_s, wall = tasks.run_method(
+        scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets, key,
+        min_plan_return=None if args.tiny else 0.0)  # fmt: skip
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
         jnp.asarray(ep.log.num_steps)))  # fmt: skip
-    return ep, free, wall, agent.chunk
+    return ep, free, wall, prior.chunk  # T_chunk, for the figure
 
 
 def problem_records(task, idx, cubes, goals, starts, ep, free) -> list[dict]:
@@ -201,7 +180,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--goal-seed", type=int, default=12)
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
-    p.add_argument("--tiny", action="store_true", help="CPU-check sizes")
+    p.add_argument("--tiny", action="store_true",
+                   help="CPU-check sizes; every plan is executed (an untrained model's plans "
+                   "rarely have a positive predicted return)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)

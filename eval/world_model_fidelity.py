@@ -81,8 +81,10 @@ def stat(x: np.ndarray, q: float) -> float | None:
 
 
 # ---------------------------------------------------------------------- figures (PIL only)
-def plot_errors(path: Path, steps: np.ndarray, panels: list[tuple[str, np.ndarray, np.ndarray]]):
-    """One panel per (title, median, p90) vs step; matplotlib-free."""
+def plot_errors(path: Path, steps: np.ndarray, panels: list[tuple[str, np.ndarray, np.ndarray]],
+                xlabel: str = "step", labels: tuple[str, str] = ("median", "p90")):
+    """One panel per (title, median, p90) vs step (or ``xlabel``; the two series named by
+    ``labels``); matplotlib-free."""
     w, h, m = 420, 260, 44
     img = Image.new("RGB", (w * len(panels), h), "white")
     draw = ImageDraw.Draw(img)
@@ -104,10 +106,10 @@ def plot_errors(path: Path, steps: np.ndarray, panels: list[tuple[str, np.ndarra
         for s in (steps[0], steps[len(steps) // 2], steps[-1]):
             x, _ = px(s, 0.0)
             draw.text((x - 6, h - m + 4), str(int(s)), fill="black")
-        draw.text((x0 + w // 2 - 10, h - 16), "step", fill="black")
+        draw.text((x0 + w // 2 - 10, h - 16), xlabel, fill="black")
         for series, colour, label, dy in (
-            (med, "#d0402a", "median", 0),
-            (p90, "#3060d0", "p90", 12),
+            (med, "#d0402a", labels[0], 0),
+            (p90, "#3060d0", labels[1], 12),
         ):
             pts = [px(s, v) for s, v in zip(steps, series, strict=True) if np.isfinite(v)]
             if len(pts) > 1:

@@ -209,6 +209,49 @@ threshold of 0.08 RMS image difference ([0, 1] units: about what a T displaced b
 changes in a 64-px frame); and CPU-check sizes."""
 
 
+def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
+               method: RewardMethod, starts: StartSet, goal_poses, goal_frames, budgets,
+               key: Array, min_plan_return: float | None = 0.0) -> tuple[Any, float, float]:
+    """The agent with ``method``'s reward on a batch of problems, closed loop on ``scene``.
+
+    Problem ``b`` starts at ``starts[b]`` and aims at ``goal_poses[b]`` (``[n_bodies, 3]``)
+    shown by ``goal_frames[b]`` (uint8; ``None``: :func:`goal_image` of the goal poses).
+
+    Returns:
+        ``(episode, compile_s, wall_s)``: the :class:`~wpjax.agent.AgentEpisode` on the host
+        (leading ``[B]``), the compile time and the run time without it.
+    """
+    import time
+
+    from wpjax.agent.core import Agent, AgentConfig, AgentParams
+    from wpjax.agent.episode import run_agent
+    from wpjax.planning.oracle_settings import planner_configs
+
+    limit = float(scene.action_limit)
+    agent = Agent(world_model, prior, method.value_fn, AgentConfig(action_limit=limit))
+    params = AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
+    mcts, runner = planner_configs(budgets, limit)
+    goal_poses = jnp.asarray(goal_poses, jnp.float32)
+    if goal_frames is None:
+        sims = jax.tree.map(jnp.asarray, starts.sim)
+        goal_frames = jax.jit(jax.vmap(lambda s, g: goal_image(scene, s, g)))(sims, goal_poses)
+
+    def env_start(sim, frames, actions, g_poses, g_frame):
+        g = method.goal_fn(method.params, frames[-1], g_frame, g_poses)
+        return agent.env_state(scene, params, sim, frames, actions, g)
+
+    env = jax.jit(jax.vmap(env_start))(
+        jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(starts.frames),
+        jnp.asarray(starts.actions), goal_poses, jnp.asarray(goal_frames))  # fmt: skip
+    t0 = time.perf_counter()
+    compiled = run_agent.lower(agent, scene, params, env, mcts, None, runner, key,
+                               min_plan_return=min_plan_return).compile()  # fmt: skip
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ep = jax.device_get(jax.block_until_ready(compiled(params, env, key)))
+    return ep, compile_s, time.perf_counter() - t0
+
+
 __all__ = [
     "AGENT_BUDGETS",
     "TINY_AGENT_BUDGETS",
@@ -219,4 +262,5 @@ __all__ = [
     "held_out_starts",
     "latent_masked_method",
     "progress_method",
+    "run_method",
 ]

@@ -1,0 +1,245 @@
+r"""Push-chain: reach a deformable chain's shape in a goal image taken from play data.
+
+    python eval/push_chain.py --data data/push_chain_play --world-model runs/wm_push_chain/params \
+        --prior runs/prior_push_chain/params --encoder runs/encoder_push_chain/params   # GPU
+    python eval/push_chain.py --tiny --data runs/push_chain_tiny --world-model … --prior … \
+        --out runs/push_chain_tiny.json                                           # a CPU check
+
+Problems (fixed, documented, never tuned on): for each length ``L`` of ``--lengths`` (8 16 32
+64 steps), ``--per-length`` (20) chunks of held-out play episodes (the world model's episode
+split, ``--held-out-fraction`` 0.1, ``--split-seed`` 0) drawn with ``--seed`` (13) + ``L``: the
+chunk's first state is the start (with its ``h``-frame history), its last frame the goal image
+and its last state the goal. The agent (MCTS + CEM-MPC in the world model, execution on the MJX
+scene, re-planning on image drift) plans on the masked latent distance to the goal image (the
+chain's colour mask; ``--encoder`` an encoder run of ``train/encoder.py`` or ``pixel``).
+
+Measured on the simulator's ground truth, at the last executed step: the IoU of the chain's
+mask with the goal's, and its coverage (the fraction of the final chain lying on the goal
+chain), both from amodal masks at ``--metric-resolution`` (128) px; the same for the start,
+as the do-nothing reference. Per length: mean and median of both, the best and the worst
+problem. Multi-modality: the problems of ``--multimodal-length`` (32) run again with another
+planner key; the report gives the mean distance between the two runs' pusher paths and the
+IoU between their final chains (1 and 0 cm: the same strategy).
+
+Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
+``per_problem`` records, ``multimodality``, and ``figures/<out stem>_iou.png`` (IoU and
+coverage against length, medians).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+from wpjax.agent import tasks  # noqa: E402
+from wpjax.data import DatasetError, load_dataset, train_test_split_episodes  # noqa: E402
+from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args  # noqa: E402
+from wpjax.results import write_results  # noqa: E402
+from wpjax.sim import SimState, make_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def chunk_problems(ds, length: int, num: int, seed: int, history: int,
+                   held_out_fraction: float, split_seed: int):
+    """``num`` chunks of ``length`` steps from held-out episodes: the start set and the goal
+    ``(qpos, qvel, frame)`` of each."""
+    _, test = train_test_split_episodes(ds.num_episodes, held_out_fraction, split_seed)
+    lengths = ds.episode_lengths[test]
+    eligible = np.maximum(lengths - length - history, 0)  # starts t in [h, L - 1 - length]
+    if eligible.sum() < num:
+        raise ValueError(f"{ds.path}: {eligible.sum()} held-out chunks of {length} steps for "
+                         f"{num} problems")  # fmt: skip
+    rng = np.random.default_rng(seed)
+    chosen: set[tuple[int, int]] = set()
+    while len(chosen) < num:
+        e = int(rng.integers(len(test)))
+        if eligible[e] > 0:
+            chosen.add((e, int(rng.integers(history, lengths[e] - length))))
+    pairs = sorted(chosen)
+    episode = np.array([test[e] for e, _ in pairs], np.int64)
+    step = np.array([t for _, t in pairs], np.int64)
+    g = ds.episode_starts[episode] + step
+    frames = np.stack([ds["frames"][i - history + 1 : i + 1] for i in g])
+    actions = np.stack([ds["actions"][i - history : i] for i in g]).astype(np.float32)
+    starts = tasks.StartSet(
+        sim=SimState(qpos=np.asarray(ds["qpos"][g], np.float32),
+                     qvel=np.asarray(ds["qvel"][g], np.float32)),
+        frames=frames, actions=actions, episode=episode, step=step, seed=seed)  # fmt: skip
+    goal = SimState(qpos=np.asarray(ds["qpos"][g + length], np.float32),
+                    qvel=np.asarray(ds["qvel"][g + length], np.float32))  # fmt: skip
+    return starts, goal, np.asarray(ds["frames"][g + length])
+
+
+def chain_masks(scene, poses, pusher) -> np.ndarray:
+    """Amodal chain masks ``bool [B, H, W]`` of poses ``[B, n_links, 3]``."""
+    m = jax.jit(jax.vmap(lambda p, q: scene.renderer.masks(p, q, amodal=True)))(
+        jnp.asarray(poses), jnp.asarray(pusher))  # fmt: skip
+    return np.asarray(m)[:, 0] > 0.5
+
+
+def overlap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """IoU of masks ``a`` and ``b`` and the coverage of ``a`` by ``b`` (``[B]`` each)."""
+    inter = (a & b).sum((1, 2))
+    union = (a | b).sum((1, 2))
+    return inter / np.maximum(union, 1), inter / np.maximum(a.sum((1, 2)), 1)
+
+
+def reward_method(args, scene) -> tasks.RewardMethod:
+    from wpjax.rewards import pixel_encoder
+
+    if str(args.encoder) == "pixel":
+        encode, params = pixel_encoder(16)
+    else:
+        from wpjax.rewards import load_encoder
+
+        encode, params = load_encoder(args.encoder)
+    return tasks.latent_masked_method(encode, params, scene)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python eval/push_chain.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--data", type=Path, required=True, help="push-chain play dataset")
+    p.add_argument("--world-model", type=Path, required=True)
+    p.add_argument("--prior", type=Path, required=True)
+    p.add_argument("--encoder", default="pixel", help="encoder params, or 'pixel' (default)")
+    p.add_argument("--lengths", type=int, nargs="*", default=None, help="(8 16 32 64; tiny 4 8)")
+    p.add_argument("--per-length", type=int, default=None, help="problems per length (20; 2)")
+    p.add_argument("--seed", type=int, default=13)
+    p.add_argument("--held-out-fraction", type=float, default=0.1)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--plan-seed", type=int, default=1)
+    p.add_argument("--multimodal-length", type=int, default=None, help="(32; tiny 8; 0: none)")
+    p.add_argument("--metric-resolution", type=int, default=128)
+    p.add_argument("--tiny", action="store_true",
+                   help="CPU-check sizes; every plan is executed (an untrained model's plans "
+                   "rarely have a positive predicted return)")
+    p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_chain.json")
+    add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
+    args = p.parse_args(argv)
+    args.lengths = args.lengths or ([4, 8] if args.tiny else [8, 16, 32, 64])
+    args.per_length = args.per_length or (2 if args.tiny else 20)
+    if args.multimodal_length is None:
+        args.multimodal_length = 8 if args.tiny else 32
+    if min(args.lengths) < 1 or args.per_length < 1:
+        p.error("--lengths and --per-length must be >= 1")
+    if args.multimodal_length and args.multimodal_length not in args.lengths:
+        p.error(f"--multimodal-length {args.multimodal_length} is not one of --lengths")
+    for name in ("data", "world_model", "prior"):
+        if not getattr(args, name).exists():
+            p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
+    if args.encoder != "pixel" and not Path(args.encoder).exists():
+        p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
+    args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
+                                     tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    return args
+
+
+def main(argv=None) -> int:
+    from world_model_fidelity import plot_errors  # the PIL line plot of the fidelity eval
+
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+
+    args = parse_args(argv)
+    try:
+        ds = load_dataset(args.data, verify=False)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}") from e
+    scene = make_scene("push_chain", resolution=int(ds["frames"].shape[1]))
+    metric = make_scene("push_chain", resolution=args.metric_resolution)
+    wm, wm_params = wm_lib.load(args.world_model)
+    prior, prior_params = prior_lib.load(args.prior)
+    method = reward_method(args, scene)
+    poses_of = jax.jit(jax.vmap(scene.poses))
+    pusher_of = jax.jit(jax.vmap(scene.pusher))
+    # every length in one batch (one compilation); problem b of length L is row offset[L] + b
+    parts = [chunk_problems(ds, length, args.per_length, args.seed + length, wm.history,
+                            args.held_out_fraction, args.split_seed)
+             for length in args.lengths]  # fmt: skip
+    starts = tasks.StartSet(
+        sim=SimState(qpos=np.concatenate([p[0].sim.qpos for p in parts]),
+                     qvel=np.concatenate([p[0].sim.qvel for p in parts])),
+        frames=np.concatenate([p[0].frames for p in parts]),
+        actions=np.concatenate([p[0].actions for p in parts]),
+        episode=np.concatenate([p[0].episode for p in parts]),
+        step=np.concatenate([p[0].step for p in parts]), seed=args.seed)  # fmt: skip
+    g_sim = SimState(qpos=jnp.concatenate([p[1].qpos for p in parts]),
+                     qvel=jnp.concatenate([p[1].qvel for p in parts]))  # fmt: skip
+    goal_frames = np.concatenate([p[2] for p in parts])
+    length_of = np.repeat(args.lengths, args.per_length)
+    g_poses = np.asarray(poses_of(g_sim))
+    key = jax.random.PRNGKey(args.plan_seed)
+    ep, compile_s, wall = tasks.run_method(scene, wm, wm_params, prior, prior_params, method,
+                                           starts, g_poses, goal_frames, args.budgets, key,
+                                           min_plan_return=None if args.tiny else 0.0)
+    print(f"{len(starts)} problems: compiled in {compile_s:.1f} s, ran in {wall:.1f} s",
+          flush=True)  # fmt: skip
+    goal_m = chain_masks(metric, g_poses, pusher_of(g_sim))
+    final_m = chain_masks(metric, ep.poses[:, -1], ep.pusher[:, -1])
+    start_m = chain_masks(metric, ep.initial_poses,
+                          pusher_of(jax.tree.map(jnp.asarray, starts.sim)))  # fmt: skip
+    iou, cov = overlap(final_m, goal_m)
+    iou0, cov0 = overlap(start_m, goal_m)
+    records = [dict(length=int(length_of[b]), problem=b % args.per_length,
+                    episode=int(starts.episode[b]), step=int(starts.step[b]), iou=float(iou[b]),
+                    coverage=float(cov[b]), start_iou=float(iou0[b]),
+                    start_coverage=float(cov0[b]), steps=int(ep.log.num_steps[b]),
+                    plans=int(ep.log.num_plans[b]))
+               for b in range(len(iou))]  # fmt: skip
+    rows = []
+    for length in args.lengths:
+        sel = length_of == length
+        i, c = iou[sel], cov[sel]
+        rows.append(dict(scene="push_chain", length=length, problems=int(sel.sum()),
+                         iou_mean=float(i.mean()), iou_median=float(np.median(i)),
+                         coverage_mean=float(c.mean()), coverage_median=float(np.median(c)),
+                         start_iou_median=float(np.median(iou0[sel])),
+                         start_coverage_median=float(np.median(cov0[sel])),
+                         best_problem=int(np.argmax(i)), worst_problem=int(np.argmin(i)),
+                         compile_s=compile_s, wall_s_all_lengths=wall))  # fmt: skip
+    multi = None
+    if args.multimodal_length:
+        sel = np.flatnonzero(length_of == args.multimodal_length)
+        sub = starts.take(sel)
+        ep2, _, _ = tasks.run_method(scene, wm, wm_params, prior, prior_params, method, sub,
+                                     g_poses[sel], goal_frames[sel], args.budgets,
+                                     jax.random.fold_in(key, 1),
+                                     min_plan_return=None if args.tiny else 0.0)  # fmt: skip
+        n = np.minimum(ep.log.num_steps[sel], ep2.log.num_steps)
+        gap = [float(np.linalg.norm(ep.pusher[b, : max(m, 1)] - ep2.pusher[j, : max(m, 1)],
+                                    axis=-1).mean() * 100)
+               for j, (b, m) in enumerate(zip(sel, n, strict=True))]  # fmt: skip
+        iou12, _ = overlap(final_m[sel], chain_masks(metric, ep2.poses[:, -1], ep2.pusher[:, -1]))
+        multi = dict(length=args.multimodal_length, problems=len(sel),
+                     pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
+                     final_chain_iou_between_runs=iou12.tolist())  # fmt: skip
+    lengths = np.array(args.lengths)
+    fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
+    med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
+    plot_errors(fig, lengths, [("chain IoU with the goal", med("iou"), med("start_iou")),
+                               ("coverage of the goal chain", med("coverage"),
+                                med("start_coverage"))],
+                xlabel="problem length (steps)", labels=("after the episode", "at the start"))
+    write_results(args.out, rows, extra=dict(
+        per_problem=records, multimodality=multi,
+        figures=[str(fig.relative_to(ROOT) if fig.is_relative_to(ROOT) else fig)],
+        config=dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
+                    plan_seed=args.plan_seed, encoder=str(args.encoder),
+                    metric_resolution=args.metric_resolution,
+                    budgets=dataclasses.asdict(args.budgets))))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""The push-chain evaluation's problems (chunks of held-out play) and its mask overlaps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scripts import load_script
+from wpjax.data import load_dataset, train_test_split_episodes
+
+pch = load_script("push_chain", "eval/push_chain.py")
+
+
+def test_chunk_problems_start_and_goal_come_from_one_held_out_chunk(play_push_t16):
+    ds = load_dataset(play_push_t16, verify=False)
+    h, length = 2, 5
+    starts, goal, goal_frames = pch.chunk_problems(ds, length, 4, seed=13, history=h,
+                                                   held_out_fraction=0.5, split_seed=0)
+    _, test = train_test_split_episodes(ds.num_episodes, 0.5, 0)
+    assert len(starts) == 4 and set(starts.episode) <= set(test.tolist())
+    for b in range(4):
+        e, t = int(starts.episode[b]), int(starts.step[b])
+        assert h <= t <= ds.episode_lengths[e] - 1 - length
+        i = ds.episode_starts[e] + t
+        np.testing.assert_array_equal(starts.frames[b], ds["frames"][i - h + 1 : i + 1])
+        np.testing.assert_array_equal(starts.actions[b], ds["actions"][i - h : i])
+        np.testing.assert_array_equal(starts.sim.qpos[b], ds["qpos"][i])
+        np.testing.assert_array_equal(goal.qpos[b], ds["qpos"][i + length])
+        np.testing.assert_array_equal(goal_frames[b], ds["frames"][i + length])
+    again = pch.chunk_problems(ds, length, 4, 13, h, 0.5, 0)[0]
+    np.testing.assert_array_equal(again.step, starts.step)  # fixed problems
+
+
+def test_overlap_iou_and_coverage():
+    a = np.zeros((2, 4, 4), bool)
+    b = np.zeros((2, 4, 4), bool)
+    a[0, :2], b[0, 1:3] = True, True  # 8 and 8 pixels, 4 shared
+    a[1, :, :1] = True  # 4 pixels, b[1] empty
+    iou, cov = pch.overlap(a, b)
+    np.testing.assert_allclose(iou, [4 / 12, 0.0])
+    np.testing.assert_allclose(cov, [0.5, 0.0])
