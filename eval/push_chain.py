@@ -38,11 +38,13 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
+
+import agent_common  # noqa: E402
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax.agent import tasks  # noqa: E402
-from wpjax.data import DatasetError, load_dataset, train_test_split_episodes  # noqa: E402
-from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args  # noqa: E402
+from wpjax.data import train_test_split_episodes  # noqa: E402
 from wpjax.results import write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 
@@ -95,24 +97,15 @@ def overlap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def reward_method(args, scene) -> tasks.RewardMethod:
-    from wpjax.rewards import pixel_encoder
-
-    if str(args.encoder) == "pixel":
-        encode, params = pixel_encoder(16)
-    else:
-        from wpjax.rewards import load_encoder
-
-        encode, params = load_encoder(args.encoder)
+    """The masked latent distance of the chain."""
+    encode, params = agent_common.encoder(args.encoder)
     return tasks.latent_masked_method(encode, params, scene)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/push_chain.py",
                                 description=__doc__.split("\n\n")[0])  # fmt: skip
-    p.add_argument("--data", type=Path, required=True, help="push-chain play dataset")
-    p.add_argument("--world-model", type=Path, required=True)
-    p.add_argument("--prior", type=Path, required=True)
-    p.add_argument("--encoder", default="pixel", help="encoder params, or 'pixel' (default)")
+    agent_common.add_model_flags(p, "push-chain")
     p.add_argument("--lengths", type=int, nargs="*", default=None, help="(8 16 32 64; tiny 4 8)")
     p.add_argument("--per-length", type=int, default=None, help="problems per length (20; 2)")
     p.add_argument("--seed", type=int, default=13)
@@ -121,11 +114,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--multimodal-length", type=int, default=None, help="(32; tiny 8; 0: none)")
     p.add_argument("--metric-resolution", type=int, default=128)
-    p.add_argument("--tiny", action="store_true",
-                   help="CPU-check sizes; every plan is executed (an untrained model's plans "
-                   "rarely have a positive predicted return)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_chain.json")
-    add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.lengths = args.lengths or ([4, 8] if args.tiny else [8, 16, 32, 64])
     args.per_length = args.per_length or (2 if args.tiny else 20)
@@ -135,31 +124,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--lengths and --per-length must be >= 1")
     if args.multimodal_length and args.multimodal_length not in args.lengths:
         p.error(f"--multimodal-length {args.multimodal_length} is not one of --lengths")
-    for name in ("data", "world_model", "prior"):
-        if not getattr(args, name).exists():
-            p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
-    if args.encoder != "pixel" and not Path(args.encoder).exists():
-        p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
-    args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
-                                     tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    agent_common.check_model_flags(p, args)
     return args
 
 
 def main(argv=None) -> int:
     from world_model_fidelity import plot_errors  # the PIL line plot of the fidelity eval
 
-    from wpjax import prior as prior_lib
-    from wpjax import world_model as wm_lib
-
     args = parse_args(argv)
-    try:
-        ds = load_dataset(args.data, verify=False)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
+    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
     scene = make_scene("push_chain", resolution=int(ds["frames"].shape[1]))
     metric = make_scene("push_chain", resolution=args.metric_resolution)
-    wm, wm_params = wm_lib.load(args.world_model)
-    prior, prior_params = prior_lib.load(args.prior)
     method = reward_method(args, scene)
     poses_of = jax.jit(jax.vmap(scene.poses))
     pusher_of = jax.jit(jax.vmap(scene.pusher))
@@ -182,7 +157,7 @@ def main(argv=None) -> int:
     key = jax.random.PRNGKey(args.plan_seed)
     ep, compile_s, wall = tasks.run_method(scene, wm, wm_params, prior, prior_params, method,
                                            starts, g_poses, goal_frames, args.budgets, key,
-                                           min_plan_return=None if args.tiny else 0.0)
+                                           min_plan_return=args.min_plan_return)
     print(f"{len(starts)} problems: compiled in {compile_s:.1f} s, ran in {wall:.1f} s",
           flush=True)  # fmt: skip
     goal_m = chain_masks(metric, g_poses, pusher_of(g_sim))
@@ -215,7 +190,7 @@ def main(argv=None) -> int:
         ep2, _, _ = tasks.run_method(scene, wm, wm_params, prior, prior_params, method, sub,
                                      g_poses[sel], goal_frames[sel], args.budgets,
                                      jax.random.fold_in(key, 1),
-                                     min_plan_return=None if args.tiny else 0.0)  # fmt: skip
+                                     min_plan_return=args.min_plan_return)  # fmt: skip
         n = np.minimum(ep.log.num_steps[sel], ep2.log.num_steps)
         gap = [float(np.linalg.norm(ep.pusher[b, : max(m, 1)] - ep2.pusher[j, : max(m, 1)],
                                     axis=-1).mean() * 100)

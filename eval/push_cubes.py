@@ -46,12 +46,13 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
+
+import agent_common  # noqa: E402
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
 from wpjax.agent import tasks  # noqa: E402
-from wpjax.data import DatasetError, load_dataset  # noqa: E402
-from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args  # noqa: E402
 from wpjax.results import write_results  # noqa: E402
 from wpjax.sim import make_scene  # noqa: E402
 
@@ -98,14 +99,9 @@ def contact_moves(scene, sim0, actions, num_steps):
 
 def reward_method(args, scene, cubes: tuple[int, ...]) -> tasks.RewardMethod:
     """The masked latent distance keeping only ``cubes``."""
-    from wpjax.rewards import LatentRewardConfig, latent_reward, pixel_encoder, scene_segmenter
+    from wpjax.rewards import LatentRewardConfig, latent_reward, scene_segmenter
 
-    if str(args.encoder) == "pixel":
-        encode, params = pixel_encoder(16)
-    else:
-        from wpjax.rewards import load_encoder
-
-        encode, params = load_encoder(args.encoder)
+    encode, params = agent_common.encoder(args.encoder)
     names = tuple(scene.object_names[j] for j in cubes)
     reward = latent_reward(encode, LatentRewardConfig(masked=True), scene_segmenter(names))
     return tasks.RewardMethod(
@@ -119,7 +115,7 @@ def run_group(args, scene, wm, wm_params, prior, prior_params, starts, goals, cu
     method = reward_method(args, scene, cubes)
     ep, compile_s, wall = tasks.run_method(
         scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets, key,
-        min_plan_return=None if args.tiny else 0.0)  # fmt: skip
+        min_plan_return=args.min_plan_return)  # fmt: skip
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
@@ -170,49 +166,28 @@ def summary(task: str, records: list[dict], wall: float) -> dict:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/push_cubes.py",
                                 description=__doc__.split("\n\n")[0])  # fmt: skip
-    p.add_argument("--data", type=Path, required=True, help="push-cubes play dataset")
-    p.add_argument("--world-model", type=Path, required=True)
-    p.add_argument("--prior", type=Path, required=True)
-    p.add_argument("--encoder", default="pixel", help="encoder params, or 'pixel' (default)")
+    agent_common.add_model_flags(p, "push-cubes")
     p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
     p.add_argument("--num-problems", type=int, default=None, help="per task (50; --tiny 3)")
     p.add_argument("--start-seed", type=int, default=11)
     p.add_argument("--goal-seed", type=int, default=12)
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
-    p.add_argument("--tiny", action="store_true",
-                   help="CPU-check sizes; every plan is executed (an untrained model's plans "
-                   "rarely have a positive predicted return)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
-    add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.num_problems = args.num_problems or (3 if args.tiny else 50)
     if args.num_problems < 1:
         p.error(f"--num-problems must be >= 1, got {args.num_problems}")
-    for name in ("data", "world_model", "prior"):
-        if not getattr(args, name).exists():
-            p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
-    if args.encoder != "pixel" and not Path(args.encoder).exists():
-        p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
-    args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
-                                     tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    agent_common.check_model_flags(p, args)
     return args
 
 
 def main(argv=None) -> int:
     from push_t_table import plan_figure  # the same figure as the push-T table's
 
-    from wpjax import prior as prior_lib
-    from wpjax import world_model as wm_lib
-
     args = parse_args(argv)
-    try:
-        ds = load_dataset(args.data, verify=False)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
+    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
     scene = make_scene("push_cubes", resolution=int(ds["frames"].shape[1]))
-    wm, wm_params = wm_lib.load(args.world_model)
-    prior, prior_params = prior_lib.load(args.prior)
     n = args.num_problems
     starts = tasks.held_out_starts(ds, n, args.start_seed, wm.history)
     poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
