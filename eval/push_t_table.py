@@ -330,6 +330,7 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     stats = {"num_steps": [], "num_plans": [], "plan_length": []}
     old_timing = next((t for t in (old or {}).get("timing", [])
                        if t.get("source") == name and reused), {})  # fmt: skip
+    compile_s = float(old_timing.get("compile_s", 0.0))  # this run's, if it compiles
     for k in stats:
         if old_timing.get(f"{k}_by_slice"):
             stats[k] = [[i, v] for i, v in old_timing[f"{k}_by_slice"] if i in slice_wall]

@@ -30,10 +30,10 @@ __all__ = [
     "AgentState",
     "EnvState",
     "agent_episode",
+    "external_episode",
     "image_distance",
     "image_drift",
     "plan_spec",
-    "external_episode",
     "run_agent",
     "state_value",
 ]
