@@ -106,7 +106,7 @@ def goal_image(ext, agent_xy) -> np.ndarray:
     if cov < u.success_threshold:
         raise RuntimeError(f"goal image: the T covers only {cov:.0%} of the goal zone")
     ext.last = (u.get_obs(), ext.last[1])
-    return ext._observe(ext.env, ext.last)
+    return ext.observation()
 
 
 def evaluate(args) -> None:
@@ -136,7 +136,7 @@ def evaluate(args) -> None:
     for i in range(args.episodes):
         seed = args.seed + i
         ext.reset(seed=seed)
-        first = ext._observe(ext.env, ext.last)
+        first = ext.observation()
         if first.shape != tuple(goal.shape):
             raise SystemExit(f"frames {first.shape} do not match the world model's input")
         frames = jnp.asarray(np.stack([first] * h))

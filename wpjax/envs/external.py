@@ -146,6 +146,10 @@ class External:
                        jax.tree.map(spec, self._model_state(self.env, self.last)))
         return ExternalState(t=jnp.int32(0), action=jnp.zeros(self.action_dim, jnp.float32))
 
+    def observation(self):
+        """The current observation (``observe`` of the latest ``reset``/``step`` return)."""
+        return self._observe(self.env, self.last)
+
     def execute(self, velocity) -> None:
         """Executes one wpjax action on the environment (nothing once it is done)."""
         if not self.done:
@@ -234,7 +238,7 @@ def collect_play(external: External, out: str | Path, episodes: int, steps: int,
         frames, actions, success = [], [], []
         v = np.zeros(external.action_dim)
         for _ in range(steps):
-            frames.append(external._observe(external.env, external.last))
+            frames.append(external.observation())
             success.append(bool(external.infos[-1].get("is_success", False)))
             noise = rng.normal(0.0, (1 - smoothing) * action_limit * 1.5, external.action_dim)
             v = np.clip(smoothing * v + noise, -action_limit, action_limit)
