@@ -52,7 +52,7 @@ from PIL import Image, ImageDraw
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import prior as prior_lib
-from wpjax.data import load_dataset, valid_window_starts
+from wpjax.data import choose_window_starts, load_dataset, valid_window_starts
 from wpjax.diffusion import num_network_calls
 from wpjax.results import format_table, write_results
 from wpjax.sim import make_scene
@@ -182,9 +182,8 @@ def main(argv=None) -> int:
     n, t_chunk = prior.context, prior.chunk
     steps = args.chunks * t_chunk
     held_out = np.asarray(split["held_out_episodes"], np.int64)
-    all_starts = valid_window_starts(ds.episode_lengths, n - 1 + steps, held_out)
-    rng = np.random.default_rng(args.seed)
-    starts = np.sort(rng.choice(all_starts, min(args.starts, len(all_starts)), replace=False))
+    starts = choose_window_starts(ds.episode_lengths, n - 1 + steps, args.starts, args.seed,
+                                  held_out)
     t0 = starts + n - 1  # the step each chunk sequence starts at
 
     def gather(field, offset, length):

@@ -36,7 +36,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
-from wpjax.data import load_dataset, valid_window_starts
+from wpjax.data import choose_window_starts, load_dataset
 from wpjax.results import write_results
 from wpjax.rewards import progress as progress_lib
 from wpjax.rewards.latent import spearman
@@ -133,12 +133,11 @@ def main(argv=None) -> int:
     for factor in factors:
         n = max(2, round(factor * chunk))
         try:
-            starts = valid_window_starts(ds.episode_lengths, n, episodes)
+            starts = choose_window_starts(ds.episode_lengths, n, args.chunks, [args.seed, n],
+                                          episodes)
         except ValueError as e:
             raise SystemExit(f"{data}: length {factor} x {chunk} = {n} steps does not fit the "
                              f"{which} episodes {episodes.tolist()} ({e})") from None  # fmt: skip
-        rng = np.random.default_rng([args.seed, n])
-        starts = np.sort(rng.choice(starts, size=min(args.chunks, len(starts)), replace=False))
         group = min(len(starts), max(1, FRAMES_PER_CALL // n))
         values = []
         for g in range(0, len(starts), group):

@@ -21,6 +21,20 @@ reference (``method = "image_moments"``); a frame with no T pixels counts as an 
 (a non-finite statistic is written as null). ``meets_target``: the issue's bar at 64×64 on
 push-T, median position error <= 0.5 cm and median yaw error <= 0.05 rad (tracker rows only).
 ``frames_per_s``: tracker inference rate at batch ``--batch`` on this device.
+
+World-model rows (``--world-model DIR``, with ``--data``; ``source = "world_model:step<k>"`` for
+each ``k`` of ``--wm-steps``): ``--wm-windows`` windows of the first ``--data`` dataset, drawn by
+:func:`wpjax.data.choose_window_starts` (``--seed``) from the world model's held-out episodes
+when its checkpoint records the split (``provenance.split_seed`` / ``held_out_fraction``, which
+assumes ``--data`` is the dataset it was trained on, e.g. regenerated with the recorded data
+seed) and from every episode otherwise. Each window's first ``h`` true frames start the model,
+which rolls out with the recorded actions (:func:`wpjax.world_model.recorded_rollout`, key
+``--seed``); the ``k``-th generated frame is tracked. ``reference = "true_pose"``: against the
+recorded pose of the frame it stands for (at step 1 the world model is nearly exact, so this is
+the tracker's accuracy on generated frames; later steps add the model's own drift, so no target
+applies); ``reference = "image_moments"`` (``subset = "t_visible"``, frames whose colour-keyed T
+is found): the tracker against the image-moment pose of the same generated frame, i.e. whether it
+reads what the model drew.
 """
 
 from __future__ import annotations
@@ -37,7 +51,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax.checkpoint import read_params_config
-from wpjax.data import load_dataset
+from wpjax.data import choose_window_starts, load_dataset, train_test_split_episodes
 from wpjax.results import write_results
 from wpjax.rewards.tracker import error_stats, load_tracker, pose_errors
 from wpjax.rewards.tracker_data import (
@@ -48,6 +62,8 @@ from wpjax.rewards.tracker_data import (
     tracker_scene,
 )
 from wpjax.segment import t_pose_from_frame
+from wpjax.world_model import load as load_world_model
+from wpjax.world_model import recorded_rollout
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = {"pos_err_cm_median": 0.5, "yaw_err_rad_median": 0.05}  # push-T at 64×64
@@ -79,6 +95,48 @@ def inference_rate(tracker, params, frames: np.ndarray, batch: int, repeats: int
     return repeats * batch / (time.perf_counter() - t0)
 
 
+def world_model_rows(args, rows_for, tracker, scene) -> tuple[list[dict], dict]:
+    """The ``world_model:step<k>`` rows (module docstring) and what was rolled out."""
+    wm, wm_params = load_world_model(args.world_model)
+    ds = load_dataset(args.data[0], verify=False)
+    if tuple(ds["frames"].shape[1:]) != tracker.image_shape:
+        raise SystemExit(f"{args.data[0]}: frames are {ds['frames'].shape[1:]}, the tracker "
+                         f"reads {tracker.image_shape}")
+    prov = read_params_config(args.world_model).get("provenance", {})
+    if "split_seed" in prov and "held_out_fraction" in prov:
+        episodes = train_test_split_episodes(ds.num_episodes, prov["held_out_fraction"],
+                                             prov["split_seed"])[1]
+        which = "held_out"
+    else:
+        episodes, which = None, "all"
+    h, steps = wm.history, max(args.wm_steps)
+    try:
+        starts = choose_window_starts(ds.episode_lengths, h + steps, args.wm_windows, args.seed,
+                                      episodes)
+    except ValueError as e:
+        raise SystemExit(f"{args.data[0]}: no window of {h + steps} frames fits ({e})") from None
+    frames = np.stack([np.asarray(ds["frames"][s : s + h + steps]) for s in starts])
+    actions = np.stack([np.asarray(ds["actions"][s : s + h + steps - 1]) for s in starts])
+    gen = np.asarray(recorded_rollout(wm, wm_params, frames, actions, jax.random.key(args.seed)))
+    moments = jax.jit(jax.vmap(lambda f: t_pose_from_frame(scene, f)[:3]))
+    rows = []
+    for k in sorted(set(args.wm_steps)):
+        g = gen[:, k - 1]  # stands for dataset step s + h + k - 1
+        true = np.asarray(ds["poses"][starts + h + k - 1])
+        tag = {"wm_step": k, "episodes": which}
+        rows += rows_for(f"world_model:step{k}", g, true, {"all": np.ones(len(g), bool)},
+                         {**tag, "reference": "true_pose"}, target=k == 1)
+        if tracker.config.scene == "push_t":
+            m = np.asarray(moments(jnp.asarray(g)))[:, None, :]  # [N, 1, 3]
+            seen = np.isfinite(m).all(axis=(1, 2))
+            m = np.where(seen[:, None, None], m, true)  # unseen frames are left out below
+            rows += rows_for(f"world_model:step{k}", g, m, {"t_visible": seen},
+                             {**tag, "reference": "image_moments"}, moments=False, target=False)
+    info = {"params": str(args.world_model), "windows": len(starts), "episodes": which,
+            "steps": sorted(set(args.wm_steps)), "data": str(args.data[0])}
+    return rows, info
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python eval/tracker.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -90,8 +148,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=4096, help="frames per source")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--world-model", help="world-model checkpoint: also track its generated "
+                   "frames (needs --data)")
+    p.add_argument("--wm-steps", type=int, nargs="+", default=[1, 16],
+                   help="generated steps to track")
+    p.add_argument("--wm-windows", type=int, default=256, help="windows rolled out")
     p.add_argument("--out", help="results JSON (default eval/results/tracker_<scene>.json)")
     args = p.parse_args(argv)
+    if args.world_model and not args.data:
+        p.error("--world-model needs --data (the play dataset its windows come from)")
+    if min(args.wm_steps) < 1:
+        p.error(f"--wm-steps must be >= 1, got {args.wm_steps}")
 
     params_dir = Path(args.run) / "params" if args.run else Path(
         args.params or ROOT / "checkpoints" / "tracker_push_t")
@@ -115,20 +182,22 @@ def main(argv: list[str] | None = None) -> int:
                     "m_yaw": jnp.where(jnp.isfinite(my), my, jnp.inf)}
         return out
 
-    def rows_for(source: str, frames, poses, subsets: dict[str, np.ndarray]) -> list[dict]:
+    def rows_for(source: str, frames, poses, subsets: dict[str, np.ndarray],
+                 extra: dict | None = None, moments: bool = True,
+                 target: bool = True) -> list[dict]:
         res = in_batches(track, {"frames": frames, "poses": poses}, args.batch)
         rows = []
         for subset, sel in subsets.items():
             for o, name in enumerate(names):
                 for method, (kp, ky) in (("cnn_tracker", ("pos", "yaw")),
                                          ("image_moments", ("m_pos", "m_yaw"))):
-                    if kp not in res:
+                    if kp not in res or (method == "image_moments" and not moments):
                         continue
-                    row = {**base, "source": source, "subset": subset, "object": name,
-                           "method": method, "frames": int(sel.sum()),
+                    row = {**base, "source": source, **(extra or {}), "subset": subset,
+                           "object": name, "method": method, "frames": int(sel.sum()),
                            **error_stats(res[kp][sel, o], res[ky][sel, o])}
                     if method == "cnn_tracker":
-                        if c.scene == "push_t" and c.resolution == 64:
+                        if target and c.scene == "push_t" and c.resolution == 64:
                             row["meets_target"] = all(
                                 row[k] is not None and row[k] <= v for k, v in TARGET.items())
                         row["frames_per_s"] = rate
@@ -159,8 +228,13 @@ def main(argv: list[str] | None = None) -> int:
         rows += rows_for(f"dataset:{Path(d).name}", frames, poses, {"all": np.ones(len(idx),
                                                                                    bool)})
 
+    extra = {"params": str(params_dir), "step": info.get("step")}
+    if args.world_model:
+        wm_rows, wm_info = world_model_rows(args, rows_for, tracker, scene)
+        rows += wm_rows
+        extra["world_model"] = wm_info
     out = Path(args.out) if args.out else ROOT / "eval" / "results" / f"tracker_{c.scene}.json"
-    write_results(out, rows, extra={"params": str(params_dir), "step": info.get("step")})
+    write_results(out, rows, extra=extra)
     return 0
 
 

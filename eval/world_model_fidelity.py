@@ -45,12 +45,12 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
-from wpjax.data import load_dataset, valid_window_starts
+from wpjax.data import choose_window_starts, load_dataset
 from wpjax.results import write_results
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
-from wpjax.world_model import init_state
 from wpjax.world_model import load as load_world_model
+from wpjax.world_model import recorded_rollout
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "world_model_fidelity.json"
 # step -> {statistic: maximum}: the targets.
@@ -58,14 +58,6 @@ TARGETS = {
     16: {"pos_err_cm_median": 1.0},
     64: {"pos_err_cm_median": 3.0, "yaw_err_rad_median": 0.1},
 }
-
-
-def select_windows(lengths, episodes, window: int, n: int, seed: int) -> np.ndarray:
-    starts = valid_window_starts(lengths, window, episodes)
-    if len(starts) == 0:
-        raise SystemExit(f"no window of {window} frames fits inside the chosen episodes")
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(starts, size=min(n, len(starts)), replace=False))
 
 
 def psnr_db(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -185,18 +177,16 @@ def main(argv=None) -> int:
         which = "held_out"
     else:
         episodes, which = np.arange(ds.num_episodes), "all"
-    starts = select_windows(ds.episode_lengths, episodes, h + steps, args.episodes, args.seed)
-    n = len(starts)
+    try:
+        starts = choose_window_starts(ds.episode_lengths, h + steps, args.episodes, args.seed,
+                                      episodes)
+    except ValueError as e:
+        raise SystemExit(f"{data}: no window of {h + steps} frames fits ({e})") from None
 
     frames = np.stack([np.asarray(ds["frames"][s : s + h + steps]) for s in starts])
     actions = np.stack([np.asarray(ds["actions"][s : s + h + steps - 1]) for s in starts])
-    actions = actions.astype(np.float32)  # [N, h + T - 1, A]
-    prev = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, : h - 1]], axis=1)
-    state = jax.vmap(init_state)(jnp.asarray(frames[:, :h]), jnp.asarray(prev))
-    keys = jax.random.split(jax.random.key(args.seed), n)
-    rollout = jax.jit(jax.vmap(wm.rollout, in_axes=(None, 0, 0, 0)))
     t0 = time.perf_counter()
-    _, gen = rollout(params, state, jnp.asarray(actions[:, h - 1 :]), keys)
+    gen = recorded_rollout(wm, params, frames, actions, jax.random.key(args.seed))
     gen = np.asarray(jax.block_until_ready(gen))  # [N, T, H, W, C]
     rollout_s = time.perf_counter() - t0
     true = frames[:, h:]
@@ -258,7 +248,7 @@ def main(argv=None) -> int:
             ("T yaw error (rad)", series("yaw_err_rad", "median"), series("yaw_err_rad", "p90")),
         ],
     )
-    g = min(args.gif_episodes, n)
+    g = min(args.gif_episodes, len(starts))
     if g > 0:
         gen_full = np.concatenate([frames[:g, :h], gen[:g]], axis=1)
         save_gif(fig_dir / f"{stem}.gif", frames[:g], gen_full, h)

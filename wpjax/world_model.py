@@ -319,6 +319,41 @@ class WorldModel:
         return jnp.mean(losses)
 
 
+def recorded_rollout(
+    world_model: WorldModel,
+    params: nnx.State,
+    frames: jax.Array,
+    actions: jax.Array,
+    key: jax.Array,
+) -> jax.Array:
+    """Generate from recorded windows: each window's first ``h`` frames start the model, which
+    then rolls out with the window's recorded actions (``jit(vmap(rollout))``, one key each).
+
+    Args:
+        world_model, params: the model.
+        frames: uint8 ``[N, h + T, H, W, C]``, windows of consecutive dataset frames.
+        actions: ``[N, h + T - 1, A]``, the actions taken after each of those frames but the last.
+        key: split into ``N`` rollout keys.
+
+    Returns:
+        uint8 ``[N, T, H, W, C]``: generated frame ``k`` stands for ``frames[:, h + k]``.
+    """
+    h = world_model.history
+    frames, actions = jnp.asarray(frames), jnp.asarray(actions, jnp.float32)
+    if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
+        raise ValueError(f"recorded_rollout: frames must be [N, h+T, H, W, C] and actions "
+                         f"[N, h+T-1, A], got {frames.shape} and {actions.shape}")
+    if frames.shape[1] <= h or actions.shape[1] != frames.shape[1] - 1:
+        raise ValueError(f"recorded_rollout: need more than h={h} frames and one action fewer "
+                         f"than frames, got {frames.shape[1]} frames, {actions.shape[1]} actions")
+    # The action that led to each context frame (zeros before the first; it is not used).
+    prev = jnp.concatenate([jnp.zeros_like(actions[:, :1]), actions[:, : h - 1]], axis=1)
+    state = jax.vmap(init_state)(frames[:, :h], prev)
+    keys = jax.random.split(key, frames.shape[0])
+    rollout = jax.jit(jax.vmap(world_model.rollout, in_axes=(None, 0, 0, 0)))
+    return rollout(params, state, actions[:, h - 1 :], keys)[1]
+
+
 def load(path: str | os.PathLike) -> tuple[WorldModel, nnx.State]:
     """``(world_model, params)`` from an inference checkpoint written by
     ``train/world_model.py`` (``<run>/params``, or a shipped copy such as

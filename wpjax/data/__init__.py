@@ -10,11 +10,17 @@ from wpjax.data.format import (
     DatasetError,
     load_dataset,
 )
-from wpjax.data.windows import sample_windows, train_test_split_episodes, valid_window_starts
+from wpjax.data.windows import (
+    choose_window_starts,
+    sample_windows,
+    train_test_split_episodes,
+    valid_window_starts,
+)
 from wpjax.data.writer import DatasetWriter, write_dataset
 
 __all__ = [
     "FORMAT_VERSION",
+    "choose_window_starts",
     "Dataset",
     "DatasetError",
     "DatasetWriter",

@@ -65,6 +65,27 @@ def valid_window_starts(
     return first + offset
 
 
+def choose_window_starts(
+    episode_lengths: Sequence[int] | np.ndarray,
+    window: int,
+    n: int,
+    seed: int | Sequence[int],
+    episodes: Sequence[int] | np.ndarray | None = None,
+) -> np.ndarray:
+    """``n`` distinct window starts (all of them if fewer exist), drawn without replacement by
+    ``numpy.random.default_rng(seed)`` from :func:`valid_window_starts`, sorted: the fixed,
+    documented choice of the evaluation scripts.
+
+    Raises:
+        ValueError: as :func:`valid_window_starts`, or ``n < 1``.
+    """
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"n must be an int >= 1, got {n!r}")
+    starts = valid_window_starts(episode_lengths, window, episodes)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(starts, size=min(n, len(starts)), replace=False))
+
+
 def sample_windows(
     dataset_or_arrays: Dataset | Mapping[str, Any],
     starts: np.ndarray,

@@ -176,10 +176,14 @@ def pose_errors(pred, true, periods):
 
 def error_stats(pos_err_m, yaw_err_rad) -> dict[str, float | None]:
     """Median and 90th percentile (nearest sample) of errors ``[N]``: position in cm, yaw in
-    rad; a non-finite statistic (e.g. from infinite errors of a failed measurement) is None."""
+    rad; a non-finite statistic (e.g. from infinite errors of a failed measurement) and every
+    statistic of no errors at all (an empty subset) is None."""
 
     def stat(x, q):
-        v = float(np.percentile(np.asarray(x, np.float64), q, method="nearest"))
+        x = np.asarray(x, np.float64)
+        if x.size == 0:
+            return None
+        v = float(np.percentile(x, q, method="nearest"))
         return v if np.isfinite(v) else None
 
     pos = 100.0 * np.asarray(pos_err_m, np.float64)
