@@ -14,6 +14,12 @@ EDM with Heun 5 steps (9 network calls) from σ_max·N(0, I) on σ 2 → 0.05, n
 (``wpjax.prior.PRIOR_EDM``). About 3.7M parameters; 0.11 GFLOP per training example (forward),
 0.3 GFLOP per sampled chunk (9 calls), the encoder run once per state.
 
+Against over-fitting (the first 3-minute run's held-out loss rose from 0.58 at step 2,000 to
+1.12 at 11,466 while its training loss fell to 0.22): the context frames of each training window
+are shifted by up to 4 pixels (``model.shift_pixels``, Diffusion Policy's random crop), the
+held-out loss is evaluated every 1,000 steps and the parameters with the lowest one are exported
+(``train.keep_best``).
+
 Budget: ``train.max_minutes=4`` stops training, evaluates, checkpoints and exports within a
 5-minute slot (start-up and compilation included), whatever ``train.steps`` is (a ceiling that
 also sets the cosine schedule's length). Batch 256 windows (the world model is trained on 128);
@@ -41,6 +47,7 @@ CONFIG = PriorTrainConfig(
         ),
         action_limit=0.2,
         aux_weight=1.0,
+        shift_pixels=4,
     ),
     data=PriorDataConfig(resolution=64, held_out_fraction=0.1, split_seed=0),
     optim=OptimConfig(
@@ -57,11 +64,12 @@ CONFIG = PriorTrainConfig(
         batch_size=256,
         seed=0,
         log_every=100,
-        eval_every=2000,
+        eval_every=1000,
         eval_batches=8,
         sample_every=0,
         checkpoint_every=5000,
         keep_checkpoints=2,
         max_minutes=4.0,
+        keep_best="held_out_loss",
     ),
 )

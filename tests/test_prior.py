@@ -186,6 +186,66 @@ def test_cli_trains_writes_everything_and_resumes_identically(data, trained, tmp
         run(data, b, "model.edm.num_steps=3")
 
 
+def test_keep_best_exports_the_lowest_held_out_loss(data, trained, tmp_path):
+    """train.keep_best: params/ holds the evaluation with the lowest held-out loss (read back
+    from metrics.jsonl), params_last/ the last step; the default run exports the last step."""
+    out = tmp_path / "best"
+    assert run(data, out, "train.keep_best=held_out_loss", "train.steps=6",
+               "train.eval_every=1") == 0  # fmt: skip
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    evals = {r["step"]: r["held_out_loss"] for r in log if "held_out_loss" in r}
+    assert sorted(evals) == [1, 2, 3, 4, 5, 6]
+    step = min(evals, key=evals.get)
+    info = ck.read_params_config(out / "params")
+    assert info["best"]["step"] == info["step"] == step and info["last_step"] == 6
+    assert info["best"]["value"] == pytest.approx(evals[step], rel=1e-5)
+    assert ck.read_params_config(out / "params_last")["step"] == 6
+    _, best = prior_lib.load(out / "params")
+    _, kept = prior_lib.load(out / "best_params")
+    _, last = prior_lib.load(out / "params_last")
+    for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(kept), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    if step != 6:
+        assert any(not np.array_equal(np.asarray(x), np.asarray(y))
+                   for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(last), strict=True))
+    assert "best" not in ck.read_params_config(trained / "params")
+    assert not (trained / "params_last").exists()
+    with pytest.raises(KeyError, match="not among the evaluation's metrics"):
+        run(data, tmp_path / "bad", "train.keep_best=held_out_los", "train.steps=2")
+
+
+def test_best_params_resume_keeps_only_copies_from_before_the_checkpoint(tmp_path):
+    params = {"w": np.zeros(2, np.float32)}
+    b = tl.BestParams(tmp_path / "b", "loss", {"kind": "x"})
+    assert b.update(params, 3, {"loss": 1.0}) and not b.update(params, 4, {"loss": 2.0})
+    assert not b.update(params, 5, {"loss": float("nan")})
+    assert tl.BestParams(tmp_path / "b", "loss", {}, resume_step=4).value == 1.0
+    assert tl.BestParams(tmp_path / "b", "loss", {}, resume_step=2).step is None
+    assert tl.BestParams(tmp_path / "b", "other", {}, resume_step=4).step is None
+
+
+def test_shift_augmentation_changes_only_the_training_loss(model):
+    """shift_pixels moves the context frames (so the loss of a textured window changes) and is
+    off by default, leaving the loss noise of unshifted runs as it was."""
+    import dataclasses
+
+    prior, params, _ = model
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (2, 3, H, H, 3), dtype=np.uint8)
+    actions = rng.uniform(-LIMIT, LIMIT, (2, 1 + CFG.net.chunk, 2)).astype(np.float32)
+    batch = {"frames": frames, "actions": actions}
+    shifted = dataclasses.replace(prior, config=dataclasses.replace(CFG, shift_pixels=2))
+    key = jax.random.key(3)
+    base = float(prior.loss(params, batch, key))
+    losses = {float(shifted.loss(params, batch, jax.random.fold_in(key, i))) for i in range(4)}
+    assert base == float(prior.loss(params, batch, key))  # deterministic given the key
+    assert len(losses) > 1 and all(np.isfinite(list(losses)))
+    with pytest.raises(ValueError, match="shift_pixels >= 0"):
+        dataclasses.replace(CFG, shift_pixels=-1)
+    c = C.load_config("prior_push_t")
+    assert c.model.shift_pixels > 0 and c.train.keep_best == "held_out_loss"
+
+
 @pytest.mark.parametrize(
     "override, error, match",
     [

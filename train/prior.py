@@ -17,6 +17,10 @@ past the context are not read). The run directory ``--out`` receives::
                        one sampled chunk per held-out window vs the data's (m/s)
     checkpoints/<N>/   Orbax training checkpoints (the newest few)
     params/            inference-only parameters + config.json (wpjax.prior.load)
+    best_params/       with train.keep_best=METRIC: the parameters at the evaluation with the
+                       lowest METRIC (e.g. held_out_loss); they are what params/ then holds
+                       (its config.json says "best": {metric, value, step}), and the last
+                       step's parameters go to params_last/
 
 If ``--out`` already holds a checkpoint the run resumes from it (bit-identically on the same
 devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly within a budget.
@@ -50,7 +54,7 @@ from wpjax.runs import (
     record_split,
     windows,
 )
-from wpjax.checkpoint import CheckpointError, portable_path, save_params
+from wpjax.checkpoint import CheckpointError, load_params, portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset, sample_windows
 from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig
 from wpjax.world_model import WorldModelState
@@ -159,6 +163,14 @@ def main(argv: list[str] | None = None) -> int:
     if held_out_eps.size:
         starts = windows(ds, window, held_out_eps, "held-out")
         evaluate = make_evaluator(prog, ds, starts, cfg, window)
+    info = {"prior": config_lib.to_dict(cfg.model), "run": portable_path(out)}
+    best = None
+    if c.keep_best:
+        if evaluate is None:
+            raise config_lib.ConfigError("train.keep_best needs held-out episodes "
+                                         "(data.held_out_fraction > 0)")  # fmt: skip
+        best = tl.BestParams(out / "best_params", c.keep_best, info,
+                             resume_step=state.step if resume else None)  # fmt: skip
     local_batch = c.batch_size // jax.process_count()
 
     def next_batch(rng):
@@ -168,14 +180,22 @@ def main(argv: list[str] | None = None) -> int:
     state, reason = tl.fit(
         c, state, prog.train_step, next_batch, checkpointer, log,
         run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
-        desc="prior",
+        desc="prior", best=best,
     )  # fmt: skip
     checkpointer.close()
-    info = {"prior": config_lib.to_dict(cfg.model), "step": state.step, "run": portable_path(out)}
-    save_params(out / "params", state.params, info, overwrite=True)
     records = log.read()
     last = next((r for r in reversed(records) if "held_out_loss" in r), {})
     held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
+    if best is not None and best.step is not None:
+        save_params(out / "params_last", state.params, {**info, "step": state.step},
+                    overwrite=True)  # fmt: skip
+        kept = load_params(best.path, state.params)
+        chosen = {"metric": best.metric, "value": best.value, "step": best.step}
+        save_params(out / "params", kept, {**info, "step": best.step, "best": chosen,
+                                           "last_step": state.step}, overwrite=True)  # fmt: skip
+        held += f"; exported step {best.step} ({best.metric} {best.value:.4f})"
+    else:
+        save_params(out / "params", state.params, {**info, "step": state.step}, overwrite=True)
     print(f"prior: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 

@@ -45,7 +45,7 @@ from flax import nnx
 from wpjax import diffusion
 from wpjax.checkpoint import load_params, read_params_config
 from wpjax.diffusion import EDMConfig
-from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3
+from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3, random_shift
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float
 
@@ -126,19 +126,24 @@ class PriorNetConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PriorConfig:
-    """The network, the EDM settings, the scene's action limit (m/s) and the weight of the
+    """The network, the EDM settings, the scene's action limit (m/s), the weight of the
     auxiliary loss (MSE of a linear prediction of the chunk, in units of the limit, from the
-    observation vector; 0 disables it)."""
+    observation vector; 0 disables it) and the training augmentation ``shift_pixels``: the
+    context frames of each training window are shifted by one random offset of up to that many
+    pixels per axis (edge padding, :func:`wpjax.nn.random_shift`, Diffusion Policy's random
+    crop); 0: none. Sampling never shifts."""
 
     net: PriorNetConfig = PriorNetConfig()
     edm: EDMConfig = PRIOR_EDM
     action_limit: float = 0.2
     aux_weight: float = 1.0
+    shift_pixels: int = 0
 
     def __post_init__(self) -> None:
-        if self.action_limit <= 0 or self.aux_weight < 0:
-            raise ValueError("PriorConfig needs action_limit > 0 and aux_weight >= 0, got "
-                             f"{self.action_limit}, {self.aux_weight}")  # fmt: skip
+        if self.action_limit <= 0 or self.aux_weight < 0 or self.shift_pixels < 0:
+            raise ValueError("PriorConfig needs action_limit > 0, aux_weight >= 0 and "
+                             f"shift_pixels >= 0, got {self.action_limit}, {self.aux_weight}, "
+                             f"{self.shift_pixels}")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,9 +375,13 @@ class ActionPrior:
         ``[>= context, H, W, C]`` (the first ``context`` are the context), actions
         ``[>= context − 1 + T_chunk, A]``."""
         net, c, n = self.network(params), self.config, self.context
+        frames = frames[:n]
+        if c.shift_pixels:  # (no extra split without it: unshifted runs keep their noise)
+            key, k_shift = jax.random.split(key)
+            frames = random_shift(k_shift, frames, c.shift_pixels)
         # In the state's convention (prev[i] led to frames[i]); the leading zero is never used.
         prev = jnp.concatenate([jnp.zeros_like(actions[:1]), actions[: n - 1]])  # [n, A]
-        obs = self._observe(net, frames[:n], prev)
+        obs = self._observe(net, frames, prev)
         x0 = actions[n - 1 : n - 1 + c.net.chunk] / c.action_limit  # [T, A]
 
         def net_fn(x_in, c_noise, obs):

@@ -97,6 +97,9 @@ class LoopConfig:
         max_minutes: wall-clock budget of the run (from the start of the script); training
             stops cleanly, evaluates and checkpoints once it is spent. None: no limit.
         progress: show the progress bar (on stderr).
+        keep_best: an evaluation metric (lower is better, e.g. ``"held_out_loss"``): the
+            parameters at the evaluation where it was lowest are kept (:class:`BestParams`) and
+            exported instead of the last ones, by the trainers that support it; "": the last.
     """
 
     steps: int = 1000
@@ -110,6 +113,7 @@ class LoopConfig:
     keep_checkpoints: int = 3
     max_minutes: float | None = None
     progress: bool = True
+    keep_best: str = ""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "eval_batches", "keep_checkpoints"):
@@ -248,6 +252,49 @@ class MetricsLog:
         return [json.loads(x) for x in self.path.read_text().splitlines() if x.strip()]
 
 
+class BestParams:
+    """The parameters at the evaluation with the lowest ``metric``, kept on disk as an inference
+    checkpoint (:func:`wpjax.checkpoint.save_params`) at ``path`` whose ``config.json`` holds
+    ``info`` plus ``"best": {"metric", "value", "step"}``.
+
+    Args:
+        path: the checkpoint directory (rewritten at each improvement).
+        metric: the evaluation record's key to minimise.
+        info: the rest of the checkpoint's ``config.json``.
+        resume_step: when resuming from a checkpoint at this step, a kept copy from a later step
+            (of the interrupted run, whose records were dropped) is discarded; None starts
+            afresh (an existing copy is replaced at the first evaluation).
+    """
+
+    def __init__(self, path: str | os.PathLike, metric: str, info: dict[str, Any],
+                 resume_step: int | None = None):  # fmt: skip
+        from wpjax.checkpoint import read_params_config
+
+        self.path, self.metric, self.info = Path(path), metric, dict(info)
+        self.value, self.step = math.inf, None
+        if resume_step is not None and (self.path / "config.json").is_file():
+            best = read_params_config(self.path).get("best", {})
+            if best.get("metric") == metric and best.get("step", math.inf) <= resume_step:
+                self.value, self.step = float(best["value"]), int(best["step"])
+
+    def update(self, params: Any, step: int, record: dict[str, Any]) -> bool:
+        """Keeps ``params`` if ``record[metric]`` is finite and below the best so far; returns
+        whether it did. Raises KeyError when the record lacks the metric."""
+        from wpjax.checkpoint import save_params
+
+        if self.metric not in record:
+            raise KeyError(f"keep_best={self.metric!r} is not among the evaluation's metrics "
+                           f"{sorted(record)}")  # fmt: skip
+        value = float(record[self.metric])
+        if not (math.isfinite(value) and value < self.value):
+            return False
+        best = {"metric": self.metric, "value": value, "step": int(step)}
+        save_params(self.path, jax.device_get(params), {**self.info, "best": best},
+                    overwrite=True)  # fmt: skip
+        self.value, self.step = value, int(step)
+        return True
+
+
 def fit(
     config: LoopConfig,
     state: TrainState,
@@ -260,6 +307,7 @@ def fit(
     sample: Callable[[Any, int], None] | None = None,
     start_time: float | None = None,
     desc: str = "train",
+    best: BestParams | None = None,
 ) -> tuple[TrainState, str]:
     """Trains from ``state`` to ``config.steps`` (or until ``config.max_minutes``).
 
@@ -277,6 +325,7 @@ def fit(
             at the end.
         start_time: ``time.monotonic()`` at the start of the run (for ``max_minutes``).
         desc: progress-bar label.
+        best: offered the parameters after every evaluation (``config.keep_best``).
 
     Returns:
         ``(state, reason)`` with reason ``"done"`` or ``"time_limit"``.
@@ -312,7 +361,10 @@ def fit(
                 raise FloatingPointError(f"{desc}: loss is {metrics['loss']} at step {step}")
         paused = time.monotonic()  # evaluation, samples and checkpoints don't count in the rate
         if evaluate is not None and due(config.eval_every):
-            record.update(evaluate(params))
+            evaluation = evaluate(params)
+            record.update(evaluation)
+            if best is not None:
+                best.update(params, step, evaluation)
             last_eval = step
         if sample is not None and due(config.sample_every):
             sample(params, step)
@@ -326,7 +378,10 @@ def fit(
         bar.update(1)
     bar.close()
     if evaluate is not None and last_eval != step:
-        log.write({"step": step, **evaluate(params), "elapsed_s": time.monotonic() - start_time})
+        evaluation = evaluate(params)
+        if best is not None:
+            best.update(params, step, evaluation)
+        log.write({"step": step, **evaluation, "elapsed_s": time.monotonic() - start_time})
     if sample is not None and last_sample != step:
         sample(params, step)
     state = TrainState(step=step, params=params, opt_state=opt_state, rng=rng)

@@ -61,8 +61,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wpjax.baselines.diffusion_policy import DPDataConfig, DPNetConfig, ImageEncoder, random_shift
+from wpjax.baselines.diffusion_policy import DPDataConfig, DPNetConfig, ImageEncoder
 from wpjax.checkpoint import PARAMS_DIR, load_params, read_params_config
+from wpjax.nn import random_shift
 from wpjax.nn.transformer import Transformer, TransformerBlock
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float

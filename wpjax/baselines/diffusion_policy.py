@@ -53,7 +53,7 @@ from flax import nnx
 from wpjax import diffusion
 from wpjax.checkpoint import PARAMS_DIR, load_params, read_params_config
 from wpjax.diffusion import EDMConfig
-from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3
+from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3, random_shift
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float
 
@@ -330,16 +330,6 @@ class DPNet(nnx.Module):
 # --------------------------------------------------------------------------- the policy
 
 
-def random_shift(key: jax.Array, frames: jax.Array, pixels: int) -> jax.Array:
-    """Shift ``frames [n, H, W, C]`` by one random offset in ``[−pixels, pixels]²`` (edge pad)."""
-    if pixels == 0:
-        return frames
-    n, h, w, c = frames.shape
-    padded = jnp.pad(frames, ((0, 0), (pixels, pixels), (pixels, pixels), (0, 0)), mode="edge")
-    dy, dx = jax.random.randint(key, (2,), 0, 2 * pixels + 1)
-    return jax.lax.dynamic_slice(padded, (0, dy, dx, 0), (n, h, w, c))
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class DiffusionPolicy:
     """Static half of the policy; pair it with ``params`` from :meth:`create` or :func:`load`.
@@ -578,6 +568,5 @@ __all__ = [
     "load",
     "load_policy",
     "padded_window_index",
-    "random_shift",
     "sample_padded_windows",
 ]

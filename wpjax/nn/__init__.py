@@ -1,6 +1,7 @@
 """Shared Flax NNX building blocks: embeddings, (adaptive) group norm, U-Net blocks, denoiser,
-transformer blocks."""
+transformer blocks, augmentation."""
 
+from wpjax.nn.augment import random_shift
 from wpjax.nn.blocks import Downsample, ResBlock, SelfAttention2d, Upsample, conv3x3
 from wpjax.nn.embeddings import Buffer, FourierFeatures
 from wpjax.nn.norm import AdaGroupNorm, GroupNorm, group_norm, num_groups
@@ -24,4 +25,5 @@ __all__ = [
     "count_params",
     "group_norm",
     "num_groups",
+    "random_shift",
 ]

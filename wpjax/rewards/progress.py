@@ -48,7 +48,7 @@ import optax
 from flax import nnx
 
 from wpjax.checkpoint import load_params, read_params_config, save_params
-from wpjax.nn import GroupNorm, conv3x3
+from wpjax.nn import GroupNorm, conv3x3, random_shift
 from wpjax.nn.transformer import Transformer
 from wpjax.rewards.encoders import EncodeFn
 from wpjax.rewards.latent import images_to_float
@@ -336,11 +336,7 @@ class ProgressReward:
         k = n if self.config.queries == 0 else min(self.config.queries, n)
         times = jnp.arange(n) if k == n else jax.random.choice(key_times, n, (k,), replace=False)
         images = images_to_float(jnp.concatenate([chunk[:1], chunk[-1:], chunk[times]]))
-        if self.config.shift:  # one offset for the whole chunk
-            p = self.config.shift
-            padded = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)), mode="edge")
-            dy, dx = jax.random.randint(key_shift, (2,), 0, 2 * p + 1)
-            images = jax.lax.dynamic_slice(padded, (0, dy, dx, 0), images.shape)
+        images = random_shift(key_shift, images, self.config.shift)  # one offset per chunk
         f = self.features(params, images)
         return bradley_terry_loss(self.energy(params, f[0], f[1], f[2:]), times)
 
