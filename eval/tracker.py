@@ -51,7 +51,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax.checkpoint import read_params_config
-from wpjax.data import choose_window_starts, load_dataset, train_test_split_episodes
+from wpjax.data import choose_window_starts, gather_windows, load_dataset, train_test_split_episodes
 from wpjax.results import write_results
 from wpjax.rewards.tracker import error_stats, load_tracker, pose_errors
 from wpjax.rewards.tracker_data import (
@@ -115,8 +115,8 @@ def world_model_rows(args, rows_for, tracker, scene) -> tuple[list[dict], dict]:
                                       episodes)
     except ValueError as e:
         raise SystemExit(f"{args.data[0]}: no window of {h + steps} frames fits ({e})") from None
-    frames = np.stack([np.asarray(ds["frames"][s : s + h + steps]) for s in starts])
-    actions = np.stack([np.asarray(ds["actions"][s : s + h + steps - 1]) for s in starts])
+    w = gather_windows(ds, starts, h + steps, ("frames", "actions"), {"actions": h + steps - 1})
+    frames, actions = w["frames"], w["actions"]
     gen = np.asarray(recorded_rollout(wm, wm_params, frames, actions, jax.random.key(args.seed)))
     moments = jax.jit(jax.vmap(lambda f: t_pose_from_frame(scene, f)[:3]))
     rows = []

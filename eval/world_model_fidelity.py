@@ -45,7 +45,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
-from wpjax.data import choose_window_starts, load_dataset
+from wpjax.data import choose_window_starts, gather_windows, load_dataset
 from wpjax.results import write_results
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
@@ -183,8 +183,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         raise SystemExit(f"{data}: no window of {h + steps} frames fits ({e})") from None
 
-    frames = np.stack([np.asarray(ds["frames"][s : s + h + steps]) for s in starts])
-    actions = np.stack([np.asarray(ds["actions"][s : s + h + steps - 1]) for s in starts])
+    w = gather_windows(ds, starts, h + steps, ("frames", "actions"), {"actions": h + steps - 1})
+    frames, actions = w["frames"], w["actions"]
     t0 = time.perf_counter()
     gen = recorded_rollout(wm, params, frames, actions, jax.random.key(args.seed))
     gen = np.asarray(jax.block_until_ready(gen))  # [N, T, H, W, C]

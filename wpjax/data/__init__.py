@@ -12,6 +12,7 @@ from wpjax.data.format import (
 )
 from wpjax.data.windows import (
     choose_window_starts,
+    gather_windows,
     sample_windows,
     train_test_split_episodes,
     valid_window_starts,
@@ -20,10 +21,11 @@ from wpjax.data.writer import DatasetWriter, write_dataset
 
 __all__ = [
     "FORMAT_VERSION",
-    "choose_window_starts",
     "Dataset",
     "DatasetError",
     "DatasetWriter",
+    "choose_window_starts",
+    "gather_windows",
     "load_dataset",
     "sample_windows",
     "train_test_split_episodes",

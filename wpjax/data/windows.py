@@ -123,6 +123,29 @@ def sample_windows(
         raise ValueError(f"starts must be a non-empty 1-D array, got shape {starts.shape}")
     if batch < 1 or window < 1:
         raise ValueError(f"batch and window must be >= 1, got batch={batch}, window={window}")
+    chosen = starts[rng.integers(0, starts.size, size=batch)]  # [B]
+    return gather_windows(dataset_or_arrays, chosen, window, fields, lengths)
+
+
+def gather_windows(
+    dataset_or_arrays: Dataset | Mapping[str, Any],
+    starts: np.ndarray,
+    window: int,
+    fields: Sequence[str],
+    lengths: Mapping[str, int] | None = None,
+) -> dict[str, np.ndarray]:
+    """The windows at ``starts`` (in that order, repeats allowed), gathered as
+    :func:`sample_windows` does: ``{field: array [len(starts), W (or L), ...]}`` in memory.
+
+    Raises:
+        ValueError: as :func:`sample_windows`.
+        KeyError: a field the source does not hold.
+    """
+    chosen = np.asarray(starts, dtype=np.int64)  # [B]
+    if chosen.ndim != 1 or chosen.size == 0:
+        raise ValueError(f"starts must be a non-empty 1-D array, got shape {chosen.shape}")
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
     if not fields:
         raise ValueError("fields must name at least one field")
     lengths = dict(lengths or {})
@@ -131,7 +154,7 @@ def sample_windows(
     for name, n in lengths.items():
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= window:
             raise ValueError(f"lengths[{name!r}] must be an int in [1, window={window}], got {n!r}")
-    chosen = starts[rng.integers(0, starts.size, size=batch)]  # [B]
+    batch = chosen.size
     reads: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # steps per window -> (unique, inverse)
     out: dict[str, np.ndarray] = {}
     for name in fields:
