@@ -22,8 +22,9 @@ planner key; the report gives the mean distance between the two runs' pusher pat
 IoU between their final chains (1 and 0 cm: the same strategy).
 
 Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
-``per_problem`` records, ``multimodality``, and ``figures/<out stem>_iou.png`` (IoU and
-coverage against length, medians).
+``per_problem`` records, ``multimodality``, ``figures/<out stem>_iou.png`` (IoU and
+coverage against length, medians) and ``figures/<out stem>_cases.png`` (the best and the worst
+problem of each length: goal chain green, final chain red, overlap yellow, start blue).
 """
 
 from __future__ import annotations
@@ -94,6 +95,34 @@ def overlap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inter = (a & b).sum((1, 2))
     union = (a | b).sum((1, 2))
     return inter / np.maximum(union, 1), inter / np.maximum(a.sum((1, 2)), 1)
+
+
+def overlay(goal: np.ndarray, final: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """uint8 ``[H, W, 3]`` picture of three masks: the goal chain green, the final chain red
+    (yellow where they overlap), the start chain a dim blue outline underneath."""
+    img = np.full((*goal.shape, 3), 24, np.uint8)
+    img[start] = (40, 60, 150)
+    img[goal] = (40, 200, 60)
+    img[final] = (220, 50, 40)
+    img[goal & final] = (240, 220, 40)
+    return img
+
+
+def cases_figure(path: Path, cases: list[tuple[str, np.ndarray]], cols: int = 2) -> None:
+    """A grid of labelled pictures (``cases``: (label, uint8 [H, W, 3])), ``cols`` a row."""
+    from PIL import Image, ImageDraw
+
+    h, w = cases[0][1].shape[:2]
+    pad = 14
+    rows = -(-len(cases) // cols)
+    sheet = Image.new("RGB", (cols * (w + 4), rows * (h + pad + 4)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for i, (label, img) in enumerate(cases):
+        x, y = (i % cols) * (w + 4), (i // cols) * (h + pad + 4)
+        draw.text((x + 2, y), label, fill=(0, 0, 0))
+        sheet.paste(Image.fromarray(img), (x, y + pad))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(path)
 
 
 def reward_method(args, scene) -> tasks.RewardMethod:
@@ -206,9 +235,19 @@ def main(argv=None) -> int:
                                ("coverage of the goal chain", med("coverage"),
                                 med("start_coverage"))],
                 xlabel="problem length (steps)", labels=("after the episode", "at the start"))
+    cases = []
+    for r in rows:
+        sel = np.flatnonzero(length_of == r["length"])
+        for which in ("best", "worst"):
+            b = sel[r[f"{which}_problem"]]
+            cases.append((f"L={r['length']} {which}: IoU {iou[b]:.2f}",
+                          overlay(goal_m[b], final_m[b], start_m[b])))  # fmt: skip
+    cases_fig = args.out.parent / "figures" / f"{args.out.stem}_cases.png"
+    cases_figure(cases_fig, cases)
     write_results(args.out, rows, extra=dict(
         per_problem=records, multimodality=multi,
-        figures=[str(fig.relative_to(ROOT) if fig.is_relative_to(ROOT) else fig)],
+        figures=[str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)
+                 for f in (fig, cases_fig)],
         config=dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
                     plan_seed=args.plan_seed, encoder=str(args.encoder),
                     metric_resolution=args.metric_resolution,

@@ -38,3 +38,21 @@ def test_overlap_iou_and_coverage():
     iou, cov = pch.overlap(a, b)
     np.testing.assert_allclose(iou, [4 / 12, 0.0])
     np.testing.assert_allclose(cov, [0.5, 0.0])
+
+
+def test_overlay_colours_and_cases_sheet(tmp_path):
+    goal, final, start = (np.zeros((4, 4), bool) for _ in range(3))
+    goal[0, :2], final[0, 1:3], start[3, 3] = True, True, True
+    img = pch.overlay(goal, final, start)
+    assert img.shape == (4, 4, 3) and img.dtype == np.uint8
+    assert tuple(img[0, 0]) == (40, 200, 60)  # goal only
+    assert tuple(img[0, 1]) == (240, 220, 40)  # both
+    assert tuple(img[0, 2]) == (220, 50, 40)  # final only
+    assert tuple(img[3, 3]) == (40, 60, 150) and tuple(img[2, 2]) == (24, 24, 24)
+    from PIL import Image
+
+    path = tmp_path / "f" / "cases.png"
+    pch.cases_figure(path, [("a", img), ("b", img), ("c", img)], cols=2)
+    sheet = np.asarray(Image.open(path))
+    assert sheet.shape == (2 * (4 + 14 + 4), 2 * (4 + 4), 3)
+    np.testing.assert_array_equal(sheet[14:18, 0:4], img)  # first case under its label
