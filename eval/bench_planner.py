@@ -238,13 +238,15 @@ def main(argv: list[str] | None = None) -> None:
                 flush=True,
             )
     for b in args.oracle_batch:
+        # the rows so far are on disk before each oracle batch (each takes minutes)
+        write_results(args.out, rows, extra={"complete": False}, echo=False)
         r = bench_oracle(b, args.oracle_repeats)
         rows.append(r)
         print(f"oracle-plan batch {b}: {r['wall_ms'] / 1e3:.2f} s per batched plan "
               f"({r['s_per_plan']:.3f} s per problem), {r['ms_per_sequential_step']:.2f} ms per "
               f"sequential sim step, {r['sim_steps_per_s']:.3g} sim steps/s, compile "
               f"{r['compile_s']:.1f} s", flush=True)  # fmt: skip
-    write_results(args.out, rows)
+    write_results(args.out, rows, extra={"complete": True})
 
 
 if __name__ == "__main__":
