@@ -212,6 +212,8 @@ def test_keep_best_exports_the_lowest_held_out_loss(data, trained, tmp_path):
     assert not (trained / "params_last").exists()
     with pytest.raises(KeyError, match="not among the evaluation's metrics"):
         run(data, tmp_path / "bad", "train.keep_best=held_out_los", "train.steps=2")
+    with pytest.raises(ValueError, match="does not export the best"):  # trainers without it
+        tl.fit(tl.LoopConfig(keep_best="held_out_loss"), None, None, None, None, None)
 
 
 def test_best_params_resume_keeps_only_copies_from_before_the_checkpoint(tmp_path):

@@ -330,6 +330,9 @@ def fit(
     Returns:
         ``(state, reason)`` with reason ``"done"`` or ``"time_limit"``.
     """
+    if config.keep_best and best is None:
+        raise ValueError(f"train.keep_best={config.keep_best!r}: this trainer does not export "
+                         "the best evaluation's parameters (train/prior.py does); unset it")
     start_time = time.monotonic() if start_time is None else start_time
     budget = math.inf if config.max_minutes is None else 60.0 * config.max_minutes
     params, opt_state, rng, step = state.params, state.opt_state, state.rng, state.step
