@@ -37,7 +37,7 @@ import numpy as np
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
-from wpjax.checkpoint import CheckpointError, read_params_config
+from wpjax.checkpoint import CheckpointError, portable_path, read_params_config
 from wpjax.results import write_results
 from wpjax.rewards.encoders import (
     EncoderConfig,
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
                     rows.append({"scene": scene_name, "encoder": name, "distance": distance,
                                  "mask": mask, "pusher": pusher, "sequences": args.sequences,
                                  "steps": args.steps, **sequence_stats(d, true)})
-    extra = {"encoder": str(args.encoder.absolute()), "encoder_info": info,
+    extra = {"encoder": portable_path(args.encoder), "encoder_info": info,
              "resolution": model.resolution, "seed": args.seed}
     write_results(args.out, rows, extra=extra)
     return 0

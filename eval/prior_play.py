@@ -52,6 +52,7 @@ from PIL import Image, ImageDraw
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import prior as prior_lib
+from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, load_dataset, valid_window_starts
 from wpjax.diffusion import num_network_calls
 from wpjax.results import format_table, write_results
@@ -285,7 +286,7 @@ def main(argv=None) -> int:
     pusher = np.asarray(jax.vmap(scene.pusher)(scene.set_state(None, qpos[:g, -1])))
     draw_paths(figure, frames0[:g, -1], pusher, chunks[:g, :16], d_acts[:g, :t_chunk], scene)
     extra = {
-        "run": str(args.run.absolute()), "dataset": str(Path(data).absolute()),
+        "run": portable_path(args.run), "dataset": portable_path(data),
         "prior": {"context": n, "chunk": t_chunk, "action_limit": limit, "network_calls": calls,
                   "edm": config_lib.to_dict(prior.config.edm), "overrides": args.overrides},
         "starts": len(starts), "chunks": args.chunks, "steps_per_start": steps,

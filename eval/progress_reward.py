@@ -36,6 +36,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
+from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, load_dataset
 from wpjax.results import write_results
 from wpjax.rewards import progress as progress_lib
@@ -171,8 +172,8 @@ def main(argv=None) -> int:
     if panels:
         plot_values(figure, panels)
     extra = {
-        "params": str(Path(params_dir).absolute()),
-        "dataset": str(Path(data).absolute()),
+        "params": portable_path(params_dir),
+        "dataset": portable_path(data),
         "episodes_from": which,
         "train_chunk_steps": chunk,
         "dt_s": dt,

@@ -45,6 +45,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
+from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, gather_windows, load_dataset
 from wpjax.results import write_results
 from wpjax.segment import pose_errors, t_pose_from_frame
@@ -254,8 +255,8 @@ def main(argv=None) -> int:
         save_gif(fig_dir / f"{stem}.gif", frames[:g], gen_full, h)
 
     extra = {
-        "params": str(Path(params_dir).absolute()),
-        "dataset": str(Path(data).absolute()),
+        "params": portable_path(params_dir),
+        "dataset": portable_path(data),
         "episodes_from": which,
         "window_starts": starts.tolist(),
         "history": h,
