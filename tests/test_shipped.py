@@ -21,12 +21,20 @@ def _no_absolute_paths(obj) -> None:
         for v in obj:
             _no_absolute_paths(v)
     elif isinstance(obj, str):
-        assert not obj.startswith("/"), f"absolute path in a shipped config: {obj}"
+        assert not obj.startswith("/"), f"absolute path in a shipped file: {obj}"
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in ROOT.iterdir() if p.is_dir()))
 def test_shipped_configs_name_no_machine_paths(name):
     _no_absolute_paths(json.loads((ROOT / name / "config.json").read_text()))
+
+
+RESULTS = ROOT.parent / "eval" / "results"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in RESULTS.glob("*.json")))
+def test_committed_results_name_no_machine_paths(name):
+    _no_absolute_paths(json.loads((RESULTS / name).read_text()))
 
 
 def test_shipped_world_model_loads_and_steps():
