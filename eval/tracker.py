@@ -50,7 +50,7 @@ import numpy as np
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
-from wpjax.checkpoint import read_params_config
+from wpjax.checkpoint import portable_path, read_params_config
 from wpjax.data import choose_window_starts, gather_windows, load_dataset, train_test_split_episodes
 from wpjax.results import write_results
 from wpjax.rewards.tracker import error_stats, load_tracker, pose_errors
@@ -132,8 +132,8 @@ def world_model_rows(args, rows_for, tracker, scene) -> tuple[list[dict], dict]:
             m = np.where(seen[:, None, None], m, true)  # unseen frames are left out below
             rows += rows_for(f"world_model:step{k}", g, m, {"t_visible": seen},
                              {**tag, "reference": "image_moments"}, moments=False, target=False)
-    info = {"params": str(args.world_model), "windows": len(starts), "episodes": which,
-            "steps": sorted(set(args.wm_steps)), "data": str(args.data[0])}
+    info = {"params": portable_path(args.world_model), "windows": len(starts), "episodes": which,
+            "steps": sorted(set(args.wm_steps)), "data": portable_path(args.data[0])}
     return rows, info
 
 
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += rows_for(f"dataset:{Path(d).name}", frames, poses, {"all": np.ones(len(idx),
                                                                                    bool)})
 
-    extra = {"params": str(params_dir), "step": info.get("step")}
+    extra = {"params": portable_path(params_dir), "step": info.get("step")}
     if args.world_model:
         wm_rows, wm_info = world_model_rows(args, rows_for, tracker, scene)
         rows += wm_rows
