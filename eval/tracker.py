@@ -51,7 +51,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax.checkpoint import portable_path, read_params_config
-from wpjax.data import choose_window_starts, gather_windows, load_dataset, train_test_split_episodes
+from wpjax.data import load_dataset, train_test_split_episodes
 from wpjax.results import write_results
 from wpjax.rewards.tracker import error_stats, load_tracker, pose_errors
 from wpjax.rewards.tracker_data import (
@@ -97,6 +97,9 @@ def inference_rate(tracker, params, frames: np.ndarray, batch: int, repeats: int
 
 def world_model_rows(args, rows_for, tracker, scene) -> tuple[list[dict], dict]:
     """The ``world_model:step<k>`` rows (module docstring) and what was rolled out."""
+    sys.path.insert(0, str(ROOT / "eval"))
+    from world_model_fidelity import recorded_windows  # the fidelity eval's windows
+
     wm, wm_params = load_world_model(args.world_model)
     ds = load_dataset(args.data[0], verify=False)
     if tuple(ds["frames"].shape[1:]) != tracker.image_shape:
@@ -110,13 +113,8 @@ def world_model_rows(args, rows_for, tracker, scene) -> tuple[list[dict], dict]:
     else:
         episodes, which = None, "all"
     h, steps = wm.history, max(args.wm_steps)
-    try:
-        starts = choose_window_starts(ds.episode_lengths, h + steps, args.wm_windows, args.seed,
-                                      episodes)
-    except ValueError as e:
-        raise SystemExit(f"{args.data[0]}: no window of {h + steps} frames fits ({e})") from None
-    w = gather_windows(ds, starts, h + steps, ("frames", "actions"), {"actions": h + steps - 1})
-    frames, actions = w["frames"], w["actions"]
+    starts, frames, actions = recorded_windows(ds, args.data[0], h, steps, args.wm_windows,
+                                               args.seed, episodes)  # fmt: skip
     gen = np.asarray(recorded_rollout(wm, wm_params, frames, actions, jax.random.key(args.seed)))
     moments = jax.jit(jax.vmap(lambda f: t_pose_from_frame(scene, f)[:3]))
     rows = []

@@ -61,6 +61,19 @@ TARGETS = {
 }
 
 
+def recorded_windows(ds, name, history: int, steps: int, n: int, seed: int, episodes):
+    """The evals' fixed windows of ``history + steps`` frames (:func:`choose_window_starts`)
+    and what a recorded rollout needs: ``(starts [N], frames [N, h + T, ...], actions [N,
+    h + T - 1, A])``; exits naming ``name`` when no window fits."""
+    window = history + steps
+    try:
+        starts = choose_window_starts(ds.episode_lengths, window, n, seed, episodes)
+    except ValueError as e:
+        raise SystemExit(f"{name}: no window of {window} frames fits ({e})") from None
+    w = gather_windows(ds, starts, window, ("frames", "actions"), {"actions": window - 1})
+    return starts, w["frames"], w["actions"]
+
+
 def psnr_db(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """PSNR of uint8 frames ``[..., H, W, C]`` (dB, capped at 100)."""
     d = (a.astype(np.float64) - b.astype(np.float64)) / 255.0
@@ -178,14 +191,8 @@ def main(argv=None) -> int:
         which = "held_out"
     else:
         episodes, which = np.arange(ds.num_episodes), "all"
-    try:
-        starts = choose_window_starts(ds.episode_lengths, h + steps, args.episodes, args.seed,
-                                      episodes)
-    except ValueError as e:
-        raise SystemExit(f"{data}: no window of {h + steps} frames fits ({e})") from None
-
-    w = gather_windows(ds, starts, h + steps, ("frames", "actions"), {"actions": h + steps - 1})
-    frames, actions = w["frames"], w["actions"]
+    starts, frames, actions = recorded_windows(ds, data, h, steps, args.episodes, args.seed,
+                                               episodes)  # fmt: skip
     t0 = time.perf_counter()
     gen = recorded_rollout(wm, params, frames, actions, jax.random.key(args.seed))
     gen = np.asarray(jax.block_until_ready(gen))  # [N, T, H, W, C]
