@@ -16,6 +16,9 @@ training). The masks come from the scene's object colours
 - ``one``: move one chosen cube (problem ``i`` chooses cube ``i mod 3``) to its goal and ignore
   the others (mask: that cube only; the goal image shows the others where they start).
 
+The choice of cubes is part of each problem's goal (:class:`wpjax.rewards.ObjectGoal`), not
+of the reward, so every problem of every task runs in one batch under one compiled agent.
+
 Problems (``--num-problems`` per task, 50; fixed, documented, never tuned on): starts are
 held-out play states (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed`` 11); goal
 poses come from the scene's own start sampler with key ``fold_in(PRNGKey(--goal-seed), i)``
@@ -28,10 +31,10 @@ the cube(s) of interest (the worst of them), success when it is below 3 cm (at t
 at any step), for ``one`` how far the other cubes moved, and whether the planner uses
 cube-cube contacts: the fraction of steps in which a cube of interest moved by more than
 1 mm while the pusher was not touching it, and the fraction of problems in which that
-happened at all. Output (``--out``, default ``eval/results/push_cubes.json``): ``rows`` one
-summary per task, ``per_problem`` records, and a figure per task
-(``figures/<out stem>_<task>.png``: the first plan's world-model frames over the simulator's
-open-loop replay).
+happened at all; ``wall_s`` is the task's share (by problems) of the batch's run time.
+Output (``--out``, default ``eval/results/push_cubes.json``): ``rows`` one summary per task,
+``per_problem`` records, and a figure per task (``figures/<out stem>_<task>.png``: the first
+plan's world-model frames over the simulator's open-loop replay).
 """
 
 from __future__ import annotations
@@ -97,25 +100,32 @@ def contact_moves(scene, sim0, actions, num_steps):
     return free & (jnp.arange(actions.shape[0]) < num_steps)[:, None]
 
 
-def reward_method(args, scene, cubes: tuple[int, ...]) -> tasks.RewardMethod:
-    """The masked latent distance keeping only ``cubes``."""
-    from wpjax.rewards import LatentRewardConfig, latent_reward, scene_segmenter
+def reward_method(args, scene) -> tasks.RewardMethod:
+    """The masked latent distance over the cubes; each problem's goal
+    (:class:`~wpjax.rewards.ObjectGoal`) selects its cubes of interest, so both tasks and
+    every chosen cube share one reward (and one compiled agent per batch shape)."""
+    from wpjax.rewards import LatentRewardConfig, ObjectGoal, latent_reward, scene_segmenter
 
     encode, params = agent_common.encoder(args.encoder)
-    names = tuple(scene.object_names[j] for j in cubes)
-    reward = latent_reward(encode, LatentRewardConfig(masked=True), scene_segmenter(names))
-    return tasks.RewardMethod(
-        f"latent_masked[{','.join(names)}]", ag.state_value(reward, 2), params,
-        lambda p, start, goal_frame, goal_poses: reward.embed(p, goal_frame[None])[0])  # fmt: skip
+    reward = latent_reward(encode, LatentRewardConfig(masked=True),
+                           scene_segmenter(scene.object_names))  # fmt: skip
+
+    def goal_fn(p, start, goal_frame, goal_poses, select):
+        return ObjectGoal(reward.embed(p, goal_frame[None], select)[0], select)
+
+    return tasks.RewardMethod("latent_masked", ag.state_value(reward, 2), params, goal_fn)
 
 
-def run_group(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key):
-    """One batch of problems sharing the cubes of interest (one reward, one compile: the
-    ``one`` task compiles once per chosen cube); ``wall`` excludes compilation."""
-    method = reward_method(args, scene, cubes)
+def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key):
+    """Problems in one batch: problem ``b`` is about the cubes ``cubes[b]`` (its reward's
+    mask selects them); ``wall`` excludes compilation."""
+    select = np.zeros((len(cubes), len(scene.object_names)), np.float32)
+    for b, c in enumerate(cubes):
+        select[b, c] = 1.0
+    method = reward_method(args, scene)
     ep, compile_s, wall = tasks.run_method(
-        scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets, key,
-        min_plan_return=args.min_plan_return)  # fmt: skip
+        scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets,
+        key, min_plan_return=args.min_plan_return, goal_extra=select)  # fmt: skip
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
@@ -123,9 +133,10 @@ def run_group(args, scene, wm, wm_params, prior, prior_params, starts, goals, cu
     return ep, free, wall, prior.chunk  # T_chunk, for the figure
 
 
-def problem_records(task, idx, cubes, goals, starts, ep, free) -> list[dict]:
+def problem_records(task, cubes_of, goals, starts, ep, free) -> list[dict]:
+    """Per-problem records; ``cubes_of[b]``: problem ``b``'s cubes of interest."""
     out = []
-    for b, i in enumerate(idx):
+    for b, cubes in enumerate(cubes_of):
         n = int(ep.log.num_steps[b])
         err = np.linalg.norm(ep.poses[b][:, cubes, :2] - goals[b][None, cubes, :2], axis=-1)
         worst = err.max(-1)  # [S] over the cubes of interest
@@ -135,7 +146,7 @@ def problem_records(task, idx, cubes, goals, starts, ep, free) -> list[dict]:
                                        - ep.initial_poses[b][others, :2], axis=-1).max()
                         if others else 0.0)  # fmt: skip
         free_steps = free[b, :n][:, cubes].any(-1)
-        out.append(dict(task=task, problem=int(i), cubes=[int(c) for c in cubes],
+        out.append(dict(task=task, problem=b, cubes=[int(j) for j in cubes],
                         episode=int(starts.episode[b]), step=int(starts.step[b]),
                         start_err_cm=float(start_err.max() * 100),
                         final_err_cm=float(worst[-1] * 100), min_err_cm=float(worst.min() * 100),
@@ -193,28 +204,25 @@ def main(argv=None) -> int:
     poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
     rows, records, figures = [], [], []
     key = jax.random.PRNGKey(args.plan_seed)
-    for task in args.tasks:
-        made = [goal_poses(scene, poses0[i], task, i, args.goal_seed) for i in range(n)]
-        groups: dict[tuple, list[int]] = {}
-        for i, (_, cubes) in enumerate(made):
-            groups.setdefault(tuple(cubes), []).append(i)
-        task_records, wall = [], 0.0
-        for cubes, idx in groups.items():
-            goals = np.stack([made[i][0] for i in idx])
-            part = starts.take(np.asarray(idx))
-            k = jax.random.fold_in(key, 10 * TASKS.index(task) + (cubes[0] if task == "one" else 9))
-            print(f"{task}: cubes {list(cubes)}, {len(idx)} problems", flush=True)
-            ep, free, w, chunk = run_group(args, scene, wm, wm_params, prior, prior_params,
-                                           part, goals, list(cubes), k)  # fmt: skip
-            wall += w
-            task_records += problem_records(task, idx, list(cubes), goals, part, ep, free)
-            if args.figures > 0 and idx[0] == 0:
-                path = args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
-                plan_figure(path, scene, ep, chunk, args.figures)
-                figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
-        task_records.sort(key=lambda r: r["problem"])
+    made = [(task, i) + goal_poses(scene, poses0[i], task, i, args.goal_seed)
+            for task in args.tasks for i in range(n)]  # every task's problems, one batch
+    goals = np.stack([g for _, _, g, _ in made])
+    cubes = [c for _, _, _, c in made]
+    both = starts.take(np.tile(np.arange(n), len(args.tasks)))
+    print(f"tasks {args.tasks}: {len(made)} problems in one batch", flush=True)
+    ep, free, wall, chunk = run_task(args, scene, wm, wm_params, prior, prior_params, both,
+                                     goals, cubes, key)  # fmt: skip
+    for k, task in enumerate(args.tasks):
+        idx = np.arange(k * n, (k + 1) * n)
+        part = jax.tree.map(lambda x, i=idx: x[i], ep)
+        task_records = problem_records(task, [cubes[i] for i in idx], goals[idx],
+                                       both.take(idx), part, free[idx])  # fmt: skip
+        if args.figures > 0:
+            path = args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
+            plan_figure(path, scene, part, chunk, args.figures)
+            figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
         records += task_records
-        rows.append(summary(task, task_records, wall))
+        rows.append(summary(task, task_records, wall * n / len(made)))
     write_results(args.out, rows, extra=dict(
         per_problem=records, figures=figures,
         config=dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,

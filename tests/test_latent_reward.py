@@ -12,6 +12,7 @@ import pytest
 from wpjax.rewards.encoders import EncoderConfig, conv_encoder, pixel_encoder
 from wpjax.rewards.latent import (
     LatentRewardConfig,
+    ObjectGoal,
     colour_segmenter,
     cosine_distance,
     l2_distance,
@@ -235,3 +236,53 @@ def test_eval_sequences_and_statistics(scene16):
     seq = (frames, masks, goal, goal_masks, true)
     d = ev.distances(encode, params, seq, "l2", "renderer", scene_segmenter(("t",)))
     assert d.shape == (3, 6) and np.all(np.isfinite(d))
+
+
+@pytest.fixture(scope="module")
+def cubes16():
+    return make_scene("push_cubes", resolution=16)
+
+
+def _cube_frames(scene, moves):
+    """Frames of the three cubes, cube ``j`` shifted by ``moves[t][j]`` (m, along x)."""
+    base = np.array([[-0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.1, -0.05, 0.0]], np.float32)
+
+    def one(p):
+        return scene.render(scene.state_from_poses(p, jnp.array(AWAY, jnp.float32)))
+
+    poses = np.stack([base + np.array([[dx, 0.0, 0.0] for dx in m], np.float32) for m in moves])
+    return jax.jit(jax.vmap(one))(jnp.asarray(poses))
+
+
+def test_object_goal_one_hot_equals_the_single_object_reward(cubes16):
+    encode, params = pixel_encoder(16)
+    frames = _cube_frames(cubes16, [(0, 0, 0), (0.04, 0, 0), (0, 0.04, 0), (0, 0, 0.04)])
+    a, goal = jnp.zeros((4, 2)), frames[0]
+    everything = latent_reward(encode, LatentRewardConfig(masked=True),
+                               scene_segmenter(cubes16.object_names))
+    for j, name in enumerate(cubes16.object_names):
+        alone = latent_reward(encode, LatentRewardConfig(masked=True), scene_segmenter((name,)))
+        want = alone(params, frames, a, goal)
+        select = jnp.zeros(3).at[j].set(1.0)
+        got = jax.jit(everything)(params, frames, a, ObjectGoal(goal, select))
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        z = everything.embed(params, goal[None], select)[0]  # embedded goals: the same
+        np.testing.assert_allclose(everything(params, frames, a, ObjectGoal(z, select)), want,
+                                   atol=1e-6)
+        moved = [t for t in range(1, 4) if t - 1 != j]  # steps moving only other cubes
+        np.testing.assert_allclose(got[np.array(moved)], 0.0, atol=1e-6)
+        assert float(got[j + 1]) < -1e-2  # moving the selected cube costs
+    np.testing.assert_allclose(everything(params, frames, a, ObjectGoal(goal, jnp.ones(3))),
+                               everything(params, frames, a, goal), atol=1e-6)
+
+
+def test_object_goal_errors(cubes16):
+    encode, params = pixel_encoder(16)
+    frames = _cube_frames(cubes16, [(0, 0, 0)])
+    masked = latent_reward(encode, LatentRewardConfig(masked=True),
+                           scene_segmenter(cubes16.object_names))
+    with pytest.raises(ValueError, match=r"select must be \[n_objects\] = \[3\]"):
+        masked(params, frames, jnp.zeros((1, 2)), ObjectGoal(frames[0], jnp.ones(2)))
+    with pytest.raises(ValueError, match="needs a masked reward"):
+        latent_reward(encode)(params, frames, jnp.zeros((1, 2)), ObjectGoal(frames[0],
+                                                                            jnp.ones(3)))

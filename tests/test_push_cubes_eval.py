@@ -49,3 +49,30 @@ def test_a_cube_pushed_by_another_cube_counts_as_moved_untouched(scene):
     assert free.shape == (8, 3)
     assert free[:, 1].any() and not free[:, 0].any() and not free[:, 2].any()
     assert not free[6:].any()  # past num_steps
+
+
+def test_one_reward_serves_every_choice_of_cubes(scene):
+    """The tasks' shared reward: a problem's goal selects its cubes, and under ``vmap`` each
+    problem scores like a reward built for its own cubes alone."""
+    import argparse
+
+    from wpjax.rewards import LatentRewardConfig, latent_reward, pixel_encoder, scene_segmenter
+
+    method = pc.reward_method(argparse.Namespace(encoder="pixel"), scene)
+    states = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(1), 4))
+    frames = jax.vmap(scene.render)(states)  # [4, H, W, 3]
+    goal_frames = frames[::-1]
+    cubes = [[0], [1], [2], [0, 1, 2]]
+    select = np.zeros((4, 3), np.float32)
+    for b, c in enumerate(cubes):
+        select[b, c] = 1.0
+    goals = jax.vmap(lambda f, g, s: method.goal_fn(method.params, f, g, None, s))(
+        frames, goal_frames, jnp.asarray(select))
+    got = jax.vmap(lambda f, g: method.value_fn(method.params, f[None], g))(frames, goals)
+    encode, params = pixel_encoder(16)
+    for b, c in enumerate(cubes):
+        names = tuple(scene.object_names[j] for j in c)
+        alone = latent_reward(encode, LatentRewardConfig(masked=True), scene_segmenter(names))
+        want = alone(params, frames[b:b + 1], jnp.zeros((1, 2)), goal_frames[b])
+        np.testing.assert_allclose(got[b], want, atol=1e-6)
+    assert float(jnp.max(got)) < 0  # the goals differ from the starts

@@ -139,7 +139,8 @@ class RewardMethod:
         value_fn: ``φ(params, frames [T, H, W, C], goal) -> [T]``.
         params: the reward's parameters.
         goal_fn: ``goal_fn(params, start_frame [H, W, C], goal_frame [H, W, C], goal_poses)``
-            → the goal pytree ``value_fn`` takes (computed once per problem).
+            → the goal pytree ``value_fn`` takes (computed once per problem); with
+            :func:`run_method`'s ``goal_extra``, that problem's slice of it is a fifth argument.
     """
 
     name: str
@@ -211,11 +212,14 @@ changes in a 64-px frame); and CPU-check sizes."""
 
 def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
                method: RewardMethod, starts: StartSet, goal_poses, goal_frames, budgets,
-               key: Array, min_plan_return: float | None = 0.0) -> tuple[Any, float, float]:
+               key: Array, min_plan_return: float | None = 0.0,
+               goal_extra: Any = None) -> tuple[Any, float, float]:
     """The agent with ``method``'s reward on a batch of problems, closed loop on ``scene``.
 
     Problem ``b`` starts at ``starts[b]`` and aims at ``goal_poses[b]`` (``[n_bodies, 3]``)
     shown by ``goal_frames[b]`` (uint8; ``None``: :func:`goal_image` of the goal poses).
+    ``goal_extra`` (a pytree with leading ``[B]``, or ``None``) carries what else a problem's
+    goal needs, e.g. which objects it is about; ``method.goal_fn`` gets ``goal_extra[b]``.
 
     Returns:
         ``(episode, compile_s, wall_s)``: the :class:`~wpjax.agent.AgentEpisode` on the host
@@ -236,13 +240,15 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
         sims = jax.tree.map(jnp.asarray, starts.sim)
         goal_frames = jax.jit(jax.vmap(lambda s, g: goal_image(scene, s, g)))(sims, goal_poses)
 
-    def env_start(sim, frames, actions, g_poses, g_frame):
-        g = method.goal_fn(method.params, frames[-1], g_frame, g_poses)
+    def env_start(sim, frames, actions, g_poses, g_frame, extra):
+        more = () if goal_extra is None else (extra,)
+        g = method.goal_fn(method.params, frames[-1], g_frame, g_poses, *more)
         return agent.env_state(scene, params, sim, frames, actions, g)
 
+    extra = None if goal_extra is None else jax.tree.map(jnp.asarray, goal_extra)
     env = jax.jit(jax.vmap(env_start))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(starts.frames),
-        jnp.asarray(starts.actions), goal_poses, jnp.asarray(goal_frames))  # fmt: skip
+        jnp.asarray(starts.actions), goal_poses, jnp.asarray(goal_frames), extra)  # fmt: skip
     t0 = time.perf_counter()
     compiled = run_agent.lower(agent, scene, params, env, mcts, None, runner, key,
                                min_plan_return=min_plan_return).compile()  # fmt: skip

@@ -27,6 +27,7 @@ from wpjax.rewards.geometric import GeometricRewardConfig, geometric_reward, pos
 from wpjax.rewards.latent import (
     LatentReward,
     LatentRewardConfig,
+    ObjectGoal,
     Segmenter,
     colour_segmenter,
     cosine_distance,
@@ -58,6 +59,7 @@ __all__ = [
     "GeometricRewardConfig",
     "LatentReward",
     "LatentRewardConfig",
+    "ObjectGoal",
     "ProgressConfig",
     "ProgressGoal",
     "ProgressReward",

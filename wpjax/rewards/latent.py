@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -129,6 +129,22 @@ def cosine_distance(a: jax.Array, b: jax.Array, eps: float = 1e-6) -> jax.Array:
 DISTANCES = {"l2": l2_distance, "cosine": cosine_distance}
 
 
+class ObjectGoal(NamedTuple):
+    """A masked reward's goal together with the objects it is about.
+
+    ``select`` ``[n_objects]`` (in [0, 1], the segmenter's object order) weights each object's
+    mask before the union, so an object with weight 0 is filled like the background in the
+    frames and in the goal image: which objects matter becomes data, not a new reward (one
+    compiled planner serves every choice, e.g. push-cubes' "move this cube" problems in one
+    batch). A one-hot ``select`` gives exactly the reward built with that object's segmenter
+    alone. ``goal`` is what :class:`LatentReward` takes otherwise (image(s) or embeddings;
+    embeddings must come from :meth:`LatentReward.embed` with the same ``select``).
+    """
+
+    goal: Any
+    select: Any
+
+
 @dataclasses.dataclass(frozen=True)
 class LatentRewardConfig:
     """Settings of :func:`latent_reward`.
@@ -161,28 +177,43 @@ class LatentReward:
     ``goal`` may be one image ``[H, W, C]``, one image per step ``[T, H, W, C]`` (e.g. the
     states of a plan to follow), or their embeddings from :meth:`embed`, ``[D]`` or ``[T, D]``
     (compute them once when the goal is fixed). A goal image is masked like the frames.
+    Wrapped in an :class:`ObjectGoal`, the goal also chooses which objects the masks keep.
     """
 
     encode: Callable[[Any, jax.Array], jax.Array]
     config: LatentRewardConfig
     segmenter: Segmenter | None = None
 
-    def embed(self, params: Any, frames: jax.Array) -> jax.Array:
-        """Embeddings ``[T, D]`` of frames ``[T, H, W, C]`` (masked if ``config.masked``)."""
+    def embed(self, params: Any, frames: jax.Array, select: jax.Array | None = None) -> jax.Array:
+        """Embeddings ``[T, D]`` of frames ``[T, H, W, C]`` (masked if ``config.masked``;
+        ``select`` ``[n_objects]`` weights the objects' masks, see :class:`ObjectGoal`)."""
         frames = jnp.asarray(frames)
         if frames.ndim != 4:
             raise ValueError(f"frames must be [T, H, W, C], got {frames.shape}")
         x = images_to_float(frames)
         if self.config.masked:
-            x = mask_frames(x, self.segmenter(x))
+            masks = self.segmenter(x)
+            if select is not None:
+                select = jnp.asarray(select, jnp.float32)
+                n = masks.shape[-3]
+                if select.shape != (n,):
+                    raise ValueError(f"select must be [n_objects] = [{n}] (the segmenter's "
+                                     f"objects), got shape {select.shape}")
+                masks = masks * select[:, None, None]
+            x = mask_frames(x, masks)
+        elif select is not None:
+            raise ValueError("select (an ObjectGoal) needs a masked reward (masked=True)")
         return self.encode(params, x)
 
     def distance(self, params: Any, frames: jax.Array, goal: jax.Array) -> jax.Array:
         """``d(f(frames[t]), f(goal))`` ``[T]`` (see the class docstring for ``goal``)."""
-        z = self.embed(params, frames)  # [T, D]
+        select = None
+        if isinstance(goal, ObjectGoal):
+            goal, select = goal
+        z = self.embed(params, frames, select)  # [T, D]
         goal = jnp.asarray(goal)
         if goal.ndim in (3, 4):
-            zg = self.embed(params, goal if goal.ndim == 4 else goal[None])
+            zg = self.embed(params, goal if goal.ndim == 4 else goal[None], select)
         elif goal.ndim in (1, 2):
             zg = goal
         else:
@@ -244,6 +275,7 @@ __all__ = [
     "DISTANCES",
     "LatentReward",
     "LatentRewardConfig",
+    "ObjectGoal",
     "Segmenter",
     "colour_segmenter",
     "cosine_distance",
