@@ -19,7 +19,8 @@ chain), both from amodal masks at ``--metric-resolution`` (128) px; the same for
 as the do-nothing reference. Per length: mean and median of both, the best and the worst
 problem. Multi-modality: the problems of ``--multimodal-length`` (32) run again with another
 planner key; the report gives the mean distance between the two runs' pusher paths and the
-IoU between their final chains (1 and 0 cm: the same strategy).
+IoU between their final chains (1 and 0 cm: the same strategy). Every run, the repeats
+included, is one row of a single batch (one compilation; ``wall_s_batch`` is its run time).
 
 Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
 ``per_problem`` records, ``multimodality``, ``figures/<out stem>_iou.png`` (IoU and
@@ -183,12 +184,19 @@ def main(argv=None) -> int:
     goal_frames = np.concatenate([p[2] for p in parts])
     length_of = np.repeat(args.lengths, args.per_length)
     g_poses = np.asarray(poses_of(g_sim))
+    num = len(length_of)
+    # the multi-modality runs (the problems of one length again, each with its own planner key:
+    # the batch's key is split per row) join the same batch, so one compilation serves all
+    mm = np.flatnonzero(length_of == args.multimodal_length) if args.multimodal_length else []
+    rows_run = np.concatenate([np.arange(num), mm]).astype(np.int64)
     key = jax.random.PRNGKey(args.plan_seed)
-    ep, compile_s, wall = tasks.run_method(scene, wm, wm_params, prior, prior_params, method,
-                                           starts, g_poses, goal_frames, args.budgets, key,
-                                           min_plan_return=args.min_plan_return)
-    print(f"{len(starts)} problems: compiled in {compile_s:.1f} s, ran in {wall:.1f} s",
-          flush=True)  # fmt: skip
+    ep_all, compile_s, wall = tasks.run_method(
+        scene, wm, wm_params, prior, prior_params, method, starts.take(rows_run),
+        g_poses[rows_run], goal_frames[rows_run], args.budgets, key,
+        min_plan_return=args.min_plan_return)  # fmt: skip
+    print(f"{len(rows_run)} runs ({num} problems + {len(mm)} again): compiled in "
+          f"{compile_s:.1f} s, ran in {wall:.1f} s", flush=True)  # fmt: skip
+    ep = jax.tree.map(lambda x: x[:num], ep_all)
     goal_m = chain_masks(metric, g_poses, pusher_of(g_sim))
     final_m = chain_masks(metric, ep.poses[:, -1], ep.pusher[:, -1])
     start_m = chain_masks(metric, ep.initial_poses,
@@ -211,21 +219,17 @@ def main(argv=None) -> int:
                          start_iou_median=float(np.median(iou0[sel])),
                          start_coverage_median=float(np.median(cov0[sel])),
                          best_problem=int(np.argmax(i)), worst_problem=int(np.argmin(i)),
-                         compile_s=compile_s, wall_s_all_lengths=wall))  # fmt: skip
+                         compile_s=compile_s, wall_s_batch=wall,
+                         runs_in_batch=len(rows_run)))  # fmt: skip
     multi = None
     if args.multimodal_length:
-        sel = np.flatnonzero(length_of == args.multimodal_length)
-        sub = starts.take(sel)
-        ep2, _, _ = tasks.run_method(scene, wm, wm_params, prior, prior_params, method, sub,
-                                     g_poses[sel], goal_frames[sel], args.budgets,
-                                     jax.random.fold_in(key, 1),
-                                     min_plan_return=args.min_plan_return)  # fmt: skip
-        n = np.minimum(ep.log.num_steps[sel], ep2.log.num_steps)
+        ep2 = jax.tree.map(lambda x: x[num:], ep_all)
+        n = np.minimum(ep.log.num_steps[mm], ep2.log.num_steps)
         gap = [float(np.linalg.norm(ep.pusher[b, : max(m, 1)] - ep2.pusher[j, : max(m, 1)],
                                     axis=-1).mean() * 100)
-               for j, (b, m) in enumerate(zip(sel, n, strict=True))]  # fmt: skip
-        iou12, _ = overlap(final_m[sel], chain_masks(metric, ep2.poses[:, -1], ep2.pusher[:, -1]))
-        multi = dict(length=args.multimodal_length, problems=len(sel),
+               for j, (b, m) in enumerate(zip(mm, n, strict=True))]  # fmt: skip
+        iou12, _ = overlap(final_m[mm], chain_masks(metric, ep2.poses[:, -1], ep2.pusher[:, -1]))
+        multi = dict(length=args.multimodal_length, problems=len(mm),
                      pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
                      final_chain_iou_between_runs=iou12.tolist())  # fmt: skip
     lengths = np.array(args.lengths)
