@@ -20,6 +20,15 @@ correlation of value with time over the chunks (:func:`wpjax.rewards.latent.spea
 chunk where the value is constant; mean, median, 10th percentile, min, fraction >= 0.9) and the
 mean value at the start and at the end; then ``what = "target"`` rows for the factors <= 1
 (within the training length): ``spearman_mean >= 0.9`` and ``meets_target``.
+
+A ground-truth reference next to each length, where the dataset records ``poses`` (a wpjax
+scene; absent, i.e. None, for an imported dataset): ``reference_object_spearman_mean`` /
+``_median`` rank time by the negative state distance of each frame's object poses to the goal
+frame's (:func:`wpjax.rewards.encoders.state_distance`, default units 5 cm and 0.5 rad), and
+``reference_state_spearman_*`` add the pusher (weight 0.25; None without ``qpos``). That is what
+a perfect distance-to-goal reward would score on the same chunks. Play chunks wander (objects
+are pushed away from where they end and back), so it is well below 1: a progress energy that
+beats it has learned the chunk's time course, not only how far the state is from the goal.
 Figure next to the JSON: ``figures/<stem>.png``, one panel per length, value vs time (s) for
 the first ``--plot-runs`` chunks (thin) and their mean (bold), as in the paper's figure.
 """
@@ -40,6 +49,7 @@ from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, load_dataset
 from wpjax.results import write_results
 from wpjax.rewards import progress as progress_lib
+from wpjax.rewards.encoders import ObjectiveConfig, scene_info, state_distance, yaw_periods
 from wpjax.rewards.latent import spearman
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "progress_reward.json"
@@ -80,6 +90,32 @@ def plot_values(path: Path, panels: list[tuple[str, np.ndarray, np.ndarray]]) ->
                   width=3)  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
+
+
+def reference_spearman(poses: np.ndarray, pusher: np.ndarray | None, starts: np.ndarray, n: int,
+                       periods) -> dict[str, np.ndarray | None]:  # fmt: skip
+    """Per chunk ``[N]``, the Spearman correlation of time with the negative ground-truth
+    distance of each frame to the chunk's last frame: ``"object"`` (object poses only) and
+    ``"state"`` (with the pusher; None when ``pusher`` is None).
+
+    Args:
+        poses: recorded object poses ``[steps, n_bodies, 3]`` of the whole dataset.
+        pusher: recorded pusher positions ``[steps, 2]``, or None.
+        starts: first step of each chunk ``[N]``.
+        n: chunk length.
+        periods: yaw symmetry period of each body.
+    """
+    units = ObjectiveConfig()
+    idx = np.asarray(starts)[:, None] + np.arange(n)  # [N, n]
+    p = np.asarray(poses, np.float32)[idx]  # [N, n, bodies, 3]
+    goal = p[:, -1:]
+    out = {"object": np.asarray(state_distance(p, goal, periods, units)), "state": None}
+    if pusher is not None:
+        q = np.asarray(pusher, np.float32)[idx]  # [N, n, 2]
+        out["state"] = np.asarray(state_distance(p, goal, periods, units, q, q[:, -1:]))
+    t = np.arange(n)
+    return {k: None if d is None else np.nan_to_num([spearman(-x, t) for x in d], nan=0.0)
+            for k, d in out.items()}  # fmt: skip
 
 
 def parse_args(argv):
@@ -129,6 +165,10 @@ def main(argv=None) -> int:
     if episodes.size == 0:
         raise SystemExit(f"{split_path}: no held-out episodes to evaluate on")
     values_fn = jax.jit(jax.vmap(reward.chunk_values, in_axes=(None, 0)))
+    if ds.has("poses"):
+        scene, _, pusher = scene_info(ds)
+        poses = np.asarray(ds["poses"], np.float32)
+        periods = yaw_periods(scene, poses.shape[1])
 
     rows, targets, panels, chosen = [], [], [], {}
     for factor in factors:
@@ -158,6 +198,11 @@ def main(argv=None) -> int:
             "value_start_mean": float(values[:, 0].mean()),
             "value_end_mean": float(values[:, -1].mean()),
         }  # fmt: skip
+        ref = (reference_spearman(poses, pusher, starts, n, periods) if ds.has("poses")
+               else {"object": None, "state": None})  # fmt: skip
+        for k, r in ref.items():
+            row[f"reference_{k}_spearman_mean"] = None if r is None else float(r.mean())
+            row[f"reference_{k}_spearman_median"] = None if r is None else float(np.median(r))
         rows.append(row)
         chosen[str(n)] = starts.tolist()
         if factor <= 1:

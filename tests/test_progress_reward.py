@@ -183,14 +183,20 @@ def test_freeze_encoder_and_external_encoder():
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Two episodes of STEPS frames (a square moving along random segments of 8 steps),
-    written in the dataset format (no simulator: only the frames are read)."""
+    written in the dataset format with the square's centre as the pose of one body (no
+    simulator, no qpos: the evaluation's reference has no pusher)."""
     path = tmp_path_factory.mktemp("video") / "squares"
     rng = np.random.default_rng(0)
     episodes = []
+    ys, xs = np.mgrid[:H, :H]
     for _ in range(2):
         frames = np.concatenate([moving_square(rng, 8) for _ in range(STEPS // 8)])
         frames = np.round(frames * 255).astype(np.uint8)  # [STEPS, H, H, 3]
-        episodes.append({"frames": frames, "actions": np.zeros((STEPS, 2), np.float32)})
+        bright = frames.mean(-1) > 128  # the square's pixels: its centre is the object's pose
+        centre = np.stack([(bright * g).sum((1, 2)) / bright.sum((1, 2)) for g in (xs, ys)], -1)
+        poses = np.concatenate([centre / H * 0.1, np.zeros((STEPS, 1))], -1)[:, None]
+        episodes.append({"frames": frames, "actions": np.zeros((STEPS, 2), np.float32),
+                         "poses": poses.astype(np.float32)})  # fmt: skip
     write_dataset(path, episodes, {"scene": "synthetic", "dt": 0.18})
     return str(path)
 
@@ -227,6 +233,8 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     rows = [r for r in doc["rows"] if r["what"] == "length"]
     assert [r["steps"] for r in rows] == [8, 16]
     assert all(r["chunks"] == 3 and -1 <= r["spearman_mean"] <= 1 for r in rows)
+    assert all(-1 <= r["reference_object_spearman_mean"] <= 1 for r in rows)
+    assert all(r["reference_state_spearman_mean"] is None for r in rows)  # no qpos: no pusher
     targets = [r for r in doc["rows"] if r["what"] == "target"]
     assert [t["factor"] for t in targets] == [1.0]
     assert doc["episodes_from"] == "held_out" and set(doc["provenance"]) >= {"command", "jax"}
@@ -234,6 +242,30 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     assert image.shape[1] == 2 * 360 and image.min() < 100
     with pytest.raises(SystemExit, match="32 steps does not fit the held_out episodes"):
         eval_script.main(["--run", str(a), "--factors", "4", "--out", str(out)])
+
+
+def test_reference_ranks_time_by_ground_truth_distance_to_the_goal():
+    """A straight approach to the last pose ranks time perfectly; a there-and-back chunk
+    (the object ends where it started) does not; the pusher enters only the state reference."""
+    n = 9
+    u = np.linspace(0, 1, n)
+    approach = np.stack([0.1 * u, np.zeros(n), np.zeros(n)], -1)  # x from 0 to 10 cm
+    back = np.stack([0.1 * np.minimum(u, 1 - u), np.zeros(n), np.zeros(n)], -1)  # out and back
+    poses = np.concatenate([approach, back])[:, None]  # [2n, 1, 3]
+    starts = np.array([0, n])
+    ref = eval_script.reference_spearman(poses, None, starts, n, (2 * np.pi,))
+    assert ref["state"] is None
+    np.testing.assert_allclose(ref["object"][0], 1.0)
+    d = np.abs(back[:, 0] - back[-1, 0])  # the hand-computed distance to the goal
+    assert ref["object"][1] == pytest.approx(spearman(-d, np.arange(n)))
+    assert ref["object"][1] < 0.5
+    # a pusher that goes far out and comes back while the object approaches lowers the state
+    # reference below the object reference
+    pusher = np.zeros((2 * n, 2), np.float32)
+    pusher[:n, 1] = np.minimum(u, 1 - u)  # out to 50 cm and back to where it ends
+    ref_p = eval_script.reference_spearman(poses, pusher, starts, n, (2 * np.pi,))
+    np.testing.assert_allclose(ref_p["object"], ref["object"])
+    assert ref_p["state"][0] < ref["object"][0] - 0.05
 
 
 def test_cli_errors_clearly_on_bad_input(data, tmp_path):

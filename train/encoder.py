@@ -47,6 +47,7 @@ from wpjax.rewards.encoders import (
     checkpoint_info,
     conv_encoder,
     pair_loss,
+    scene_info,
     state_distance,
     yaw_periods,
 )
@@ -58,8 +59,7 @@ from wpjax.runs import (
     parse_train_args,
     record_split,
 )
-from wpjax.sim import make_scene, scenes
-from wpjax.sim.scene import SimState
+from wpjax.sim import scenes
 
 # Settings that may change when resuming; any other difference is an error.
 
@@ -129,20 +129,6 @@ def check_dataset(ds: Dataset, cfg: EncoderTrainConfig) -> None:
                 f"{ds.path}: objective.kind=state_distance needs the fields poses and qpos and "
                 f"metadata['scene'] (missing: {missing or ['metadata.scene']}); use a dataset "
                 "from wpjax.data.generate or objective.kind=time_contrastive")
-
-
-def scene_info(ds: Dataset):
-    """``(scene name, object names, pusher positions [N, 2] or None)`` of a dataset."""
-    meta = ds.metadata
-    name, objects = meta.get("scene", "unknown"), list(meta.get("object_names", []))
-    pusher = None
-    if ds.has("qpos") and name in ("push_t", "push_cubes", "push_chain"):
-        scene = make_scene(name, **meta.get("scene_config", {}))
-        qpos = np.asarray(ds["qpos"], np.float32)
-        state = SimState(qpos=jnp.asarray(qpos), qvel=jnp.zeros((len(qpos), scene.nv)))
-        pusher = np.asarray(jax.jit(jax.vmap(scene.pusher))(state))
-        objects = objects or list(scene.object_names)
-    return name, objects, pusher
 
 
 @functools.lru_cache(maxsize=2)

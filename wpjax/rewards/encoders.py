@@ -365,6 +365,27 @@ def yaw_periods(scene: str, n_bodies: int) -> tuple[float, ...]:
     return (p,) * n_bodies
 
 
+def scene_info(ds) -> tuple[str, list[str], Any]:
+    """``(scene name, object names, pusher positions float32 [N, 2] or None)`` of a
+    :class:`wpjax.data.Dataset`: the pusher is read off the recorded ``qpos`` of a wpjax scene
+    (None for another scene or a dataset without ``qpos``, e.g. an imported one)."""
+    import numpy as np
+
+    from wpjax.sim import make_scene
+    from wpjax.sim.scene import SimState
+
+    meta = ds.metadata
+    name, objects = meta.get("scene", "unknown"), list(meta.get("object_names", []))
+    pusher = None
+    if ds.has("qpos") and name in ("push_t", "push_cubes", "push_chain"):
+        scene = make_scene(name, **meta.get("scene_config", {}))
+        qpos = np.asarray(ds["qpos"], np.float32)
+        state = SimState(qpos=jnp.asarray(qpos), qvel=jnp.zeros((len(qpos), scene.nv)))
+        pusher = np.asarray(jax.jit(jax.vmap(scene.pusher))(state))
+        objects = objects or list(scene.object_names)
+    return name, objects, pusher
+
+
 __all__ = [
     "OBJECTIVES",
     "ConvEncoderNet",
@@ -379,6 +400,7 @@ __all__ = [
     "load_encoder",
     "pair_loss",
     "pixel_encoder",
+    "scene_info",
     "split_encoder",
     "state_distance",
     "yaw_periods",
