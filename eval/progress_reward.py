@@ -29,6 +29,7 @@ frame's (:func:`wpjax.rewards.encoders.state_distance`, default units 5 cm and 0
 a perfect distance-to-goal reward would score on the same chunks. Play chunks wander (objects
 are pushed away from where they end and back), so it is well below 1: a progress energy that
 beats it has learned the chunk's time course, not only how far the state is from the goal.
+
 Figure next to the JSON: ``figures/<stem>.png``, one panel per length, value vs time (s) for
 the first ``--plot-runs`` chunks (thin) and their mean (bold), as in the paper's figure.
 """
