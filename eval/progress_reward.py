@@ -21,14 +21,17 @@ chunk where the value is constant; mean, median, 10th percentile, min, fraction 
 mean value at the start and at the end; then ``what = "target"`` rows for the factors <= 1
 (within the training length): ``spearman_mean >= 0.9`` and ``meets_target``.
 
-A ground-truth reference next to each length, where the dataset records ``poses`` (a wpjax
-scene; absent, i.e. None, for an imported dataset): ``reference_object_spearman_mean`` /
-``_median`` rank time by the negative state distance of each frame's object poses to the goal
-frame's (:func:`wpjax.rewards.encoders.state_distance`, default units 5 cm and 0.5 rad), and
-``reference_state_spearman_*`` add the pusher (weight 0.25; None without ``qpos``). That is what
-a perfect distance-to-goal reward would score on the same chunks. Play chunks wander (objects
-are pushed away from where they end and back), so it is well below 1: a progress energy that
-beats it has learned the chunk's time course, not only how far the state is from the goal.
+Ground-truth references next to each length, where the dataset records ``poses`` (a wpjax
+scene; absent, i.e. None, for an imported dataset), from the recorded states and
+:func:`wpjax.rewards.encoders.state_distance` (default units 5 cm and 0.5 rad):
+``reference_object_spearman_mean`` / ``_median`` rank time by the negative distance of each
+frame's object poses to the goal frame's, i.e. what a perfect distance-to-goal reward would
+score on the same chunks; ``reference_object_two_sided_*`` by the distance to the start frame
+minus the distance to the goal frame, which also sees how far a frame has come;
+``reference_state_*`` and ``reference_state_two_sided_*`` add the pusher (weight 0.25; None
+without ``qpos``). Play chunks wander (objects are pushed away from where they end and back),
+so these are well below 1: they say how much of a chunk's time course the states themselves
+give away, and an energy that beats them has learned more than distances.
 
 Figure next to the JSON: ``figures/<stem>.png``, one panel per length, value vs time (s) for
 the first ``--plot-runs`` chunks (thin) and their mean (bold), as in the paper's figure.
@@ -54,6 +57,7 @@ from wpjax.rewards.encoders import ObjectiveConfig, scene_info, state_distance, 
 from wpjax.rewards.latent import spearman
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "progress_reward.json"
+REFERENCES = ("object", "state", "object_two_sided", "state_two_sided")
 TARGET = 0.9  # mean Spearman correlation within the training chunk length
 FRAMES_PER_CALL = 4096  # frames encoded per jitted call (chunks are grouped to about this)
 COLOURS = ("#d0402a", "#3060d0", "#2a9d50", "#9040c0", "#d08020", "#20a0b0", "#b03060",
@@ -95,9 +99,12 @@ def plot_values(path: Path, panels: list[tuple[str, np.ndarray, np.ndarray]]) ->
 
 def reference_spearman(poses: np.ndarray, pusher: np.ndarray | None, starts: np.ndarray, n: int,
                        periods) -> dict[str, np.ndarray | None]:  # fmt: skip
-    """Per chunk ``[N]``, the Spearman correlation of time with the negative ground-truth
-    distance of each frame to the chunk's last frame: ``"object"`` (object poses only) and
-    ``"state"`` (with the pusher; None when ``pusher`` is None).
+    """Per chunk ``[N]``, the Spearman correlation of time with ground-truth scores of each frame.
+
+    ``"object"``: the negative distance of the object poses to the chunk's last frame's;
+    ``"object_two_sided"``: the distance to the first frame's minus the distance to the last's
+    (a frame far from the start and near the goal is late). ``"state"`` and
+    ``"state_two_sided"`` add the pusher (None when ``pusher`` is None).
 
     Args:
         poses: recorded object poses ``[steps, n_bodies, 3]`` of the whole dataset.
@@ -109,14 +116,23 @@ def reference_spearman(poses: np.ndarray, pusher: np.ndarray | None, starts: np.
     units = ObjectiveConfig()
     idx = np.asarray(starts)[:, None] + np.arange(n)  # [N, n]
     p = np.asarray(poses, np.float32)[idx]  # [N, n, bodies, 3]
-    goal = p[:, -1:]
-    out = {"object": np.asarray(state_distance(p, goal, periods, units)), "state": None}
-    if pusher is not None:
-        q = np.asarray(pusher, np.float32)[idx]  # [N, n, 2]
-        out["state"] = np.asarray(state_distance(p, goal, periods, units, q, q[:, -1:]))
+    q = None if pusher is None else np.asarray(pusher, np.float32)[idx]  # [N, n, 2]
+
+    def dist(e: slice):  # [N, n] distance of every frame to the frame ``e`` selects
+        with_q = () if q is None else (q, q[:, e])
+        return {"object": np.asarray(state_distance(p, p[:, e], periods, units)),
+                "state": None if q is None else
+                np.asarray(state_distance(p, p[:, e], periods, units, *with_q))}  # fmt: skip
+
+    to_goal, from_start = dist(slice(-1, None)), dist(slice(0, 1))
+    scores = {}
+    for k in ("object", "state"):
+        ok = to_goal[k] is not None
+        scores[k] = -to_goal[k] if ok else None
+        scores[f"{k}_two_sided"] = from_start[k] - to_goal[k] if ok else None
     t = np.arange(n)
-    return {k: None if d is None else np.nan_to_num([spearman(-x, t) for x in d], nan=0.0)
-            for k, d in out.items()}  # fmt: skip
+    return {k: None if s is None else np.nan_to_num([spearman(x, t) for x in s], nan=0.0)
+            for k, s in scores.items()}  # fmt: skip
 
 
 def parse_args(argv):
@@ -200,7 +216,7 @@ def main(argv=None) -> int:
             "value_end_mean": float(values[:, -1].mean()),
         }  # fmt: skip
         ref = (reference_spearman(poses, pusher, starts, n, periods) if ds.has("poses")
-               else {"object": None, "state": None})  # fmt: skip
+               else dict.fromkeys(REFERENCES))  # fmt: skip
         for k, r in ref.items():
             row[f"reference_{k}_spearman_mean"] = None if r is None else float(r.mean())
             row[f"reference_{k}_spearman_median"] = None if r is None else float(np.median(r))

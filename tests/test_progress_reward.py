@@ -234,7 +234,9 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     assert [r["steps"] for r in rows] == [8, 16]
     assert all(r["chunks"] == 3 and -1 <= r["spearman_mean"] <= 1 for r in rows)
     assert all(-1 <= r["reference_object_spearman_mean"] <= 1 for r in rows)
+    assert all(-1 <= r["reference_object_two_sided_spearman_mean"] <= 1 for r in rows)
     assert all(r["reference_state_spearman_mean"] is None for r in rows)  # no qpos: no pusher
+    assert all(r["reference_state_two_sided_spearman_median"] is None for r in rows)
     targets = [r for r in doc["rows"] if r["what"] == "target"]
     assert [t["factor"] for t in targets] == [1.0]
     assert doc["episodes_from"] == "held_out" and set(doc["provenance"]) >= {"command", "jax"}
@@ -254,18 +256,35 @@ def test_reference_ranks_time_by_ground_truth_distance_to_the_goal():
     poses = np.concatenate([approach, back])[:, None]  # [2n, 1, 3]
     starts = np.array([0, n])
     ref = eval_script.reference_spearman(poses, None, starts, n, (2 * np.pi,))
-    assert ref["state"] is None
+    assert ref["state"] is None and ref["state_two_sided"] is None
     np.testing.assert_allclose(ref["object"][0], 1.0)
+    np.testing.assert_allclose(ref["object_two_sided"][0], 1.0)
     d = np.abs(back[:, 0] - back[-1, 0])  # the hand-computed distance to the goal
     assert ref["object"][1] == pytest.approx(spearman(-d, np.arange(n)))
     assert ref["object"][1] < 0.5
+    # out and back: start and goal coincide, so distance from the start minus distance to the
+    # goal is 0 everywhere, which ranks nothing
+    assert ref["object_two_sided"][1] == pytest.approx(0.0, abs=1e-6)
+    # an object that waits, then reaches the goal by a detour: on the way out its distance to
+    # the goal grows for a while; its distance from the start grows too, so the two-sided score
+    # keeps rising and ranks time perfectly
+    x = 0.1 * np.array([0, 0.01, 0.02, 0.3, 0.5, 0.7, 0.85, 0.95, 1.0])
+    y = 0.1 * np.array([0, 0, 0, 0.4, 0.7, 0.8, 0.6, 0.3, 0])
+    ref_d = eval_script.reference_spearman(np.stack([x, y, 0 * x], -1)[:, None], None,
+                                           np.array([0]), n, (2 * np.pi,))
+    t = np.arange(n)
+    dg = np.hypot(x - x[-1], y - y[-1])  # hand-computed distance to the goal
+    assert ref_d["object"][0] == pytest.approx(spearman(-dg, t)) == pytest.approx(0.95)
+    assert ref_d["object_two_sided"][0] == pytest.approx(1.0)
     # a pusher that goes far out and comes back while the object approaches lowers the state
     # reference below the object reference
     pusher = np.zeros((2 * n, 2), np.float32)
     pusher[:n, 1] = np.minimum(u, 1 - u)  # out to 50 cm and back to where it ends
     ref_p = eval_script.reference_spearman(poses, pusher, starts, n, (2 * np.pi,))
     np.testing.assert_allclose(ref_p["object"], ref["object"])
+    np.testing.assert_allclose(ref_p["object_two_sided"], ref["object_two_sided"])
     assert ref_p["state"][0] < ref["object"][0] - 0.05
+    assert ref_p["state_two_sided"] is not None
 
 
 def test_cli_errors_clearly_on_bad_input(data, tmp_path):
