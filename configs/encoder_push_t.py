@@ -7,11 +7,12 @@ run on one GPU.
     python eval/latent_reward.py --encoder runs/encoder_push_t/params \
         --out eval/results/latent_reward_push_t.json
 
-Objective ``time_contrastive`` (:mod:`wpjax.rewards.encoders`; self-supervised, no labels):
-InfoNCE between frames up to ``max_offset`` steps apart in one episode against the rest of the
-batch; half the pairs are object-masked by colour key, pixel noise 0.02.
-``objective.kind=state_distance`` trains on the recorded poses instead (privileged simulator
-labels; a comparison, not the default). CNN: 2×2 patchify → levels (32, 64, 128) at 32, 16, 8 px →
+Objective ``reconstruction`` (:mod:`wpjax.rewards.encoders`; self-supervised, no labels): the
+64-d embedding of a frame (pixel noise 0.02, half the pairs object-masked by colour key) is
+decoded by one affine map to the clean frame at 16×16, squared error; the decoder is dropped.
+``objective.kind=time_contrastive`` (InfoNCE between frames up to ``max_offset`` steps apart)
+and ``objective.kind=state_distance`` (privileged simulator labels; a comparison, not the
+default) are the alternatives. CNN: 2×2 patchify → levels (32, 64, 128) at 32, 16, 8 px →
 8×8×16 flattened → MLP 256 → 64-d embedding (0.76M parameters).
 
 Budget: ``train.max_minutes=5`` stops training, evaluates, checkpoints and exports the
@@ -31,8 +32,9 @@ from wpjax.train_loop import LoopConfig, OptimConfig
 CONFIG = EncoderTrainConfig(
     model=EncoderConfig(resolution=64, in_channels=3, patch=2, channels=(32, 64, 128),
                         blocks=(1, 1, 1), head_channels=16, hidden=256, embed_dim=64),
-    objective=ObjectiveConfig(kind="time_contrastive", pos_unit=0.05, yaw_unit=0.5,
-                              pusher_weight=0.25, mask_prob=0.5, noise_std=0.02),
+    objective=ObjectiveConfig(kind="reconstruction", pos_unit=0.05, yaw_unit=0.5,
+                              pusher_weight=0.25, mask_prob=0.5, noise_std=0.02,
+                              recon_resolution=16),
     data=PairDataConfig(resolution=64, held_out_fraction=0.1, split_seed=0, max_offset=100,
                         far_fraction=0.5, held_out_pairs=1024),
     optim=OptimConfig(lr=1e-3, weight_decay=1e-4, warmup_steps=200, schedule="cosine",

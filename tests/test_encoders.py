@@ -24,9 +24,11 @@ from wpjax.rewards.encoders import (
     EncoderConfig,
     ObjectiveConfig,
     conv_encoder,
+    downsample,
     load_encoder,
     pair_loss,
     pixel_encoder,
+    reconstruction_decoder,
     state_distance,
 )
 from wpjax.rewards.latent import LatentRewardConfig, latent_reward
@@ -144,11 +146,15 @@ def _fixed_batch(data_path, kind):
     return pairs.sample(np.random.default_rng(0), 16)
 
 
-@pytest.mark.parametrize("kind", ["state_distance", "time_contrastive"])
+@pytest.mark.parametrize("kind", ["state_distance", "time_contrastive", "reconstruction"])
 def test_training_steps_reduce_the_loss(data, kind):
     encode, params = conv_encoder(CFG, jax.random.key(0))
-    obj = ObjectiveConfig(kind=kind, mask_prob=0.5, noise_std=0.0)
-    loss_fn = pair_loss(encode, obj, (2 * math.pi,), (scenes.OBJECT_COLOURS["t"],))
+    obj = ObjectiveConfig(kind=kind, mask_prob=0.5, noise_std=0.0, recon_resolution=8)
+    decode = None
+    if kind == "reconstruction":
+        decode, dec = reconstruction_decoder(CFG, 8, jax.random.key(1))
+        params = {"encoder": params, "decoder": dec}
+    loss_fn = pair_loss(encode, obj, (2 * math.pi,), (scenes.OBJECT_COLOURS["t"],), decode)
     loss_jit = jax.jit(loss_fn)
     batch = _fixed_batch(data, kind)
     assert batch["frames"].shape == (16, 2, 16, 16, 3) and batch["poses"].shape == (16, 2, 1, 3)
@@ -165,6 +171,37 @@ def test_training_steps_reduce_the_loss(data, kind):
         p, o, _ = step(p, o, sharded, np.int32(i))
     last = float(loss_jit(p, batch, key))
     assert math.isfinite(first) and last < 0.7 * first
+
+
+def test_reconstruction_decoder_and_loss():
+    """The decoder is one affine map to a low-resolution image; the loss is the squared error
+    to the frame downsampled to that size, so a decoder that outputs exactly that scores 0."""
+    decode, dec = reconstruction_decoder(CFG, 4, jax.random.key(0))
+    z = jax.random.normal(jax.random.key(1), (5, CFG.embed_dim))
+    out = decode(dec, z)
+    assert out.shape == (5, 4, 4, 3)
+    # affine: the midpoint of two codes decodes to the midpoint of their images
+    mid = decode(dec, 0.5 * (z[:1] + z[1:2]))
+    np.testing.assert_allclose(mid, 0.5 * (out[:1] + out[1:2]), atol=1e-5)
+    frames = jax.random.randint(jax.random.key(2), (3, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    x = frames.reshape(6, 16, 16, 3)
+    target = downsample(x, 4)
+    assert target.shape == (6, 4, 4, 3)
+    np.testing.assert_allclose(target[0].mean(), (np.asarray(x[0]) / 255.0).mean(), atol=2e-2)
+    obj = ObjectiveConfig(kind="reconstruction", mask_prob=0.0, noise_std=0.0, recon_resolution=4)
+    encode, enc = conv_encoder(CFG, jax.random.key(3))
+    loss_fn = pair_loss(encode, obj, decode=lambda p, z: target)  # a perfect decoder
+    assert float(loss_fn({"encoder": enc, "decoder": None}, {"frames": frames},
+                         jax.random.key(0))) == pytest.approx(0.0, abs=1e-10)
+    loss_fn = pair_loss(encode, obj, decode=lambda p, z: target + 0.1)
+    assert float(loss_fn({"encoder": enc, "decoder": None}, {"frames": frames},
+                         jax.random.key(0))) == pytest.approx(0.01, rel=1e-4)
+    with pytest.raises(ValueError, match="needs decoder"):
+        pair_loss(encode, obj)
+    with pytest.raises(ValueError, match="takes no decoder"):
+        pair_loss(encode, ObjectiveConfig(kind="time_contrastive"), decode=decode)
+    with pytest.raises(ValueError, match="recon_resolution"):
+        ObjectiveConfig(kind="reconstruction", recon_resolution=0)
 
 
 def test_pairs_stay_inside_episodes(data):
@@ -201,6 +238,26 @@ def test_cli_trains_writes_and_resumes(data, tmp_path):
     with pytest.raises(C.ConfigError, match="objective.pusher_weight"):
         script.main(["--config", TINY, "--data", data, "--out", str(out),
                      "objective.pusher_weight=1"])
+
+
+def test_cli_reconstruction_exports_only_the_encoder(data, tmp_path):
+    """With ``objective.kind=reconstruction`` the decoder trains alongside the encoder and
+    resumes with it, and ``params/`` holds the encoder alone (a plain ``load_encoder``)."""
+    out = tmp_path / "recon"
+    args = ["--config", TINY, "--data", data, "--out", str(out)]
+    recon = ["objective.kind=reconstruction", "objective.recon_resolution=8"]
+    assert script.main([*args, *recon]) == 0
+    encode, params = load_encoder(out / "params")
+    frames = np.asarray(script.load_dataset(data, verify=False)["frames"][:3])
+    assert encode(params, frames).shape == (3, 8)
+    assert "decoder" not in str(jax.tree_util.tree_structure(params))
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any("held_out_spearman" in r for r in log)
+    assert script.main([*args, "--resume", *recon, "train.steps=6"]) == 0
+    assert json.loads((out / "params" / "config.json").read_text())["step"] == 6
+    _, params6 = load_encoder(out / "params")
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), params, params6)
+    assert max(jax.tree.leaves(moved)) > 0  # the resumed steps trained the encoder
 
 
 def test_cli_bad_input(data, tmp_path):

@@ -8,7 +8,9 @@ the config (:class:`wpjax.rewards.encoders.EncoderTrainConfig`; the objective an
 are described in :mod:`wpjax.rewards.encoders`). Whole episodes are split into train and
 held-out sets; training draws frame pairs from the training episodes (near: same episode, up to
 ``data.max_offset`` steps apart; far: any two frames). The ``state_distance`` objective needs
-the dataset's ``poses`` and ``qpos`` fields. The run directory ``--out`` receives::
+the dataset's ``poses`` and ``qpos`` fields; ``reconstruction`` treats both frames of a pair as
+examples of their own and trains its decoder alongside the encoder (in the checkpoints, not in
+``params/``). The run directory ``--out`` receives::
 
     config.json        the resolved config
     split.json         the dataset and its train / held-out episodes
@@ -47,6 +49,7 @@ from wpjax.rewards.encoders import (
     checkpoint_info,
     conv_encoder,
     pair_loss,
+    reconstruction_decoder,
     scene_info,
     state_distance,
     yaw_periods,
@@ -128,23 +131,30 @@ def check_dataset(ds: Dataset, cfg: EncoderTrainConfig) -> None:
             raise DatasetError(
                 f"{ds.path}: objective.kind=state_distance needs the fields poses and qpos and "
                 f"metadata['scene'] (missing: {missing or ['metadata.scene']}); use a dataset "
-                "from wpjax.data.generate or objective.kind=time_contrastive")
+                "from wpjax.data.generate, or objective.kind=reconstruction")
 
 
 @functools.lru_cache(maxsize=2)
 def build(cfg: EncoderTrainConfig, periods: tuple, colours: tuple, devices: tuple):
     """Encoder, fresh params, optimiser, mesh and jitted functions (cached)."""
     c = cfg.train
-    encode, params = conv_encoder(cfg.model, jax.random.key(c.seed, impl="unsafe_rbg"))
+    key = jax.random.key(c.seed, impl="unsafe_rbg")
+    encode, params = conv_encoder(cfg.model, key)
+    decode = None
+    if cfg.objective.kind == "reconstruction":  # the decoder trains alongside, is not exported
+        decode, dec_params = reconstruction_decoder(cfg.model, cfg.objective.recon_resolution,
+                                                    jax.random.fold_in(key, 1))  # fmt: skip
+        params = {"encoder": params, "decoder": dec_params}
     optimizer, schedule = tl.make_optimizer(cfg.optim, c.steps)
     mesh = tl.data_mesh(list(devices))
-    loss_fn = pair_loss(encode, cfg.objective, periods, colours)
+    loss_fn = pair_loss(encode, cfg.objective, periods, colours, decode)
     train_step = tl.make_train_step(loss_fn, optimizer, schedule, mesh, c.seed)
     eval_step = tl.make_eval_step(loss_fn, mesh)
     segment = colour_segmenter(colours) if colours else None
 
     @jax.jit
     def distances(params, frames):  # [B, 2, H, W, C] -> plain, masked [B]
+        params = encoder_params(params, cfg.objective)
         b = frames.shape[0]
         x = frames.reshape(2 * b, *frames.shape[2:])
         z = encode(params, x).reshape(b, 2, -1)
@@ -155,6 +165,12 @@ def build(cfg: EncoderTrainConfig, periods: tuple, colours: tuple, devices: tupl
         return plain, l2_distance(zm[:, 0], zm[:, 1])
 
     return params, optimizer, mesh, train_step, eval_step, distances
+
+
+def encoder_params(params, objective: ObjectiveConfig):
+    """The encoder's part of the trained parameters (all of them but a ``reconstruction``
+    objective's decoder)."""
+    return params["encoder"] if objective.kind == "reconstruction" else params
 
 
 def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, distances, mesh):
@@ -239,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     info = checkpoint_info(cfg.model, scene=scene, object_names=objects,
                            objective=config_lib.to_dict(cfg.objective), step=state.step,
                            run=portable_path(out), dataset=portable_path(ds.path))
-    save_params(out / "params", state.params, info, overwrite=True)
+    save_params(out / "params", encoder_params(state.params, cfg.objective), info, overwrite=True)
     last = [r for r in log.read() if "held_out_loss" in r]
     summary = ""
     if last:

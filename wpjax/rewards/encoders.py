@@ -16,8 +16,21 @@ stride-``patch`` conv → per level a stride-2 3x3 conv (from level 1) and resid
 offline and because a planner needs distances that *rank* states by how far they are from the
 goal, over the whole range from "anywhere on the board" to "almost there":
 
-- ``"time_contrastive"`` (the default, self-supervised): InfoNCE between frames a few steps
-  apart in the same episode against the rest of the batch (cosine similarity over
+- ``"reconstruction"`` (the default, self-supervised: no labels, so it trains on any play
+  dataset, an imported one included): a denoising auto-encoder. The embedding of a (noisy, half the time object-masked) frame goes through one
+  affine map (:func:`reconstruction_decoder`) to the clean frame downsampled to
+  ``recon_resolution`` (16 px), with a squared error. A linear decoder makes the embedding a
+  linear code of the blurred image, so distances between embeddings follow distances between
+  blurred images, which fall steadily as an object approaches its goal pose over the whole
+  board (the ``pixels16`` baseline of ``eval/latent_reward.py`` ranks such approaches at
+  Spearman ≈ 1, and so does a 16-component PCA of 16-px play frames); the encoder's
+  nonlinearity and the noise make it a learned, compact (64-d) and differentiable version of
+  that. The decoder is dropped after training. At 64 px on push-T, 35 CPU minutes (4,158 steps
+  at batch 32) gave a median Spearman of 0.9998 with the pose distance on the interpolated
+  approaches of ``eval/latent_reward.py``, where ``time_contrastive`` with the same budget
+  gave 0.74, below the untrained network's 0.91.
+- ``"time_contrastive"`` (self-supervised): InfoNCE between frames a few steps apart in the
+  same episode against the rest of the batch (cosine similarity over
   ``temperature``). It needs no labels, so it trains on any play dataset, an imported one with
   no simulator state included (issue 10). It also learns the pusher, which moves far more than
   the objects in play data; the masked variant of the reward removes it. On a 32-px CPU check
@@ -62,7 +75,7 @@ from wpjax.train_loop import LoopConfig, OptimConfig
 EncodeFn = Callable[[Any, jax.Array], jax.Array]
 """``encode(params, images [B, H, W, C]) -> [B, D]`` (images uint8, or float in [0, 1])."""
 
-OBJECTIVES = ("state_distance", "time_contrastive")
+OBJECTIVES = ("reconstruction", "state_distance", "time_contrastive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,22 +124,24 @@ class ObjectiveConfig:
     """The training objective (module docstring).
 
     Attributes:
-        kind: ``"state_distance"`` or ``"time_contrastive"``.
+        kind: ``"reconstruction"``, ``"state_distance"`` or ``"time_contrastive"``.
         pos_unit: metres per unit of state distance.
         yaw_unit: radians per unit of state distance.
         pusher_weight: weight ``w`` of the pusher's displacement (0: ignore the pusher).
         temperature: InfoNCE temperature (``time_contrastive``).
         mask_prob: probability that a pair is object-masked.
         noise_std: std of the pixel noise (images in [0, 1]).
+        recon_resolution: side of the low-resolution image ``reconstruction`` decodes.
     """
 
-    kind: str = "time_contrastive"
+    kind: str = "reconstruction"
     pos_unit: float = 0.05
     yaw_unit: float = 0.5
     pusher_weight: float = 0.25
     temperature: float = 0.1
     mask_prob: float = 0.5
     noise_std: float = 0.02
+    recon_resolution: int = 16
 
     def __post_init__(self) -> None:
         if self.kind not in OBJECTIVES:
@@ -135,6 +150,8 @@ class ObjectiveConfig:
             raise ValueError("pos_unit, yaw_unit and temperature must be > 0")
         if not 0.0 <= self.mask_prob <= 1.0 or self.noise_std < 0 or self.pusher_weight < 0:
             raise ValueError("mask_prob must be in [0, 1], noise_std and pusher_weight >= 0")
+        if self.recon_resolution < 1:
+            raise ValueError(f"recon_resolution must be >= 1, got {self.recon_resolution}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,17 +266,45 @@ def conv_encoder(config: EncoderConfig, key: jax.Array) -> tuple[EncodeFn, nnx.S
     return split_encoder(ConvEncoderNet(config, rngs=nnx.Rngs(params=key)))
 
 
+def downsample(images: jax.Array, size: int) -> jax.Array:
+    """Images ``[B, H, W, C]`` (uint8, or float in [0, 1]) resized with antialiasing (area-like
+    averaging) to float ``[B, size, size, C]``."""
+    x = images_to_float(images)
+    return jax.image.resize(x, (x.shape[0], size, size, x.shape[-1]), "linear", antialias=True)
+
+
 def pixel_encoder(size: int = 16) -> tuple[EncodeFn, dict]:
     """The raw-pixel baseline: images resized (antialiased) to ``size × size``, flattened;
     ``params`` is an empty dict."""
 
     def encode(params: Any, images: jax.Array) -> jax.Array:
         del params
-        x = images_to_float(images)
-        x = jax.image.resize(x, (x.shape[0], size, size, x.shape[-1]), "linear", antialias=True)
+        x = downsample(images, size)
         return x.reshape(x.shape[0], -1)
 
     return encode, {}
+
+
+DecodeFn = Callable[[Any, jax.Array], jax.Array]
+"""``decode(params, embeddings [B, D]) -> images [B, r, r, C]`` (float, about [0, 1])."""
+
+
+def reconstruction_decoder(config: EncoderConfig, size: int,
+                           key: jax.Array) -> tuple[DecodeFn, nnx.State]:  # fmt: skip
+    """The ``reconstruction`` objective's decoder as ``(decode, params)``: one affine map from
+    the embedding to a ``size × size`` image with the encoder's channels. Being linear, it
+    makes the embedding a linear code of the low-resolution image, so embedding distances
+    follow image distances (a linear auto-encoder is PCA); the encoder in front of it is what
+    is kept, the decoder is dropped after training."""
+    out = size * size * config.in_channels
+    graphdef, params = nnx.split(nnx.Linear(config.embed_dim, out, rngs=nnx.Rngs(params=key)),
+                                 nnx.Param)  # fmt: skip
+
+    def decode(params: nnx.State, z: jax.Array) -> jax.Array:
+        x = nnx.merge(graphdef, params)(z) + 0.5
+        return x.reshape(z.shape[0], size, size, config.in_channels)
+
+    return decode, params
 
 
 # --------------------------------------------------------------------------- objective
@@ -287,7 +332,7 @@ def state_distance(poses_a, poses_b, periods, config: ObjectiveConfig, pusher_a=
 
 
 def pair_loss(encode: EncodeFn, config: ObjectiveConfig, periods: Sequence[float] = (),
-              colours: Sequence[Sequence[float]] = ()):
+              colours: Sequence[Sequence[float]] = (), decode: DecodeFn | None = None):
     """``loss_fn(params, batch, key) -> scalar`` for :mod:`wpjax.train_loop`.
 
     Args:
@@ -295,12 +340,20 @@ def pair_loss(encode: EncodeFn, config: ObjectiveConfig, periods: Sequence[float
         config: the objective.
         periods: yaw period of each body (``state_distance``).
         colours: object colours for the masking augmentation (none: no masking).
+        decode: the decoder of :func:`reconstruction_decoder` (``reconstruction`` only; then
+            ``params`` is ``{"encoder": ..., "decoder": ...}``).
 
     The batch holds ``frames`` uint8 ``[B, 2, H, W, C]`` and, for ``state_distance``,
     ``poses`` ``[B, 2, n, 3]`` and ``pusher`` ``[B, 2, 2]``.
+
+    Raises:
+        ValueError: ``decode`` given for another objective or missing for ``reconstruction``.
     """
     segment = colour_segmenter(colours) if colours else None
     c = config
+    if (decode is not None) != (c.kind == "reconstruction"):
+        raise ValueError(f"pair_loss: objective {c.kind!r} "
+                         f"{'needs' if decode is None else 'takes no'} decoder")  # fmt: skip
 
     def loss_fn(params, batch: Mapping[str, jax.Array], key: jax.Array) -> jax.Array:
         frames = batch["frames"]
@@ -312,8 +365,13 @@ def pair_loss(encode: EncodeFn, config: ObjectiveConfig, periods: Sequence[float
             masked = jax.random.bernoulli(k_mask, c.mask_prob, (b,))
             sel = jnp.repeat(masked, 2)[:, None, None, None]
             x = jnp.where(sel, mask_frames(x, segment(x)), x)
+        clean = x
         if c.noise_std > 0:
             x = x + c.noise_std * jax.random.normal(k_noise, x.shape)
+        if c.kind == "reconstruction":  # denoising: the noisy frame in, its clean low-res out
+            z = encode(params["encoder"], x)
+            recon = decode(params["decoder"], z)
+            return jnp.mean(jnp.square(recon - downsample(clean, c.recon_resolution)))
         z = encode(params, x).reshape(b, 2, -1)
         if c.kind == "state_distance":
             poses, pusher = batch["poses"], batch["pusher"]
