@@ -75,3 +75,29 @@ def test_shipped_prior_loads_and_samples_chunks_within_the_limit():
     limit = prior.config.action_limit
     assert chunks.shape == (5, prior.chunk, 2)
     assert bool(jnp.all(jnp.abs(chunks) <= limit + 1e-6)) and bool(jnp.all(jnp.isfinite(chunks)))
+
+
+def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
+    """The shipped latent-reward encoder: provenance, shape, and on two interpolated approaches
+    of the T to its goal pose (rendered, pusher out of view) its distance to the goal image
+    ranks the steps left (the full measurement is ``eval/latent_reward.py``)."""
+    import numpy as np
+
+    from wpjax.rewards import load_encoder, spearman
+    from wpjax.sim import make_scene
+
+    path = ROOT / "encoder_push_t"
+    info = json.loads((path / "config.json").read_text())
+    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
+    assert info["objective"]["kind"] == "reconstruction"
+    encode, params = load_encoder(path)
+    scene = make_scene("push_t")
+    start = np.asarray(scene.goal) + np.array([[0.12, -0.08, 1.2]])
+    lam = np.linspace(0.0, 1.0, 8)[:, None, None]
+    poses = jnp.asarray(start + lam * (np.asarray(scene.goal) - start), jnp.float32)  # [8, 1, 3]
+    away = jnp.array([1.0, 1.0])
+    frames = jax.jit(jax.vmap(lambda p: scene.render(scene.state_from_poses(p, away))))(poses)
+    z = np.asarray(encode(params, frames))
+    assert z.shape == (8, 64) and np.all(np.isfinite(z))
+    d = np.linalg.norm(z - z[-1], axis=-1)
+    assert spearman(d, np.arange(8)[::-1]) > 0.95 and d[0] > 2 * d[-2]

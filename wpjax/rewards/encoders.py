@@ -17,9 +17,10 @@ offline and because a planner needs distances that *rank* states by how far they
 goal, over the whole range from "anywhere on the board" to "almost there":
 
 - ``"reconstruction"`` (the default, self-supervised: no labels, so it trains on any play
-  dataset, an imported one included): a denoising auto-encoder. The embedding of a (noisy, half the time object-masked) frame goes through one
-  affine map (:func:`reconstruction_decoder`) to the clean frame downsampled to
-  ``recon_resolution`` (16 px), with a squared error. A linear decoder makes the embedding a
+  dataset, an imported one included): a denoising auto-encoder. The embedding of a (noisy,
+  half the time object-masked) frame goes through one affine map
+  (:func:`reconstruction_decoder`) to the clean frame downsampled to ``recon_resolution``
+  (16 px), with a squared error. A linear decoder makes the embedding a
   linear code of the blurred image, so distances between embeddings follow distances between
   blurred images, which fall steadily as an object approaches its goal pose over the whole
   board (the ``pixels16`` baseline of ``eval/latent_reward.py`` ranks such approaches at
