@@ -78,7 +78,7 @@ def test_shipped_prior_loads_and_samples_chunks_within_the_limit():
 
 
 def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
-    """The shipped latent-reward encoder: provenance, shape, and on two interpolated approaches
+    """The shipped latent-reward encoder: provenance, shape, and on one interpolated approach
     of the T to its goal pose (rendered, pusher out of view) its distance to the goal image
     ranks the steps left (the full measurement is ``eval/latent_reward.py``)."""
     import numpy as np
