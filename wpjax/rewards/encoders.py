@@ -164,8 +164,8 @@ class PairDataConfig:
         held_out_fraction: fraction of whole episodes never trained on.
         split_seed: seed of the train / held-out episode split.
         max_offset: a near pair's frames are 1 to ``max_offset`` steps apart (log-uniform).
-        far_fraction: fraction of pairs drawn from anywhere (``state_distance`` only;
-            ``time_contrastive`` uses near pairs only).
+        far_fraction: fraction of pairs drawn from anywhere (``state_distance`` only; the
+            other objectives use near pairs only).
         held_out_pairs: fixed held-out pairs evaluated during training.
         verify: check the dataset's checksums when opening it.
     """
