@@ -51,11 +51,15 @@ from train.diffusion_policy import check_dataset, exported_params
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    schedule_steps,
+    start_state,
 )
 from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig
 from wpjax.baselines.diffusion_policy import (
@@ -63,8 +67,8 @@ from wpjax.baselines.diffusion_policy import (
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import CheckpointError, portable_path, save_params
-from wpjax.data import Dataset, DatasetError, load_dataset
+from wpjax.checkpoint import portable_path, save_params
+from wpjax.data import Dataset, load_dataset
 from wpjax.world_model import WorldModelState
 
 
@@ -156,21 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
     train_table = window_table(ds, train_eps, cfg)
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}"
-        )
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
-    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps, c.seed,
+    check_batch_size(c.batch_size)
+    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps(cfg), c.seed,
                  tuple(jax.local_devices()))  # fmt: skip
-    params = jax.tree.map(jnp.copy, prog.params)
-    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+                             resume)  # fmt: skip
 
     evaluate = None
     if held_out_eps.size:
@@ -193,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
             "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
     save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
-    last = next((r for r in reversed(log.read()) if "held_out_loss" in r), {})
+    last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f} (L1 {last['held_out_l1']:.4f}, KL "
             f"{last['held_out_kl']:.4f}), action error "
             f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
@@ -202,8 +196,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

@@ -47,11 +47,15 @@ from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
     check_action_dataset,
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    schedule_steps,
+    start_state,
 )
 from wpjax.baselines.diffusion_policy import (
     DiffusionPolicy,
@@ -61,7 +65,7 @@ from wpjax.baselines.diffusion_policy import (
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import CheckpointError, portable_path, save_params
+from wpjax.checkpoint import portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -164,21 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
     train_table = window_table(ds, train_eps, cfg, "training")
     c, n = cfg.train, cfg.model.net
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}"
-        )
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
-    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps, c.seed,
+    check_batch_size(c.batch_size)
+    prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps(cfg), c.seed,
                  tuple(jax.local_devices()))  # fmt: skip
-    params = jax.tree.map(jnp.copy, prog.params)
-    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+                             resume)  # fmt: skip
 
     evaluate = None
     if held_out_eps.size:
@@ -201,8 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
             "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
     save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
-    records = log.read()
-    last = next((r for r in reversed(records) if "held_out_loss" in r), {})
+    last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f}, action error "
             f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
     print(f"diffusion policy: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
@@ -210,8 +203,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

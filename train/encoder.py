@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import sys
 import time
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import numpy as np
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import CheckpointError, portable_path, save_params
+from wpjax.checkpoint import portable_path, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.rewards.encoders import (
     EncoderTrainConfig,
@@ -56,11 +55,14 @@ from wpjax.rewards.encoders import (
 )
 from wpjax.rewards.latent import colour_segmenter, l2_distance, mask_frames, spearman
 from wpjax.runs import (
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    start_state,
 )
 from wpjax.sim import scenes
 
@@ -211,10 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     cfg = load_train_config(args, EncoderTrainConfig)
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}")
+    check_batch_size(c.batch_size)
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)
     out = Path(args.out)
@@ -231,12 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     train_pairs = Pairs(ds, train_eps, cfg.data.max_offset, far, pusher, labels)
     params, optimizer, mesh, train_step, eval_step, distances = build(
         cfg, periods, colours, tuple(jax.local_devices()))
-    state = tl.init_state(jax.tree.map(jnp.copy, params), optimizer, mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    state, log = start_state(out, cfg, params, optimizer, mesh, checkpointer, resume)
     evaluate = None
     if held_out_eps.size:
         held = Pairs(ds, held_out_eps, cfg.data.max_offset, far, pusher, labels)
@@ -256,10 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                            objective=config_lib.to_dict(cfg.objective), step=state.step,
                            run=portable_path(out), dataset=portable_path(ds.path))
     save_params(out / "params", encoder_params(state.params, cfg.objective), info, overwrite=True)
-    last = [r for r in log.read() if "held_out_loss" in r]
     summary = ""
-    if last:
-        r = last[-1]
+    if r := last_record(log):
         summary = f", held-out loss {r['held_out_loss']:.4f}"
         if "held_out_spearman" in r:
             summary += (f", spearman {r['held_out_spearman']:.3f} "
@@ -271,8 +263,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

@@ -47,15 +47,19 @@ from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
     check_action_dataset,
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    schedule_steps,
+    start_state,
     windows,
 )
-from wpjax.checkpoint import CheckpointError, load_params, portable_path, save_params
-from wpjax.data import Dataset, DatasetError, load_dataset, sample_windows
+from wpjax.checkpoint import load_params, portable_path, save_params
+from wpjax.data import Dataset, load_dataset, sample_windows
 from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig
 from wpjax.world_model import WorldModelState
 
@@ -144,20 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     what = "training (context - 1 + model.net.chunk)"
     train_starts = windows(ds, window, train_eps, what)
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}"
-        )
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
-    prog = build(cfg.model, cfg.optim, schedule_steps, c.seed, tuple(jax.local_devices()))
-    params = jax.tree.map(jnp.copy, prog.params)
-    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    check_batch_size(c.batch_size)
+    prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()))
+    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+                             resume)  # fmt: skip
 
     evaluate = None
     if held_out_eps.size:
@@ -183,8 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         desc="prior", best=best,
     )  # fmt: skip
     checkpointer.close()
-    records = log.read()
-    last = next((r for r in reversed(records) if "held_out_loss" in r), {})
+    last = last_record(log)
     held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
     if best is not None and best.step is not None:
         save_params(out / "params_last", state.params, {**info, "step": state.step},
@@ -201,8 +194,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

@@ -40,20 +40,23 @@ if __package__ in (None, ""):  # run as a file: make the checkout's `train` pack
 
 import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    schedule_steps,
+    start_state,
     windows,
 )
-from wpjax.checkpoint import CheckpointError, portable_path
+from wpjax.checkpoint import portable_path
 from wpjax.data import (
     Dataset,
     DatasetError,
@@ -161,20 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     record_split(out, ds, cfg, resume)
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}"
-        )
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
-    prog = build(cfg.model, cfg.optim, schedule_steps, c.seed, tuple(jax.local_devices()))
-    params = jax.tree.map(jnp.copy, prog.params)
-    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    check_batch_size(c.batch_size)
+    prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()))
+    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+                             resume)  # fmt: skip
     evaluate = make_evaluator(prog, ds, held_starts, cfg) if held_starts is not None else None
     local_batch = c.batch_size // jax.process_count()
 
@@ -192,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     info = {"chunk": length, "dt": dt, "chunk_s": None if dt is None else length * float(dt),
             "step": state.step, "run": portable_path(out)}  # fmt: skip
     progress_lib.save(out / "params", prog.reward, state.params, info)
-    last = next((r for r in reversed(log.read()) if "held_out_loss" in r), {})
+    last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f}, Spearman "
             f"{last['held_out_spearman']:.3f}") if last else ""  # fmt: skip
     print(f"progress: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
@@ -200,8 +193,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

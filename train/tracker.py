@@ -27,12 +27,10 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
@@ -41,7 +39,17 @@ from wpjax import train_loop as tl
 from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.rewards.tracker import Tracker, TrackerTrainConfig, checkpoint_info, error_stats
 from wpjax.rewards.tracker_data import HELD_OUT_STREAM, synthetic_batch, synthetic_loss
-from wpjax.runs import check_resumable, load_train_config, open_checkpoints, parse_train_args
+from wpjax.runs import (
+    check_batch_size,
+    check_resumable,
+    cli,
+    last_record,
+    load_train_config,
+    open_checkpoints,
+    parse_train_args,
+    schedule_steps,
+    start_state,
+)
 
 
 @functools.lru_cache(maxsize=2)
@@ -91,26 +99,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     cfg = load_train_config(args, TrackerTrainConfig)
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}")
+    check_batch_size(c.batch_size)
     out = Path(args.out)
     checkpointer, resume = open_checkpoints(out, c.keep_checkpoints, args.resume)
 
     if resume and (out / "config.json").is_file():  # a clear message before shapes mismatch
         check_resumable(json.loads((out / "config.json").read_text()), cfg, out / "config.json")
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
     tracker, params, optimizer, mesh, train_step, eval_batch = build(
-        cfg.model, cfg.data, cfg.loss, cfg.optim, schedule_steps, c.seed,
+        cfg.model, cfg.data, cfg.loss, cfg.optim, schedule_steps(cfg), c.seed,
         tuple(jax.local_devices()))
-    state = tl.init_state(jax.tree.map(jnp.copy, params), optimizer, mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    out.mkdir(parents=True, exist_ok=True)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    state, log = start_state(out, cfg, params, optimizer, mesh, checkpointer, resume)
     local_batch = c.batch_size // jax.process_count()
 
     def next_batch(rng):
@@ -126,10 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     info = checkpoint_info(tracker, step=state.step, run=portable_path(out),
                            data=config_lib.to_dict(cfg.data))
     save_params(out / "params", state.params, info, overwrite=True)
-    last = [r for r in log.read() if "held_out_pos_err_cm_median" in r]
     summary = ""
-    if last:
-        r = last[-1]
+    if r := last_record(log, "held_out_pos_err_cm_median"):
         summary = (f", held-out median position error {r['held_out_pos_err_cm_median']} cm, "
                    f"yaw error {r['held_out_yaw_err_rad_median']} rad")
     minutes = (time.monotonic() - start_time) / 60
@@ -139,8 +135,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main, (config_lib.ConfigError, CheckpointError))

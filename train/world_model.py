@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -35,7 +34,7 @@ from PIL import Image
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import CheckpointError, portable_path, save_params
+from wpjax.checkpoint import portable_path, save_params
 from wpjax.data import (
     Dataset,
     DatasetError,
@@ -44,11 +43,15 @@ from wpjax.data import (
 )
 from wpjax.fileio import atomic_path
 from wpjax.runs import (
-    check_resumable,
+    check_batch_size,
+    cli,
+    last_record,
     load_train_config,
     open_checkpoints,
     parse_train_args,
     record_split,
+    schedule_steps,
+    start_state,
     windows,
 )
 from wpjax.world_model import WorldModel, WorldModelConfig, init_state
@@ -188,20 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     window = h + 1 + cfg.data.self_fed_steps
     train_starts = windows(ds, window, train_eps, "training (h + 1 + data.self_fed_steps)")
     c = cfg.train
-    if c.batch_size % jax.device_count():
-        raise config_lib.ConfigError(
-            f"train.batch_size={c.batch_size} must be a multiple of the number of devices, "
-            f"{jax.device_count()}"
-        )
-    schedule_steps = c.steps if cfg.optim.schedule == "cosine" else 0  # constant: not needed
-    prog = build(cfg.model, cfg.optim, schedule_steps, c.seed, tuple(jax.local_devices()))
-    params = jax.tree.map(jnp.copy, prog.params)
-    state = tl.init_state(params, prog.optimizer, prog.mesh, c.seed)
-    if resume:
-        state, saved = checkpointer.restore(state)
-        check_resumable(saved, cfg, checkpointer.directory)
-    config_lib.save_json(cfg, out / "config.json")
-    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    check_batch_size(c.batch_size)
+    prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()))
+    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+                             resume)  # fmt: skip
 
     evaluate = sample = None
     if held_out_eps.size:
@@ -225,15 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     checkpointer.close()
     info = {"model": config_lib.to_dict(cfg.model), "step": state.step, "run": portable_path(out)}
     save_params(out / "params", state.params, info, overwrite=True)
-    last = log.read()[-1] if log.read() else {}
-    held = f", held-out loss {last['held_out_loss']:.4f}" if "held_out_loss" in last else ""
+    last = last_record(log)
+    held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
     print(f"world model: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (config_lib.ConfigError, DatasetError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    cli(main)

@@ -1,7 +1,10 @@
 """Run directories of the ``train/`` entry points: the recorded episode split and resume checks.
 
 Every trainer writes ``config.json``, ``split.json`` (which episodes are held out) and
-checkpoints into its ``--out`` directory and resumes from it; these are the shared pieces.
+checkpoints into its ``--out`` directory and resumes from it; these are the shared pieces, and
+so are the steps of a trainer's ``main`` that do not depend on the model: the command line,
+the batch-size check, the initial (or restored) training state with its metrics log, the last
+held-out record, and the error handling of the ``__main__`` block.
 """
 
 from __future__ import annotations
@@ -9,13 +12,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-from collections.abc import Collection
+import sys
+from collections.abc import Callable, Collection
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from wpjax import config as config_lib
+from wpjax import train_loop as tl
 from wpjax.checkpoint import Checkpointer, CheckpointError
 from wpjax.data import Dataset, DatasetError, train_test_split_episodes, valid_window_starts
 from wpjax.fileio import atomic_path
@@ -194,3 +201,60 @@ def check_action_dataset(
     if peak > action_limit * (1 + 1e-5):
         raise DatasetError(f"{ds.path}: field 'actions' reaches {peak:.4g} m/s, beyond "
                            f"model.action_limit={action_limit}")  # fmt: skip
+
+
+def check_batch_size(batch_size: int) -> None:
+    """Raises ConfigError unless ``train.batch_size`` splits evenly over the devices."""
+    if batch_size % jax.device_count():
+        raise config_lib.ConfigError(
+            f"train.batch_size={batch_size} must be a multiple of the number of devices, "
+            f"{jax.device_count()}"
+        )
+
+
+def schedule_steps(cfg: Any) -> int:
+    """The learning-rate schedule's length: ``train.steps`` for a cosine schedule, else 0 (a
+    constant schedule needs none, and 0 keeps the jitted programs independent of the budget)."""
+    return cfg.train.steps if cfg.optim.schedule == "cosine" else 0
+
+
+def start_state(
+    out: Path, cfg: Any, params: Any, optimizer: Any, mesh: Any, checkpointer: Checkpointer,
+    resume: bool,
+) -> tuple[Any, tl.MetricsLog]:  # fmt: skip
+    """The training state to start from and the run's metrics log.
+
+    A fresh state from a copy of ``params`` (the train steps donate their inputs, and a cached
+    build's parameters must survive), replaced by the newest checkpoint when resuming (whose
+    saved config must agree with ``cfg`` outside :data:`RESUMABLE`); then ``out/config.json``
+    is written and ``out/metrics.jsonl`` opened (records of steps after the restored
+    checkpoint dropped).
+
+    Raises:
+        ConfigError: the checkpoint was made with a non-resumable difference in the config.
+        CheckpointError: the checkpoint cannot be restored.
+    """
+    state = tl.init_state(jax.tree.map(jnp.copy, params), optimizer, mesh, cfg.train.seed)
+    if resume:
+        state, saved = checkpointer.restore(state)
+        check_resumable(saved, cfg, checkpointer.directory)
+    out.mkdir(parents=True, exist_ok=True)
+    config_lib.save_json(cfg, out / "config.json")
+    log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
+    return state, log
+
+
+def last_record(log: tl.MetricsLog, key: str = "held_out_loss") -> dict:
+    """The newest record of ``log`` that has ``key`` (an evaluation's), or ``{}``."""
+    return next((r for r in reversed(log.read()) if key in r), {})
+
+
+def cli(main: Callable[[], int], errors: tuple[type[Exception], ...] = (
+        config_lib.ConfigError, DatasetError, CheckpointError)) -> NoReturn:  # fmt: skip
+    """Runs a trainer's ``main`` as a command: exit status 0, or 2 with ``error: <message>`` on
+    standard error for the expected errors (bad config, dataset or checkpoint)."""
+    try:
+        sys.exit(main())
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
