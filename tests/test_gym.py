@@ -1,5 +1,9 @@
 """The Gymnasium view of the scenes: Gymnasium's own checker, and agreement with the Scene."""
 
+import os
+import subprocess
+import sys
+import textwrap
 import warnings
 
 import jax
@@ -24,7 +28,7 @@ from wpjax.planning import (  # noqa: E402
     rollout,
     run_episode,
 )
-from wpjax.sim import make_scene  # noqa: E402
+from wpjax.sim import is_scene, make_scene  # noqa: E402
 
 RES = 16  # one compiled program per (scene, options), shared by every env and test below
 
@@ -73,6 +77,7 @@ def test_other_scenes_reset_and_render(env_id):
 def test_env_is_the_scene():
     env = SceneEnv("push_t", obs_type="pixels_state", resolution=RES)
     scene = make_scene("push_t", resolution=RES)
+    assert is_scene(scene) and is_scene(env.unwrapped.scene) and not is_scene(env)
     obs, _ = env.reset(seed=5)
     obs2, _ = env.reset(seed=5)
     np.testing.assert_array_equal(obs["pixels"], obs2["pixels"])  # seeded resets repeat
@@ -230,3 +235,32 @@ def test_collect_play_in_external_envs(tmp_path):
                         action_limit=0.2, dt=0.18, progress=False)
     frames = load_dataset(path)["frames"]
     assert frames.shape == (4, RES, RES, 3) and len(np.unique(frames.reshape(4, -1), axis=0)) > 1
+
+
+NO_MUJOCO = textwrap.dedent("""
+    import sys
+    sys.modules["mujoco"] = None  # every import of MuJoCo now fails
+    import wpjax.agent, wpjax.agent.tasks, wpjax.data.lerobot, wpjax.envs, wpjax.rewards
+    import wpjax.planning.oracle_settings, wpjax.segment
+    from wpjax.envs import External, collect_play
+    from wpjax.rewards import latent_reward, pixel_encoder
+    from wpjax.sim import is_scene
+    assert not is_scene(object())
+    assert "wpjax.sim.scene" not in sys.modules
+    try:
+        from wpjax.sim import make_scene
+    except ImportError as e:
+        assert "mujoco" in str(e), e
+    else:
+        raise AssertionError("the scene imported without MuJoCo")
+    print("ok")
+""")
+
+
+def test_the_external_environment_path_needs_no_mujoco():
+    """Another package's environment (gym-pusht, a robot's LeRobot data) needs no MuJoCo: the
+    agent, its budgets, the rewards, the external runner and the LeRobot converters import with
+    MuJoCo blocked; only the scene itself needs it."""
+    r = subprocess.run([sys.executable, "-c", NO_MUJOCO], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]

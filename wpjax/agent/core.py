@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -47,8 +47,11 @@ from wpjax.planning.cem import TrackingProblem
 from wpjax.planning.runner import Environment
 from wpjax.planning.tree import PlanningProblem
 from wpjax.prior import ActionPrior
-from wpjax.sim import Scene, SimState
+from wpjax.sim import is_scene
 from wpjax.world_model import WorldModel, WorldModelState, init_state
+
+if TYPE_CHECKING:  # the scene needs MuJoCo; the agent does not (external environments)
+    from wpjax.sim import SimState
 
 Array = jax.Array
 PyTree = Any
@@ -322,7 +325,7 @@ class Agent:
         """The environment state of ``sim`` (the world's state) seen through the history
         ``frames``/``actions`` (:meth:`initial_state`); ``frames[-1]`` must be
         ``world.render(sim)``."""
-        if isinstance(world, Scene):
+        if is_scene(world):
             cfg = world.config
             shape = (cfg.resolution, cfg.resolution, 3 * cfg.n_views)
             if tuple(jnp.shape(frames)[1:]) != shape:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +31,9 @@ from wpjax.planning.mcts import MCTSConfig, Plan, plan
 from wpjax.planning.runner import RunnerConfig
 from wpjax.planning.segments import SegmentedEpisode, hold_last, segmented_episode
 from wpjax.planning.tree import Array, rollout, take
-from wpjax.sim import Scene, SimState
+
+if TYPE_CHECKING:  # the scene needs MuJoCo; external episodes do not
+    from wpjax.sim import Scene, SimState
 
 
 @jax.tree_util.register_dataclass

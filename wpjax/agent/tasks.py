@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +25,10 @@ import numpy as np
 
 from wpjax.agent.core import ValueFn, state_value
 from wpjax.data import Dataset, train_test_split_episodes
-from wpjax.sim import Scene, SimState
 from wpjax.sim.geometry import object_sdf
+
+if TYPE_CHECKING:  # the task helpers take a scene; the budgets need no MuJoCo
+    from wpjax.sim import Scene, SimState
 
 Array = jax.Array
 
@@ -109,6 +111,8 @@ def held_out_starts(
     g = ds.episode_starts[episode] + step  # global index of each start
     frames = np.stack([ds["frames"][i - history + 1 : i + 1] for i in g])
     actions = np.stack([ds["actions"][i - history : i] for i in g]).astype(np.float32)
+    from wpjax.sim import SimState
+
     sim = SimState(qpos=np.asarray(ds["qpos"][g], np.float32),
                    qvel=np.asarray(ds["qvel"][g], np.float32))  # fmt: skip
     return StartSet(sim=sim, frames=frames, actions=actions, episode=episode, step=step, seed=seed)

@@ -35,7 +35,7 @@ shared by every environment of that config.
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -47,9 +47,10 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError(f"wpjax.envs needs gymnasium ({e}); pip install 'wpjax[gym]'") from e
 
-from wpjax.sim import make_scene
 from wpjax.sim.metrics import coverage, pose_errors
-from wpjax.sim.scene import Scene, SimState
+
+if TYPE_CHECKING:  # imported with the first environment: registering needs no MuJoCo
+    from wpjax.sim.scene import Scene, SimState
 
 SCENE_IDS = {"push_t": "wpjax/PushT-v0", "push_cubes": "wpjax/PushCubes-v0",
              "push_chain": "wpjax/PushChain-v0"}
@@ -62,6 +63,8 @@ def _programs(name: str, overrides: tuple) -> tuple[Scene, Any, Any, Any]:
     """The scene and its jitted ``reset(key)``, ``step(state, action)`` and ``observe(state)``,
     each returning ``(state, frame, state_vector, pos_err [n_bodies], yaw_err [n_bodies],
     coverage)``."""
+    from wpjax.sim import make_scene
+
     scene = make_scene(name, **dict(overrides))
 
     def observe(s: SimState):

@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +53,9 @@ from wpjax.planning.cem import TrackingProblem
 from wpjax.planning.runner import Environment
 from wpjax.planning.splines import interpolate
 from wpjax.planning.tree import Array, PlanningProblem, PyTree, rollout
-from wpjax.sim import Scene, SimState
+
+if TYPE_CHECKING:  # annotations only: the scene is passed in (settings import no MuJoCo)
+    from wpjax.sim import Scene, SimState
 
 
 @jax.tree_util.register_dataclass

@@ -40,14 +40,17 @@ import dataclasses
 import functools
 import itertools
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wpjax.sim import Scene, make_scene
 from wpjax.sim.geometry import object_sdf, shape_world_poses
 from wpjax.world_model import frames_to_float
+
+if TYPE_CHECKING:  # MuJoCo is needed to make training data, not to use a trained tracker
+    from wpjax.sim import Scene
 
 TRAIN_STREAM, HELD_OUT_STREAM, EVAL_STREAM = 0, 1, 2  # key streams (:func:`example_keys`)
 
@@ -95,6 +98,8 @@ def tracker_scene(name: str, resolution: int, n_views: int = 1) -> Scene:
             f"the pose tracker supports scenes {sorted(YAW_PERIODS)}, got {name!r} (a chain's "
             "links look alike end to end, so their poses cannot be read from an image)"
         )
+    from wpjax.sim import make_scene
+
     return make_scene(name, resolution=resolution, n_views=n_views)
 
 
