@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# The GPU steps the open issues wait for, run in order within one time budget.
+#
+#   bash scripts/gpu_jobs.sh OUT BUDGET_S STEP...
+#   WHEELS=.whl bash scripts/gpu_jobs.sh "$OUT" 585 bench data prior priorev
+#
+# Each step runs under its own time limit, cut to what is left of BUDGET_S seconds (a step
+# with under 30 s left is skipped and the script says so); its log is OUT/<step>.log, the
+# last lines of which are printed, and its results are written or copied to OUT. Outputs
+# that later steps need (data/, runs/) stay in the checkout, so a second call on the same
+# machine continues where the first stopped.
+#
+# WHEELS=DIR installs DIR/*.whl (no index, no dependencies) into a temporary site folder
+# first, for a machine without network access whose image lacks them: MuJoCo's pair for the
+# push-T steps, gym-pusht's (gym-pusht, pymunk, pygame, shapely, gymnasium, cffi; its cv2 from
+# the image) for the gym steps, which import no MuJoCo. COMMIT=<sha> records that commit in
+# the results' provenance when the checkout has no .git.
+#
+# Steps (the issue each one is for, and the command it runs):
+#   bench     4   eval/bench_planner.py with the oracle-plan rows (batch 20 and 100)
+#   data      3-7 push-T play data: 4 h at 64 px, seed 0 (skipped if data/push_t_play exists)
+#   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
+#                 as OUT/prior_run.tgz
+#   priorev   5   eval/prior_play.py on that run
+#   demos     5   100 push-T demonstrations, seed 200 (resumable) as OUT/push_t_demos.tgz
+#   gymdata   10  gym-pusht play data, 300 episodes at 64 px
+#   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
+#                 (configs/prior_push_t.py) on it
+#   gymeval   10  eval/pusht_external.py evaluate, 50 episodes from seed 1000
+set -u
+if [ $# -lt 3 ]; then sed -n 2,30p "$0"; exit 2; fi
+OUT=$1 TOTAL=$2; shift 2
+T0=$(date +%s)
+mkdir -p "$OUT"
+export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
+[ -n "${COMMIT:-}" ] && export WPJAX_GIT_COMMIT=$COMMIT
+if [ -n "${WHEELS:-}" ]; then
+  site=$(mktemp -d)
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target "$site" "$WHEELS"/*.whl > "$OUT/pip.log" 2>&1 || { tail "$OUT/pip.log"; exit 1; }
+  export PYTHONPATH=$site:$PWD${PYTHONPATH:+:$PYTHONPATH}
+else
+  export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+fi
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$OUT/gpu.txt"
+python3 -c "import jax; print(jax.__version__, jax.devices())" || exit 1
+
+left() { echo $((TOTAL - ($(date +%s) - T0))); }
+step() {  # name limit_s command...
+  local name=$1 limit=$2 l
+  shift 2
+  l=$(left)
+  ((limit > l - 10)) && limit=$((l - 10))
+  if ((limit < 30)); then echo "SKIP $name: $l s left"; return 1; fi
+  echo "=== $name: limit $limit s, $l s left, $(date +%T)"
+  timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
+  local rc=$?
+  echo "=== $name: exit $rc, $(date +%T)"
+  tail -n 25 "$OUT/$name.log"
+  return $rc
+}
+
+for s in "$@"; do
+  case $s in
+    bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
+             --oracle-repeats 1 --out "$OUT/bench_planner.json" ;;
+    data) [ -f data/push_t_play/meta.json ] || step data 300 python3 -m wpjax.data.generate \
+            --scene push_t --hours 4 --resolution 64 --seed 0 --out data/push_t_play ;;
+    prior) step prior 330 python3 train/prior.py --config configs/prior_push_t.py \
+             --data data/push_t_play --out runs/prior_push_t \
+           && tar czf "$OUT/prior_run.tgz" --exclude=checkpoints -C runs prior_push_t ;;
+    priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
+               --out "$OUT/prior_push_t.json" ;;
+    demos) step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
+             --out data/push_t_demos; tar czf "$OUT/push_t_demos.tgz" -C data push_t_demos ;;
+    gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
+               eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
+    gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
+                --data data/gym_pusht_play --out runs/wm_gym_pusht train.max_minutes=8 \
+              && step gymprior 330 python3 train/prior.py --config configs/prior_push_t.py \
+                --data data/gym_pusht_play --out runs/prior_gym_pusht ;;
+    gymeval) step gymeval 590 python3 eval/pusht_external.py evaluate \
+               --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
+               --episodes 50 --out "$OUT/gym_pusht.json" ;;
+    *) echo "unknown step $s (see: bash $0)"; exit 2 ;;
+  esac
+done
+ls -la "$OUT"
