@@ -86,6 +86,8 @@ def held_out_starts(
     Raises:
         ValueError: when the dataset lacks a field or holds too few eligible steps.
     """
+    from wpjax.sim import SimState  # the scene's state type (imports MuJoCo)
+
     for f in ("frames", "actions", "qpos", "qvel"):
         if not ds.has(f):
             raise ValueError(f"{ds.path}: the starts need field {f!r}, missing")
@@ -111,8 +113,6 @@ def held_out_starts(
     g = ds.episode_starts[episode] + step  # global index of each start
     frames = np.stack([ds["frames"][i - history + 1 : i + 1] for i in g])
     actions = np.stack([ds["actions"][i - history : i] for i in g]).astype(np.float32)
-    from wpjax.sim import SimState
-
     sim = SimState(qpos=np.asarray(ds["qpos"][g], np.float32),
                    qvel=np.asarray(ds["qvel"][g], np.float32))  # fmt: skip
     return StartSet(sim=sim, frames=frames, actions=actions, episode=episode, step=step, seed=seed)
