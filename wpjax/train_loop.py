@@ -39,9 +39,9 @@ from tqdm import tqdm
 
 from wpjax.checkpoint import Checkpointer, TrainState
 from wpjax.fileio import atomic_path
+from wpjax.parallel import BATCH_AXIS, data_mesh  # noqa: F401  (re-exported)
 from wpjax.world_model import WorldModelConfig
 
-BATCH_AXIS = "batch"
 LossFn = Callable[[Any, dict[str, jax.Array], jax.Array], jax.Array]
 
 
@@ -150,11 +150,6 @@ def make_optimizer(
     if config.grad_clip > 0:
         return optax.chain(optax.clip_by_global_norm(config.grad_clip), adamw), schedule
     return adamw, schedule
-
-
-def data_mesh(devices: list[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh (axis ``"batch"``) over ``devices`` (default: all local devices)."""
-    return Mesh(np.asarray(devices or jax.local_devices()), (BATCH_AXIS,))
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:

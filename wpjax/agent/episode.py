@@ -24,8 +24,10 @@ from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh
 
 from wpjax.agent.core import Agent, AgentFrame, AgentParams, EnvState
+from wpjax.parallel import split_batch
 from wpjax.planning.cem import CEMConfig
 from wpjax.planning.mcts import MCTSConfig, Plan, plan
 from wpjax.planning.runner import RunnerConfig
@@ -188,6 +190,7 @@ def agent_episode(
         "runner_config",
         "min_plan_return",
         "progress_fn",
+        "mesh",
     ),
 )
 def run_agent(
@@ -201,6 +204,7 @@ def run_agent(
     key: Array,
     min_plan_return: float | None = 0.0,
     progress_fn: Callable[[Array, Array], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> AgentEpisode:
     """Closed-loop episodes for a batch of starts (jitted, ``vmap``-ped over starts).
 
@@ -215,6 +219,9 @@ def run_agent(
         key: PRNG key, split ``B`` ways.
         min_plan_return: see :func:`agent_episode`.
         progress_fn: see :func:`agent_episode`.
+        mesh: split the batch over this mesh's devices
+            (:func:`wpjax.parallel.split_batch`: each device plans its own problems, with the
+            same keys as on one device); ``None``: one device.
 
     Returns:
         :class:`AgentEpisode` with a leading ``[B]`` axis.
@@ -222,17 +229,22 @@ def run_agent(
     if cem_config is not None:
         runner_config = dataclasses.replace(runner_config, cem=cem_config)
     b = starts.sim.qpos.shape[0]
-    one = functools.partial(
-        agent_episode,
-        agent,
-        scene,
-        params,
-        mcts_config=mcts_config,
-        runner_config=runner_config,
-        min_plan_return=min_plan_return,
-        progress_fn=progress_fn,
-    )
-    return jax.vmap(lambda s, k: one(s, key=k))(starts, jax.random.split(key, b))
+
+    def local(params, starts, keys):
+        one = functools.partial(
+            agent_episode,
+            agent,
+            scene,
+            params,
+            mcts_config=mcts_config,
+            runner_config=runner_config,
+            min_plan_return=min_plan_return,
+            progress_fn=progress_fn,
+        )
+        return jax.vmap(lambda s, k: one(s, key=k))(starts, keys)
+
+    keys = jax.random.split(key, b)
+    return split_batch(local, mesh, (False, True, True))(params, starts, keys)
 
 
 def external_episode(

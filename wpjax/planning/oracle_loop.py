@@ -12,7 +12,9 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh
 
+from wpjax.parallel import split_batch
 from wpjax.planning.cem import CEMConfig
 from wpjax.planning.mcts import MCTSConfig, Plan, plan
 from wpjax.planning.oracle import (
@@ -200,6 +202,7 @@ def oracle_episode(
         "runner_config",
         "config",
         "progress_fn",
+        "mesh",
     ),
 )
 def run_oracle(
@@ -211,6 +214,7 @@ def run_oracle(
     key: Array,
     config: OracleConfig = DEFAULT_CONFIG,
     progress_fn: Callable[[Array, Array], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> OracleEpisode:
     """Closed-loop MCTS + MPC on the true sim for a batch of starts (jitted, ``vmap``-ped).
 
@@ -224,6 +228,8 @@ def run_oracle(
         key: PRNG key, split ``B`` ways (one per start).
         config: oracle settings.
         progress_fn: see :func:`oracle_episode` (``segment`` and the segment's ``steps``).
+        mesh: split the batch over this mesh's devices (:func:`wpjax.parallel.split_batch`,
+            the same keys as on one device); ``None``: one device.
 
     Returns:
         :class:`OracleEpisode` with a leading ``[B]`` axis.
@@ -238,7 +244,12 @@ def run_oracle(
         config=config,
         progress_fn=progress_fn,
     )
-    return jax.vmap(lambda s, k: one(s, key=k))(start_states, jax.random.split(key, b))
+
+    def local(start_states, keys):
+        return jax.vmap(lambda s, k: one(s, key=k))(start_states, keys)
+
+    keys = jax.random.split(key, b)
+    return split_batch(local, mesh, (True, True))(start_states, keys)
 
 
 __all__ = ["OracleEpisode", "oracle_episode", "run_oracle"]
