@@ -14,6 +14,10 @@ the world model's history. Rows:
   world-model calls, measured by running the identical search with the world model's step
   replaced by a stand-in of the same shapes that does no work (it repeats the last frame):
   ``wall(stand-in) / wall(real)``. Target (issue 7): 100 plans in ≤ 5 minutes.
+- ``mcts_split``: the same batch of searches split over ``--devices`` N of the local devices
+  (:func:`wpjax.parallel.split_batch`: each device searches its own problems, no
+  communication), for each N > 1 given; ``problems_per_s``, ``speedup`` over the one-device
+  ``mcts`` row and ``scaling_efficiency`` = speedup / N (issue 9).
 - ``mpc``: one CEM-MPC control update (``--mpc-samples`` 16 candidates × ``--mpc-iterations``
   10 here, a 4-step window; the other budgets are the table's) in the world model, for one
   problem and for the batch. Target: ≤ 50 ms for one.
@@ -39,6 +43,7 @@ import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
 from wpjax.agent.plan import CKPT, warm_start  # noqa: E402
 from wpjax.agent.tasks import AGENT_BUDGETS, TINY_AGENT_BUDGETS, geometric_method  # noqa: E402
+from wpjax.parallel import data_mesh, split_batch  # noqa: E402
 from wpjax.planning import CEMConfig, plan, track  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     add_budget_flags,
@@ -64,6 +69,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 3, tiny 1)")
     p.add_argument("--tiny", action="store_true", help="CPU-check sizes")
+    p.add_argument("--devices", type=int, nargs="*", default=None,
+                   help="device counts for the split-batch rows (default: all local devices)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -72,6 +79,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if min(args.batch, args.repeats) < 1:
         p.error("--batch and --repeats must be >= 1")
     args.budgets = budgets_from_args(args, args.tiny, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
+    n_local = jax.local_device_count()
+    args.devices = sorted({n for n in (args.devices or [n_local]) if n > 1})
+    if any(n > n_local for n in args.devices):
+        p.error(f"--devices {args.devices}: only {n_local} local device(s)")
     return args
 
 
@@ -133,16 +144,17 @@ def main(argv: list[str] | None = None) -> int:
     sims, frames, actions = warm(keys)
     roots = jax.vmap(lambda f, a: agent.initial_state(params, f, a, scene.goal))(frames, actions)
 
-    def search_fn(a: ag.Agent):
+    def search_fn(a: ag.Agent, mesh=None):
         def one(root, key):
             return plan(a.planning_problem(params, root), mcts, key).length
-        return jax.jit(jax.vmap(one))
+        return jax.jit(split_batch(jax.vmap(one), mesh, (True, True)))
 
     rows = []
     pkeys = jax.random.split(jax.random.PRNGKey(1), b)
     c_full, t_full = timed(search_fn(agent), roots, pkeys, repeats=args.repeats)
     c_null, t_null = timed(search_fn(stand_in(agent)), roots, pkeys, repeats=args.repeats)
-    rows.append(dict(what="mcts", batch=b, wall_s=t_full, wall_s_per_problem=t_full / b,
+    rows.append(dict(what="mcts", batch=b, devices=1, wall_s=t_full,
+                     wall_s_per_problem=t_full / b, problems_per_s=b / t_full,
                      compile_s=c_full - t_full, stand_in_wall_s=t_null,
                      outside_world_model_frac=t_null / t_full,
                      expansions=mcts.num_expansions, children=mcts.num_children,
@@ -151,6 +163,14 @@ def main(argv: list[str] | None = None) -> int:
                      meets_target=bool(t_full / b * 100 <= 300.0)))  # fmt: skip
     print(f"  mcts: {t_full:.2f} s for {b} ({t_full / b:.3f} s each), outside the world model "
           f"{100 * t_null / t_full:.0f}%", flush=True)
+    for n in args.devices:
+        fn = search_fn(agent, data_mesh(jax.local_devices()[:n]))
+        c, t = timed(fn, roots, pkeys, repeats=args.repeats)
+        rows.append(dict(what="mcts_split", batch=b, devices=n, wall_s=t,
+                         wall_s_per_problem=t / b, problems_per_s=b / t, compile_s=c - t,
+                         speedup=t_full / t, scaling_efficiency=t_full / t / n))  # fmt: skip
+        print(f"  mcts on {n} devices: {t:.2f} s ({b / t:.2f} problems/s, "
+              f"{t_full / t:.2f}x one device)", flush=True)
 
     bu = args.budgets
     cem = CEMConfig(window=bu.mpc_window, num_knots=bu.mpc_knots, num_samples=bu.mpc_samples,

@@ -27,6 +27,8 @@
 #   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
 #                 (configs/prior_push_t.py) on it
 #   gymeval   10  eval/pusht_external.py evaluate, 50 episodes from seed 1000
+#   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
+#                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
 if [ $# -lt 3 ]; then sed -n 2,30p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
@@ -82,6 +84,11 @@ for s in "$@"; do
     gymeval) step gymeval 590 python3 eval/pusht_external.py evaluate \
                --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
                --episodes 50 --out "$OUT/gym_pusht.json" ;;
+    scaling) n=$(nvidia-smi -L | grep -c '^GPU '); d=$(for k in 1 2 4 8; do ((k <= n)) && echo $k; done)
+             step scaling 590 python3 eval/scaling_train.py --data data/push_t_play --devices $d \
+               --out "$OUT/scaling_train.json" \
+             && step planscale 590 python3 eval/bench_planning.py --devices $d \
+               --out "$OUT/bench_planning.json" ;;
     *) echo "unknown step $s (see: bash $0)"; exit 2 ;;
   esac
 done
