@@ -29,8 +29,9 @@ from wpjax.world_model import WorldModel, WorldModelConfig
 RES, H = 16, 2
 
 
-@pytest.fixture(scope="module")
-def setup():
+def tiny_problems():
+    """Tiny untrained agent, two push-T starts with the goal image, and tiny budgets (also
+    used by tests/test_parallel.py on several devices)."""
     scene = make_scene("push_t", resolution=RES)
     key = jax.random.key(0, impl="unsafe_rbg")
     k_wm, k_pr = jax.random.split(key)
@@ -72,10 +73,16 @@ def setup():
         cem=CEMConfig(window=4, num_samples=4, num_zero_mean=0, num_elites=2, num_iterations=1,
                       action_limit=float(scene.action_limit)),
     )  # fmt: skip
-    ep = run_agent(agent, scene, params, starts, mcts, None, runner, jax.random.PRNGKey(1),
-                   min_plan_return=None)  # fmt: skip
-    return dict(scene=scene, agent=agent, params=params, starts=starts, ep=jax.device_get(ep),
-                mcts=mcts, runner=runner, goal_img=goal_img)  # fmt: skip
+    return dict(scene=scene, agent=agent, params=params, starts=starts, mcts=mcts,
+                runner=runner, goal_img=goal_img)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def setup():
+    s = tiny_problems()
+    ep = run_agent(s["agent"], s["scene"], s["params"], s["starts"], s["mcts"], None,
+                   s["runner"], jax.random.PRNGKey(1), min_plan_return=None)  # fmt: skip
+    return dict(s, ep=jax.device_get(ep))
 
 
 def test_episode_shapes_and_budgets(setup):

@@ -124,6 +124,24 @@ print("ok")
 """
 
 
+AGENT = """
+import sys
+import jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_agent import tiny_problems
+from wpjax.agent import run_agent
+from wpjax.parallel import data_mesh
+s = tiny_problems()
+args = (s["agent"], s["scene"], s["params"], s["starts"], s["mcts"], None, s["runner"],
+        jax.random.PRNGKey(1))
+alone = run_agent(*args, min_plan_return=None)
+split = run_agent(*args, min_plan_return=None, mesh=data_mesh())
+for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(split), strict=True):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-5)
+print("ok")
+"""
+
+
 def run_on_virtual_devices(code: str, n: int = 4) -> None:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["XLA_FLAGS"] = (
@@ -146,3 +164,10 @@ def test_the_sim_oracle_split_over_devices_plans_as_on_one():
     """run_oracle (MCTS + CEM-MPC on MJX, 3 problems) with ``mesh`` over 4 virtual devices:
     every episode equals the one-device run."""
     run_on_virtual_devices(ORACLE)
+
+
+@pytest.mark.slow  # two compilations of the agent's episode: ~3 min on 2 CPU cores
+def test_the_agent_split_over_devices_plans_as_on_one():
+    """run_agent (world model + prior + latent reward, MCTS + CEM-MPC, 2 problems of
+    tests/test_agent.py) with ``mesh`` over 2 virtual devices: the episodes of one device."""
+    run_on_virtual_devices(AGENT, n=2)
