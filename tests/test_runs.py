@@ -97,5 +97,8 @@ def test_cli_passes_the_status_and_unexpected_errors_through():
 
     with pytest.raises(KeyError):
         runs.cli(broken)
+    def bad_data():
+        raise DatasetError("x")
+
     with pytest.raises(DatasetError):  # not in this command's list of expected errors
-        runs.cli(lambda: (_ for _ in ()).throw(DatasetError("x")), (config_lib.ConfigError,))
+        runs.cli(bad_data, (config_lib.ConfigError,))
