@@ -8,11 +8,13 @@ from pathlib import Path
 
 from wpjax.agent import tasks
 from wpjax.data import DatasetError, load_dataset
+from wpjax.parallel import add_devices_flag, planning_mesh
 from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args
 
 
 def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
-    """``--data --world-model --prior --encoder --tiny`` and the agent's budget flags."""
+    """``--data --world-model --prior --encoder --tiny --devices`` and the agent's budget
+    flags."""
     p.add_argument("--data", type=Path, required=True, help=f"{scene} play dataset")
     p.add_argument("--world-model", type=Path, required=True)
     p.add_argument("--prior", type=Path, required=True)
@@ -20,11 +22,13 @@ def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
     p.add_argument("--tiny", action="store_true",
                    help="CPU-check sizes; every plan is executed (an untrained model's plans "
                    "rarely have a positive predicted return)")  # fmt: skip
+    add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
 
 
 def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """Paths that must exist; sets ``args.budgets`` and ``args.min_plan_return``."""
+    """Paths that must exist; sets ``args.budgets``, ``args.min_plan_return`` and
+    ``args.mesh`` (the devices the batch is split over)."""
     for name in ("data", "world_model", "prior"):
         if not getattr(args, name).exists():
             p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
@@ -33,6 +37,10 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     args.min_plan_return = None if args.tiny else 0.0
+    try:
+        args.mesh = planning_mesh(args.devices)
+    except ValueError as e:
+        p.error(f"--devices: {e}")
 
 
 def load_models(args: argparse.Namespace):

@@ -60,6 +60,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+from wpjax.parallel import add_devices_flag, planning_mesh  # noqa: E402
 from wpjax.planning.oracle_loop import run_oracle  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     Progress,
@@ -92,8 +93,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="end an episode once the T is this close (and within 0.3 rad)",
     )
     p.add_argument("--out", default="eval/results/oracle_push_t.json")
+    add_devices_flag(p)
     add_budget_flags(p)
     args = p.parse_args(argv)
+    try:
+        args.mesh = planning_mesh(args.devices)
+    except ValueError as e:
+        p.error(f"--devices: {e}")
     if args.num_starts is None:
         args.num_starts = 2 if args.tiny else 20
     args.budgets = budgets_from_args(args, tiny=args.tiny)
@@ -158,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     plan_key = jax.random.PRNGKey(args.plan_seed)
     t0 = time.perf_counter()
     compiled = run_oracle.lower(
-        scene, starts, mcts, None, runner, plan_key, oracle, progress_fn=progress
+        scene, starts, mcts, None, runner, plan_key, oracle, progress_fn=progress, mesh=args.mesh
     ).compile()
     compile_s = time.perf_counter() - t0
     print(
@@ -181,7 +187,8 @@ def main(argv: list[str] | None = None) -> None:
         episode_steps=runner.max_steps,
         episode_s=runner.max_steps * scene.dt,
     )
-    wall = dict(compile_s=compile_s, wall_s=run_s, wall_s_per_problem=run_s / b)
+    devices = 1 if args.mesh is None else int(args.mesh.devices.size)
+    wall = dict(compile_s=compile_s, wall_s=run_s, wall_s_per_problem=run_s / b, devices=devices)
     rows, start_rows = [], []
     methods = {
         "mcts+mpc": (

@@ -193,7 +193,7 @@ def main(argv=None) -> int:
     ep_all, compile_s, wall = tasks.run_method(
         scene, wm, wm_params, prior, prior_params, method, starts.take(rows_run),
         g_poses[rows_run], goal_frames[rows_run], args.budgets, key,
-        min_plan_return=args.min_plan_return)  # fmt: skip
+        min_plan_return=args.min_plan_return, mesh=args.mesh)  # fmt: skip
     print(f"{len(rows_run)} runs ({num} problems + {len(mm)} again): compiled in "
           f"{compile_s:.1f} s, ran in {wall:.1f} s", flush=True)  # fmt: skip
     ep = jax.tree.map(lambda x: x[:num], ep_all)

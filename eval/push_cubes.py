@@ -125,7 +125,7 @@ def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cub
     method = reward_method(args, scene)
     ep, compile_s, wall = tasks.run_method(
         scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets,
-        key, min_plan_return=args.min_plan_return, goal_extra=select)  # fmt: skip
+        key, min_plan_return=args.min_plan_return, goal_extra=select, mesh=args.mesh)  # fmt: skip
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),

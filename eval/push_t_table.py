@@ -76,6 +76,7 @@ from wpjax.baselines import rollout as ro  # noqa: E402
 from wpjax.checkpoint import CheckpointError  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
 from wpjax.data import DatasetError, load_dataset  # noqa: E402
+from wpjax.parallel import add_devices_flag, planning_mesh  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     Progress,
     add_budget_flags,
@@ -128,8 +129,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="keep the other methods' results already in --out (fill the table "
                    "method by method)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
+    try:
+        args.mesh = planning_mesh(args.devices)
+    except ValueError as e:
+        p.error(f"--devices: {e}")
     if args.num_starts is None:
         args.num_starts = 2 if args.tiny else 100
     if args.runs is None:
@@ -341,7 +347,9 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         wall = sum(slice_wall.values())
         done = sum(min(batch, n - i * batch) for i in slice_wall)
         flat = {k: [x for _, v in stats[k] for x in v] for k in stats}
-        return dict(method=name, source=name, problems=n, batch=batch, settings_digest=digest,
+        devices = 1 if args.mesh is None else int(args.mesh.devices.size)
+        return dict(method=name, source=name, problems=n, batch=batch, devices=devices,
+                    settings_digest=digest,
                     complete=done == n, starts_done=done, compile_s=compile_s, wall_s=wall,
                     wall_s_per_problem=wall / max(done, 1),
                     slice_wall_s={str(i): w for i, w in sorted(slice_wall.items())},
@@ -364,7 +372,8 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         if compiled is None:
             t0 = time.perf_counter()
             compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, k,
-                                          progress_fn=progress).compile()  # fmt: skip
+                                          progress_fn=progress,
+                                          mesh=args.mesh).compile()  # fmt: skip
             compile_s = time.perf_counter() - t0
             print(f"  compiled in {compile_s:.1f} s", flush=True)
         progress.start(batch * runner.max_steps)

@@ -177,6 +177,7 @@ def test_interrupted_runs_resume_and_settings_are_checked(dataset, tmp_path):
     (["--num", "2", "--success-cm", "0", "--out", "x"], "--success-cm"),
     (["--num", "2", "--exec-steps", "5", "--out", "x"], "exceeds the MPC window"),
     (["--num", "2", "--resolution", "4", "--out", "x"], "--resolution must be >= 8"),
+    (["--num", "2", "--devices", "0", "--out", "x"], "--devices: devices=0: this host has"),
 ])  # fmt: skip
 def test_cli_errors_clearly(argv, message, capsys):
     with pytest.raises(SystemExit) as e:

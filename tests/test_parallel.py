@@ -97,6 +97,18 @@ except ValueError as e:
 else:
     raise AssertionError("a mesh without a batch axis was accepted")
 
+# the planning scripts' --devices: all local devices by default, None for one device
+from wpjax.parallel import planning_mesh
+assert planning_mesh().devices.size == 4 and planning_mesh(2).devices.size == 2
+assert planning_mesh(1) is None
+for bad in (0, 5):
+    try:
+        planning_mesh(bad)
+    except ValueError as e:
+        assert f"devices={bad}" in str(e) and "4 local cpu" in str(e), e
+    else:
+        raise AssertionError(f"planning_mesh({bad}) was accepted")
+
 print("ok")
 """
 
@@ -117,9 +129,12 @@ runner = RunnerConfig(max_steps=6, exec_steps=2, replan_threshold=0.05, max_repl
                                     num_iterations=1, action_limit=float(scene.action_limit)))
 key = jax.random.key(1)
 alone = oracle_loop.run_oracle(scene, starts, mcts, None, runner, key)
-split = oracle_loop.run_oracle(scene, starts, mcts, None, runner, key, mesh=data_mesh())
+calls = []  # the progress callback runs on every device (the padded copy's included)
+split = oracle_loop.run_oracle(scene, starts, mcts, None, runner, key, mesh=data_mesh(),
+                               progress_fn=lambda seg, n: calls.append(int(seg)))
 for a, s in zip(jax.tree.leaves(alone), jax.tree.leaves(split), strict=True):
     np.testing.assert_allclose(np.asarray(s), np.asarray(a), rtol=1e-5, atol=1e-6)
+assert calls.count(0) == 4, calls  # each device's first segment: 3 problems + 1 padded
 print("ok")
 """
 

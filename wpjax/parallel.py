@@ -28,6 +28,28 @@ def data_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     return Mesh(np.asarray(list(devices) if devices else jax.local_devices()), (BATCH_AXIS,))
 
 
+def planning_mesh(devices: int | None = None) -> Mesh | None:
+    """The mesh a batch of plans is split over: the first ``devices`` local devices (default:
+    all of them); ``None`` when that is one device, the unsplit path.
+
+    Raises:
+        ValueError: ``devices`` is below 1 or above the number of local devices.
+    """
+    local = jax.local_devices()
+    n = len(local) if devices is None else int(devices)
+    if not 1 <= n <= len(local):
+        raise ValueError(f"devices={devices}: this host has {len(local)} local "
+                         f"{local[0].platform} device(s)")  # fmt: skip
+    return None if n == 1 else data_mesh(local[:n])
+
+
+def add_devices_flag(parser) -> None:
+    """The ``--devices N`` option of the planning scripts (see :func:`planning_mesh`)."""
+    parser.add_argument("--devices", type=int, default=None,
+                        help="local devices the batch of problems is split over "
+                        "(default: all)")  # fmt: skip
+
+
 def _shard_map(fn: Callable, mesh: Mesh, in_specs: tuple, out_specs: Any) -> Callable:
     """``shard_map`` without its replication checks, across JAX versions."""
     if hasattr(jax, "shard_map"):  # jax >= 0.6
@@ -100,4 +122,11 @@ def split_batch(fn: Callable, mesh: Mesh | None, batched: Sequence[bool]) -> Cal
     return run
 
 
-__all__ = ["BATCH_AXIS", "data_mesh", "pad_batch", "split_batch"]
+__all__ = [
+    "BATCH_AXIS",
+    "add_devices_flag",
+    "data_mesh",
+    "pad_batch",
+    "planning_mesh",
+    "split_batch",
+]

@@ -217,7 +217,8 @@ changes in a 64-px frame); and CPU-check sizes."""
 def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
                method: RewardMethod, starts: StartSet, goal_poses, goal_frames, budgets,
                key: Array, min_plan_return: float | None = 0.0,
-               goal_extra: Any = None, verbose: bool = True) -> tuple[Any, float, float]:
+               goal_extra: Any = None, verbose: bool = True,
+               mesh: Any = None) -> tuple[Any, float, float]:
     """The agent with ``method``'s reward on a batch of problems, closed loop on ``scene``.
 
     Problem ``b`` starts at ``starts[b]`` and aims at ``goal_poses[b]`` (``[n_bodies, 3]``)
@@ -225,7 +226,8 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
     ``goal_extra`` (a pytree with leading ``[B]``, or ``None``) carries what else a problem's
     goal needs, e.g. which objects it is about; ``method.goal_fn`` gets ``goal_extra[b]``.
     ``verbose`` prints a line before compiling and before running: the batch is one jitted
-    computation, so nothing is reported while it runs (minutes on a CPU).
+    computation, so nothing is reported while it runs (minutes on a CPU). ``mesh`` splits the
+    batch over its devices (:func:`wpjax.parallel.planning_mesh`; ``None``: one device).
 
     Returns:
         ``(episode, compile_s, wall_s)``: the :class:`~wpjax.agent.AgentEpisode` on the host
@@ -257,10 +259,11 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
         jnp.asarray(starts.actions), goal_poses, jnp.asarray(goal_frames), extra)  # fmt: skip
     b = int(goal_poses.shape[0])
     if verbose:
-        print(f"agent: compiling for a batch of {b} problems", flush=True)
+        where = "" if mesh is None else f" split over {mesh.devices.size} devices"
+        print(f"agent: compiling for a batch of {b} problems{where}", flush=True)
     t0 = time.perf_counter()
     compiled = run_agent.lower(agent, scene, params, env, mcts, None, runner, key,
-                               min_plan_return=min_plan_return).compile()  # fmt: skip
+                               min_plan_return=min_plan_return, mesh=mesh).compile()  # fmt: skip
     compile_s = time.perf_counter() - t0
     if verbose:
         print(f"agent: compiled in {compile_s:.1f} s; running the {b} problems as one jitted "

@@ -71,11 +71,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 import wpjax  # noqa: F401  (XLA flags before JAX starts)
 from wpjax.baselines.rollout import EVAL_START_SEED
 from wpjax.data.writer import DatasetWriter
 from wpjax.fileio import atomic_path
+from wpjax.parallel import add_devices_flag, planning_mesh
 from wpjax.planning import MCTSConfig, RunnerConfig
 from wpjax.planning.oracle import OracleConfig
 from wpjax.planning.oracle_loop import run_oracle
@@ -135,14 +137,16 @@ RoundRunner = Callable[[Scene, SimState, jax.Array], Any]
 
 
 def oracle_runner(budgets: OracleBudgets, criterion: DemoCriterion,
-                  progress: Progress | None = None) -> RoundRunner:
-    """The round runner of the oracle demonstrator (``run_oracle`` with ``budgets``)."""
+                  progress: Progress | None = None, mesh: Mesh | None = None) -> RoundRunner:
+    """The round runner of the oracle demonstrator (``run_oracle`` with ``budgets``; a round's
+    starts split over ``mesh``'s devices, :func:`wpjax.parallel.planning_mesh`)."""
 
     def run(scene: Scene, starts: SimState, key: jax.Array):
         mcts, runner, oracle = demo_configs(budgets, float(scene.action_limit), criterion)
         if progress is not None:
             progress.start(int(starts.qpos.shape[0]) * runner.max_steps)
-        return run_oracle(scene, starts, mcts, None, runner, key, oracle, progress_fn=progress)
+        return run_oracle(scene, starts, mcts, None, runner, key, oracle, progress_fn=progress,
+                          mesh=mesh)  # fmt: skip
 
     return run
 
@@ -328,6 +332,7 @@ def make_demos(
     reset_fn: Callable[[jax.Array], SimState] | None = None,
     scene: Scene | None = None,
     verbose: bool = True,
+    mesh: Mesh | None = None,
 ) -> Path:
     """Run the demonstrator and write at most ``num`` successful episodes to ``out``.
 
@@ -348,6 +353,8 @@ def make_demos(
         reset_fn: start sampler ``key -> SimState`` (default ``scene.reset``).
         scene: the scene (default ``make_scene("push_t", resolution=resolution)``).
         verbose: print progress.
+        mesh: split each round over this mesh's devices (the default runner only; the same
+            episodes as on one device).
 
     Returns:
         The dataset path.
@@ -372,7 +379,7 @@ def make_demos(
         raise ValueError(f"the demonstrator's success criterion is push-T's, got {scene.name}")
     log = print if verbose else (lambda *a, **k: None)
     runner_name = "oracle" if runner is None else getattr(runner, "__qualname__", "custom")
-    runner = runner or oracle_runner(budgets, criterion, Progress() if verbose else None)
+    runner = runner or oracle_runner(budgets, criterion, Progress() if verbose else None, mesh)
     reset_fn = reset_fn or scene.reset
     work = Path(work_dir) if work_dir is not None else out.with_name(out.name + ".work")
     settings = dict(seed=seed, max_starts=max_starts, round_size=round_size, plan_seed=plan_seed,
@@ -489,8 +496,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--work-dir", default=None, help="finished rounds (default <out>.work)")
     p.add_argument("--keep-work", action="store_true", help="keep --work-dir after writing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    add_devices_flag(p)
     add_budget_flags(p)
     args = p.parse_args(argv)
+    try:
+        args.mesh = planning_mesh(args.devices)
+    except ValueError as e:
+        p.error(f"--devices: {e}")
     if args.num < 1:
         p.error(f"--num must be >= 1, got {args.num}")
     if args.seed in RESERVED_SEEDS:
@@ -525,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
                    round_size=args.round_size, max_starts=args.max_starts,
                    plan_seed=args.plan_seed, budgets=args.budgets, criterion=args.criterion,
                    work_dir=args.work_dir, keep_work=args.keep_work,
-                   overwrite=args.overwrite)  # fmt: skip
+                   overwrite=args.overwrite, mesh=args.mesh)  # fmt: skip
     except (ValueError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
