@@ -175,3 +175,27 @@ def test_mcts_as_the_planner_inside_the_loop():
     np.testing.assert_allclose(
         _replay([0.0, -0.35], ep.actions[:n]), ep.observations[:n], atol=1e-6
     )
+
+
+def test_segment_progress_reports_each_active_problem_once_per_segment():
+    """Under vmap, a problem that has finished gets no more progress callbacks: the reports
+    are exactly the executed segments (the pushed problem needs two, the other one)."""
+    from wpjax.planning.segments import segmented_episode
+
+    spec = jax.eval_shape(line_plan, jax.random.key(0), START["x"])
+    calls = []
+
+    def one(kick, key):
+        def stop(obs, valid):  # end the episode once the goal is reached
+            return jnp.any(valid & (jnp.linalg.norm(obs - GOAL, axis=-1) < 0.02))
+
+        return segmented_episode(env(kick), TRACKER, line_plan, spec, START, CONFIG, key, None,
+                                 stop, lambda seg, n: calls.append((int(seg), int(n))))  # fmt: skip
+
+    keys = jax.random.split(jax.random.key(0), 2)
+    ep = jax.device_get(jax.jit(jax.vmap(one))(jnp.array([0.0, 0.3]), keys))
+    jax.effects_barrier()
+    assert ep.num_plans.tolist() == [1, 2]
+    want = [(s, int(ep.plan_steps[b, s])) for b in range(2) for s in range(ep.num_plans[b])]
+    assert sorted(calls) == sorted(want)
+    assert sum(n for _, n in calls) == int(ep.num_steps.sum())

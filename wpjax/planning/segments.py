@@ -97,6 +97,16 @@ def _stack(tree: PyTree, n: int) -> PyTree:
     return jax.tree.map(lambda x: jnp.zeros((n, *jnp.shape(x)), jnp.asarray(x).dtype), tree)
 
 
+def _report_if(progress_fn: Callable[[Array, Array], None]) -> Callable:
+    """``progress_fn`` called only for an active problem (the host side of the callback)."""
+
+    def report(seg, steps, active) -> None:
+        if bool(active):
+            progress_fn(seg, steps)
+
+    return report
+
+
 def segmented_episode(
     env: Environment,
     tracker: TrackingProblem,
@@ -137,7 +147,8 @@ def segmented_episode(
         accept_fn: whether to execute a plan (``None``: always).
         stop_fn: early stop on a segment's observations (``None``: never).
         progress_fn: host callback ``progress_fn(segment, steps)`` after each segment
-            (``jax.debug.callback``; under ``vmap`` once per problem).
+            (``jax.debug.callback``; under ``vmap`` once per problem and segment, not for the
+            problems that have already finished).
 
     Returns:
         The :class:`SegmentedEpisode`.
@@ -186,7 +197,9 @@ def segmented_episode(
             stopped = stopped | stop_fn(ep.observations, ok)
         seg = c["seg"]
         if progress_fn is not None:
-            jax.debug.callback(progress_fn, seg, n)
+            # Under vmap the loop runs its body for every problem until all are done; the
+            # callback is skipped for problems whose episode has already ended.
+            jax.debug.callback(_report_if(progress_fn), seg, n, cond(c))
         return dict(
             state=ep.final_state,
             steps=c["steps"] + n,
