@@ -23,6 +23,10 @@
 #                 as OUT/prior_run.tgz
 #   priorev   5   eval/prior_play.py on that run
 #   demos     5   100 push-T demonstrations, seed 200 (resumable) as OUT/push_t_demos.tgz
+#   progdemos 6   the progress reward on the demonstrations (configs/progress_push_t_demos.py):
+#                 data/push_t_demos (written from data/push_t_demos.work's rounds when it is
+#                 missing: DEMOS=64 takes the first 64), training, eval/progress_reward.py at
+#                 0.5x and 1x; the run (without its checkpoints) as OUT/progress_demos_run.tgz
 #   gymdata   10  gym-pusht play data, 300 episodes at 64 px
 #   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
 #                 (configs/prior_push_t.py) on it
@@ -75,6 +79,13 @@ for s in "$@"; do
                --out "$OUT/prior_push_t.json" ;;
     demos) step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
              --out data/push_t_demos; tar czf "$OUT/push_t_demos.tgz" -C data push_t_demos ;;
+    progdemos) { [ -f data/push_t_demos/meta.json ] || step demoset 150 python3 -m wpjax.baselines.demos \
+                   --num "${DEMOS:-100}" --max-starts 400 --seed 200 --out data/push_t_demos; } \
+               && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
+                    --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
+               && step progdemosev 150 python3 eval/progress_reward.py --factors 0.5,1 \
+                    --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
+               tar czf "$OUT/progress_demos_run.tgz" --exclude=checkpoints -C runs progress_push_t_demos ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
