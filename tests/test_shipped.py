@@ -24,9 +24,17 @@ def _no_absolute_paths(obj) -> None:
         assert not obj.startswith("/"), f"absolute path in a shipped file: {obj}"
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in ROOT.iterdir() if p.is_dir()))
+@pytest.mark.parametrize(
+    "name", sorted(str(p.relative_to(ROOT)) for p in ROOT.glob("*/*.json") if p.name != "_METADATA")
+)
 def test_shipped_configs_name_no_machine_paths(name):
-    _no_absolute_paths(json.loads((ROOT / name / "config.json").read_text()))
+    _no_absolute_paths(json.loads((ROOT / name).read_text()))
+
+
+def test_every_shipped_model_says_how_it_was_made():
+    for d in ROOT.iterdir():
+        if d.is_dir() and not d.name.endswith(".work"):
+            assert (d / "config.json").is_file(), f"{d.name}: no config.json"
 
 
 RESULTS = ROOT.parent / "eval" / "results"
@@ -101,3 +109,37 @@ def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
     assert z.shape == (8, 64) and np.all(np.isfinite(z))
     d = np.linalg.norm(z - z[-1], axis=-1)
     assert spearman(d, np.arange(8)[::-1]) > 0.95 and d[0] > 2 * d[-2]
+
+
+def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
+    tmp_path,
+):
+    """``checkpoints/push_t_demos_seed200.work``: the first round (64 starts) of the README's
+    demonstrator command, made on a GPU. Its settings are the defaults of ``--num 100 --seed
+    200``, so it resumes that command (no planning here: the round is loaded). Each episode
+    starts at ``scene.reset`` of its documented key and meets the success criterion at its
+    success step on the recorded poses."""
+    import shutil
+
+    import numpy as np
+
+    from wpjax.baselines.demos import DemoCriterion, make_demos
+    from wpjax.data import load_dataset
+    from wpjax.sim import make_scene
+    from wpjax.sim.metrics import pose_errors
+
+    work = tmp_path / "work"
+    shutil.copytree(ROOT / "push_t_demos_seed200.work", work)
+    out = make_demos(tmp_path / "demos", 3, 200, max_starts=400, work_dir=work, verbose=False)
+    ds = load_dataset(out)
+    meta = ds.meta["metadata"]
+    assert meta["seed"] == 200 and meta["starts_tried"] == 64 and meta["success_rate"] == 1.0
+    scene = make_scene("push_t")
+    keys = jax.random.split(jax.random.PRNGKey(200), 400)
+    crit, goal = DemoCriterion(), scene.goal[0]
+    for i, rec in enumerate(meta["episodes"]):
+        ep = ds.episode(i)
+        start = scene.reset(keys[rec["start_index"]])
+        np.testing.assert_allclose(ep["qpos"][0], np.asarray(start.qpos), atol=1e-6)
+        pos, yaw = pose_errors(jnp.asarray(ep["poses"][rec["success_step"]][0]), goal)
+        assert float(pos) <= crit.pos_m and float(yaw) <= crit.yaw_rad
