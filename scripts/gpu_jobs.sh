@@ -22,11 +22,15 @@
 #   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
 #                 as OUT/prior_run.tgz
 #   priorev   5   eval/prior_play.py on that run
-#   demos     5   100 push-T demonstrations, seed 200 (resumable) as OUT/push_t_demos.tgz
+#   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
+#                 checkpoints/push_t_demos_seed200.work; every round's states and actions
+#                 (not the frames, which exceed what comes back; the command rewrites them
+#                 from the rounds in seconds) as OUT/push_t_demos_work.tgz
 #   progdemos 6   the progress reward on the demonstrations (configs/progress_push_t_demos.py):
-#                 data/push_t_demos (written from data/push_t_demos.work's rounds when it is
-#                 missing: DEMOS=64 takes the first 64), training, eval/progress_reward.py at
-#                 0.5x and 1x; the run (without its checkpoints) as OUT/progress_demos_run.tgz
+#                 data/push_t_demos (when missing, written from the kept rounds: DEMOS=64
+#                 takes the 64 of the first round without planning), training,
+#                 eval/progress_reward.py at 0.5x and 1x; the run (without its checkpoints)
+#                 as OUT/progress_demos_run.tgz
 #   gymdata   10  gym-pusht play data, 300 episodes at 64 px
 #   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
 #                 (configs/prior_push_t.py) on it
@@ -34,7 +38,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,30p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,39p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -66,6 +70,12 @@ step() {  # name limit_s command...
   return $rc
 }
 
+# the demonstrator's finished rounds shipped in the repository, to resume after (once)
+seed_rounds() {
+  [ -e data/push_t_demos.work ] || [ -f data/push_t_demos/meta.json ] || {
+    mkdir -p data && cp -r checkpoints/push_t_demos_seed200.work data/push_t_demos.work; }
+}
+
 for s in "$@"; do
   case $s in
     bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
@@ -77,15 +87,18 @@ for s in "$@"; do
            && tar czf "$OUT/prior_run.tgz" --exclude=checkpoints -C runs prior_push_t ;;
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;
-    demos) step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
-             --out data/push_t_demos; tar czf "$OUT/push_t_demos.tgz" -C data push_t_demos ;;
-    progdemos) { [ -f data/push_t_demos/meta.json ] || step demoset 150 python3 -m wpjax.baselines.demos \
-                   --num "${DEMOS:-100}" --max-starts 400 --seed 200 --out data/push_t_demos; } \
+    demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
+             --out data/push_t_demos --keep-work
+           tar czf "$OUT/push_t_demos_work.tgz" -C data push_t_demos.work ;;
+    progdemos) { [ -f data/push_t_demos/meta.json ] \
+                 || { seed_rounds; step demoset 150 python3 -m wpjax.baselines.demos \
+                      --num "${DEMOS:-100}" --max-starts 400 --seed 200 --out data/push_t_demos; }; } \
                && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
                     --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
                && step progdemosev 150 python3 eval/progress_reward.py --factors 0.5,1 \
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
-               tar czf "$OUT/progress_demos_run.tgz" --exclude=checkpoints -C runs progress_push_t_demos ;;
+               tar czf "$OUT/progress_demos_run.tgz" --exclude=checkpoints \
+                 -C runs progress_push_t_demos ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
