@@ -8,7 +8,7 @@ from pathlib import Path
 
 from wpjax.agent import tasks
 from wpjax.data import DatasetError, load_dataset
-from wpjax.parallel import add_devices_flag, planning_mesh
+from wpjax.parallel import add_devices_flag, mesh_from_args
 from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args
 
 
@@ -37,10 +37,7 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     args.min_plan_return = None if args.tiny else 0.0
-    try:
-        args.mesh = planning_mesh(args.devices)
-    except ValueError as e:
-        p.error(f"--devices: {e}")
+    args.mesh = mesh_from_args(p, args)
 
 
 def load_models(args: argparse.Namespace):

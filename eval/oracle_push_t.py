@@ -60,7 +60,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
-from wpjax.parallel import add_devices_flag, planning_mesh  # noqa: E402
+from wpjax.parallel import add_devices_flag, mesh_from_args  # noqa: E402
 from wpjax.planning.oracle_loop import run_oracle  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     Progress,
@@ -96,10 +96,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_devices_flag(p)
     add_budget_flags(p)
     args = p.parse_args(argv)
-    try:
-        args.mesh = planning_mesh(args.devices)
-    except ValueError as e:
-        p.error(f"--devices: {e}")
+    args.mesh = mesh_from_args(p, args)
     if args.num_starts is None:
         args.num_starts = 2 if args.tiny else 20
     args.budgets = budgets_from_args(args, tiny=args.tiny)

@@ -76,7 +76,7 @@ from wpjax.baselines import rollout as ro  # noqa: E402
 from wpjax.checkpoint import CheckpointError  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
 from wpjax.data import DatasetError, load_dataset  # noqa: E402
-from wpjax.parallel import add_devices_flag, planning_mesh  # noqa: E402
+from wpjax.parallel import add_devices_flag, mesh_from_args  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     Progress,
     add_budget_flags,
@@ -132,10 +132,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
-    try:
-        args.mesh = planning_mesh(args.devices)
-    except ValueError as e:
-        p.error(f"--devices: {e}")
+    args.mesh = mesh_from_args(p, args)
     if args.num_starts is None:
         args.num_starts = 2 if args.tiny else 100
     if args.runs is None:

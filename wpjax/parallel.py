@@ -50,6 +50,15 @@ def add_devices_flag(parser) -> None:
                         "(default: all)")  # fmt: skip
 
 
+def mesh_from_args(parser, args) -> Mesh | None:
+    """:func:`planning_mesh` of ``args.devices`` (the :func:`add_devices_flag` option); a bad
+    count exits through ``parser.error`` with the reason (status 2)."""
+    try:
+        return planning_mesh(args.devices)
+    except ValueError as e:
+        parser.error(f"--devices: {e}")
+
+
 def _shard_map(fn: Callable, mesh: Mesh, in_specs: tuple, out_specs: Any) -> Callable:
     """``shard_map`` without its replication checks, across JAX versions."""
     if hasattr(jax, "shard_map"):  # jax >= 0.6

@@ -77,7 +77,7 @@ import wpjax  # noqa: F401  (XLA flags before JAX starts)
 from wpjax.baselines.rollout import EVAL_START_SEED
 from wpjax.data.writer import DatasetWriter
 from wpjax.fileio import atomic_path
-from wpjax.parallel import add_devices_flag, planning_mesh
+from wpjax.parallel import add_devices_flag, mesh_from_args
 from wpjax.planning import MCTSConfig, RunnerConfig
 from wpjax.planning.oracle import OracleConfig
 from wpjax.planning.oracle_loop import run_oracle
@@ -499,10 +499,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_devices_flag(p)
     add_budget_flags(p)
     args = p.parse_args(argv)
-    try:
-        args.mesh = planning_mesh(args.devices)
-    except ValueError as e:
-        p.error(f"--devices: {e}")
+    args.mesh = mesh_from_args(p, args)
     if args.num < 1:
         p.error(f"--num must be >= 1, got {args.num}")
     if args.seed in RESERVED_SEEDS:
