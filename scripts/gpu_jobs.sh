@@ -28,9 +28,14 @@
 #                 from the rounds in seconds) as OUT/push_t_demos_work.tgz
 #   progdemos 6   the progress reward on the demonstrations (configs/progress_push_t_demos.py):
 #                 data/push_t_demos (when missing, written from the kept rounds: DEMOS=64
-#                 takes the 64 of the first round without planning), training,
+#                 takes the 64 of the first round without planning, DEMOS=100 plans a
+#                 second round), training,
 #                 eval/progress_reward.py at 0.5x and 1x; the run (without its checkpoints)
 #                 as OUT/progress_demos_run.tgz
+#   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py, 4 min each) on data/push_t_demos
+#                 (written first when missing, as for progdemos); the runs' configs and
+#                 metrics as OUT/{dp,act}_run.tgz
+#   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs)
 #   gymdata   10  gym-pusht play data, 300 episodes at 64 px
 #   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
 #                 (configs/prior_push_t.py) on it
@@ -38,7 +43,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,39p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,44p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -75,6 +80,14 @@ seed_rounds() {
   [ -e data/push_t_demos.work ] || [ -f data/push_t_demos/meta.json ] || {
     mkdir -p data && cp -r checkpoints/push_t_demos_seed200.work data/push_t_demos.work; }
 }
+# data/push_t_demos for the steps that train on it: the first DEMOS (default 100) episodes
+# of the rounds there are (planning more only if they hold fewer)
+demoset() {
+  [ -f data/push_t_demos/meta.json ] && return 0
+  seed_rounds
+  step demoset 590 python3 -m wpjax.baselines.demos --num "${DEMOS:-100}" --max-starts 400 \
+    --seed 200 --out data/push_t_demos --keep-work
+}
 
 for s in "$@"; do
   case $s in
@@ -90,15 +103,25 @@ for s in "$@"; do
     demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
              --out data/push_t_demos --keep-work
            tar czf "$OUT/push_t_demos_work.tgz" -C data push_t_demos.work ;;
-    progdemos) { [ -f data/push_t_demos/meta.json ] \
-                 || { seed_rounds; step demoset 150 python3 -m wpjax.baselines.demos \
-                      --num "${DEMOS:-100}" --max-starts 400 --seed 200 --out data/push_t_demos; }; } \
-               && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
+    progdemos) demoset && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
                     --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
                && step progdemosev 150 python3 eval/progress_reward.py --factors 0.5,1 \
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
                tar czf "$OUT/progress_demos_run.tgz" --exclude=checkpoints \
                  -C runs progress_push_t_demos ;;
+    dp) demoset && step dp 330 python3 train/diffusion_policy.py --data data/push_t_demos \
+          --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
+        && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' -C runs dp_push_t ;;
+    act) demoset && step act 330 python3 train/act.py --config configs/act_push_t.py \
+           --data data/push_t_demos --out runs/act_push_t \
+         && tar czf "$OUT/act_run.tgz" --exclude=checkpoints --exclude='params*' \
+              -C runs act_push_t ;;
+    bceval) args=()
+            [ -d runs/dp_push_t/params ] && args+=(--policy diffusion_policy=runs/dp_push_t)
+            [ -d runs/act_push_t/params ] && args+=(--policy act=runs/act_push_t \
+                                                    --policy act_ensemble=runs/act_push_t)
+            step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
+              --out "$OUT/baselines_push_t.json" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
