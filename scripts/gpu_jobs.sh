@@ -107,8 +107,8 @@ for s in "$@"; do
                     --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
                && step progdemosev 150 python3 eval/progress_reward.py --factors 0.5,1 \
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
-               [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" --exclude=checkpoints \
-                 -C runs progress_push_t_demos ;;
+               [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" \
+                 --exclude=checkpoints -C runs progress_push_t_demos ;;
     dp) demoset && step dp 330 python3 train/diffusion_policy.py --data data/push_t_demos \
           --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
         && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' -C runs dp_push_t ;;
