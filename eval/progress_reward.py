@@ -8,14 +8,16 @@ length ``L`` recorded with the parameters; 71 steps = 12.8 s for push-T) up to `
 windows lying inside one held-out episode are drawn without replacement by
 ``numpy.random.default_rng(--seed)``. Each window's first frame is the start, its last the goal,
 and ``f(s_t | s_start, s_goal)`` is computed for every frame (``jit(vmap(values))``). Until
-goal-directed demonstrations exist these are play-data chunks, as in training.
+goal-directed demonstrations exist these are play-data chunks, as in training; on a
+demonstration dataset (``metadata.kind == "demos"``) they are demonstration chunks.
 
 Episodes: with ``--run`` (a run directory of ``train/progress.py``: ``params/`` and
 ``split.json``) only its held-out episodes are used; with ``--params`` every episode of ``--data``
 is, unless ``--split`` names a ``split.json``. A length longer than every usable episode is an
 error naming it.
 
-Rows: ``what = "length"`` per factor: ``steps``, ``seconds``, ``chunks``, the Spearman rank
+Rows: ``what = "length"`` per factor: ``steps``, ``seconds``, ``chunks``, ``episodes`` (how many
+distinct episodes those windows lie in), the Spearman rank
 correlation of value with time over the chunks (:func:`wpjax.rewards.latent.spearman`, 0 for a
 chunk where the value is constant; mean, median, 10th percentile, min, fraction >= 0.9) and the
 mean value at the start and at the end; then ``what = "target"`` rows for the factors <= 1
@@ -187,6 +189,11 @@ def main(argv=None) -> int:
         poses = np.asarray(ds["poses"], np.float32)
         periods = yaw_periods(scene, poses.shape[1])
 
+    bounds = np.cumsum(ds.episode_lengths)
+
+    def episode_of(steps: np.ndarray) -> np.ndarray:
+        return np.searchsorted(bounds, steps, side="right")
+
     rows, targets, panels, chosen = [], [], [], {}
     for factor in factors:
         n = max(2, round(factor * chunk))
@@ -208,7 +215,8 @@ def main(argv=None) -> int:
         rho = np.nan_to_num([spearman(v, np.arange(n)) for v in values], nan=0.0)
         row = {
             "what": "length", "factor": factor, "steps": n, "seconds": n * dt,
-            "chunks": len(starts), "spearman_mean": float(rho.mean()),
+            "chunks": len(starts), "episodes": int(np.unique(episode_of(starts)).size),
+            "spearman_mean": float(rho.mean()),
             "spearman_median": float(np.median(rho)),
             "spearman_p10": float(np.percentile(rho, 10)), "spearman_min": float(rho.min()),
             "frac_spearman_ge_0_9": float((rho >= TARGET).mean()),
@@ -240,8 +248,10 @@ def main(argv=None) -> int:
         "train_chunk_steps": chunk,
         "dt_s": dt,
         "seed": args.seed,
-        "note": "play-data chunks (start = first frame, goal = last frame); no goal-directed "
-                "demonstrations yet",
+        "note": ("demonstration" if ds.metadata.get("kind") == "demos" else "play-data")
+                + " chunks (start = first frame, goal = last frame); 'episodes' counts the "
+                "episodes a length's chunks come from (overlapping windows of one episode are "
+                "not independent)",
         "window_starts": chosen,
         "figures": [str(figure)] if panels else [],
     }  # fmt: skip

@@ -233,6 +233,8 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     rows = [r for r in doc["rows"] if r["what"] == "length"]
     assert [r["steps"] for r in rows] == [8, 16]
     assert all(r["chunks"] == 3 and -1 <= r["spearman_mean"] <= 1 for r in rows)
+    held_out = json.loads((a / "split.json").read_text())["held_out_episodes"]
+    assert all(1 <= r["episodes"] <= min(3, len(held_out)) for r in rows)
     assert all(-1 <= r["reference_object_spearman_mean"] <= 1 for r in rows)
     assert all(-1 <= r["reference_object_two_sided_spearman_mean"] <= 1 for r in rows)
     assert all(r["reference_state_spearman_mean"] is None for r in rows)  # no qpos: no pusher
