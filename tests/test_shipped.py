@@ -25,7 +25,7 @@ def _no_absolute_paths(obj) -> None:
 
 
 @pytest.mark.parametrize(
-    "name", sorted(str(p.relative_to(ROOT)) for p in ROOT.glob("*/*.json") if p.name != "_METADATA")
+    "name", sorted(str(p.relative_to(ROOT)) for p in ROOT.glob("*/*.json"))
 )
 def test_shipped_configs_name_no_machine_paths(name):
     _no_absolute_paths(json.loads((ROOT / name).read_text()))
