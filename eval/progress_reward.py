@@ -246,6 +246,7 @@ def main(argv=None) -> int:
         "dataset": portable_path(data),
         "episodes_from": which,
         "train_chunk_steps": chunk,
+        "train_min_chunk_steps": int(info.get("min_chunk", chunk)),
         "dt_s": dt,
         "seed": args.seed,
         "note": ("demonstration" if ds.metadata.get("kind") == "demos" else "play-data")
@@ -253,7 +254,7 @@ def main(argv=None) -> int:
                 "episodes a length's chunks come from (overlapping windows of one episode are "
                 "not independent)",
         "window_starts": chosen,
-        "figures": [str(figure)] if panels else [],
+        "figures": [portable_path(figure)] if panels else [],
     }  # fmt: skip
     write_results(args.out, rows + targets, command=" ".join(sys.argv), extra=extra)
     return 0

@@ -30,7 +30,7 @@
 #                 data/push_t_demos (when missing, written from the kept rounds: DEMOS=64
 #                 takes the 64 of the first round without planning, DEMOS=100 plans a
 #                 second round), training,
-#                 eval/progress_reward.py at 0.5x and 1x; the run (without its checkpoints)
+#                 eval/progress_reward.py at 0.25, 0.5, 0.75 and 1x; the run (without its checkpoints)
 #                 as OUT/progress_demos_run.tgz
 #   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py, 4 min each) on data/push_t_demos
 #                 (written first when missing, as for progdemos); the runs' configs and
@@ -105,7 +105,7 @@ for s in "$@"; do
            tar czf "$OUT/push_t_demos_work.tgz" -C data push_t_demos.work ;;
     progdemos) demoset && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
                     --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
-               && step progdemosev 150 python3 eval/progress_reward.py --factors 0.5,1 \
+               && step progdemosev 150 python3 eval/progress_reward.py --factors 0.25,0.5,0.75,1 \
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
                [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" \
                  --exclude=checkpoints -C runs progress_push_t_demos ;;

@@ -66,6 +66,30 @@ def test_bradley_terry_loss_on_hand_values():
                                (sp(-3.0) + sp(-2.0)) / 2, rtol=1e-6)  # fmt: skip
 
 
+def test_chunk_lengths_mask_the_padding(model):
+    """A padded chunk with ``length`` k has the loss of its first k frames: the start, the goal
+    (frame k - 1) and the queries come from them alone, whatever the padding holds."""
+    reward, params = model
+    rng = np.random.default_rng(0)
+    frames = (rng.uniform(size=(2, 12, H, H, 3)) * 255).astype(np.uint8)
+    k = CFG.queries  # every frame of the first k is a query: the draw is a permutation
+    padded = frames.copy()
+    padded[:, k:] = 255 - padded[:, k:]  # garbage past the length
+    key = jax.random.key(1)
+    lengths = np.array([k, k], np.int32)
+    got = reward.loss(params, {"frames": padded, "length": lengths}, key)
+    want = reward.loss(params, {"frames": frames[:, :k]}, key)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    full = reward.loss(params, {"frames": padded, "length": np.array([12, 12], np.int32)}, key)
+    assert np.isfinite(full) and abs(float(full) - float(got)) > 1e-6
+    with pytest.raises(ValueError, match=r"batch\['length'\] must be int \[2\]"):
+        reward.loss(params, {"frames": padded, "length": np.array([4.0, 4.0])}, key)
+    with pytest.raises(ValueError, match="min_chunk=3.*model.queries in \\[2, 3\\]"):
+        dataclasses.replace(C.load_config(TINY), data=P.ProgressDataConfig(chunk=8, min_chunk=3))
+    with pytest.raises(ValueError, match="min_chunk must be 0 or in \\[2, chunk=8\\]"):
+        P.ProgressDataConfig(chunk=8, min_chunk=9)
+
+
 def test_reward_interface_jit_vmap_and_conventions(model):
     reward, params = model
     rng = np.random.default_rng(1)
@@ -217,6 +241,13 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     assert all(np.isfinite(r["loss"]) for r in log) and -1 <= log[3]["held_out_spearman"] <= 1
     reward, params, info = P.load(a / "params")
     assert info["chunk"] == 8 and info["dt"] == pytest.approx(0.18) and info["step"] == 4
+    assert info["min_chunk"] == 8
+
+    v = tmp_path / "v"  # chunks of 4-8 steps
+    assert train(data, v, f"data.min_chunk={CFG.queries}", "train.steps=2") == 0
+    log_v = [json.loads(x) for x in (v / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in log_v)
+    assert P.load(v / "params")[2]["min_chunk"] == CFG.queries
 
     b = tmp_path / "b"  # interrupted after 2 steps, then resumed: the same parameters
     train(data, b, "train.steps=2")

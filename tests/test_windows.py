@@ -7,9 +7,11 @@ import pytest
 
 from wpjax.data import (
     load_dataset,
+    sample_variable_windows,
     sample_windows,
     train_test_split_episodes,
     valid_window_starts,
+    window_table,
     write_dataset,
 )
 
@@ -112,6 +114,39 @@ def test_sample_windows_errors(dataset):
         sample_windows(dataset, np.array([18]), rng, 4, 2, ["actions"])
     with pytest.raises(KeyError, match="qpos"):
         sample_windows(dataset, np.array([0]), rng, 4, 2, ["qpos"])
+
+
+def test_variable_windows_lie_in_one_episode_and_pad_with_their_last_step(dataset):
+    table = window_table(dataset.episode_lengths, 2, 5, episodes=[0, 1, 2, 4])
+    assert sorted(table) == [2, 3, 4, 5]
+    assert table[5].tolist() == brute_force_starts(LENGTHS, 5, [0, 1, 2, 4])
+    batch, n = sample_variable_windows(dataset, table, np.random.default_rng(3), 400,
+                                       ("frames", "actions"))  # fmt: skip
+    assert n.dtype == np.int32 and n.shape == (400,) and set(n.tolist()) == {2, 3, 4, 5}
+    assert batch["actions"].shape == (400, 5, 2) and batch["frames"].shape == (400, 5, 2, 3, 3)
+    index = batch["actions"][..., 0].astype(np.int64)  # [B, 5] global steps
+    episode = batch["actions"][..., 1]
+    assert (episode == episode[:, :1]).all() and not np.isin(episode, [3]).any()
+    for row, k in zip(index, n, strict=True):  # k consecutive steps, then the last one again
+        np.testing.assert_array_equal(row[:k], row[0] + np.arange(k))
+        assert (row[k:] == row[k - 1]).all()
+    np.testing.assert_array_equal(batch["frames"][:, :, 0, 0, 0], index % 256)
+    again, n2 = sample_variable_windows(dataset, table, np.random.default_rng(3), 400,
+                                        ("actions",))  # fmt: skip
+    np.testing.assert_array_equal(again["actions"], batch["actions"])
+    np.testing.assert_array_equal(n2, n)
+
+
+def test_variable_window_errors(dataset):
+    with pytest.raises(ValueError, match="min_window <= max_window"):
+        window_table(dataset.episode_lengths, 4, 3)
+    with pytest.raises(ValueError, match="longer than every selected episode"):
+        window_table(dataset.episode_lengths, 2, 8)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="non-empty start arrays"):
+        sample_variable_windows(dataset, {}, rng, 4, ["actions"])
+    with pytest.raises(ValueError, match="batch >= 1"):
+        sample_variable_windows(dataset, window_table(LENGTHS, 1, 2), rng, 0, ["actions"])
 
 
 def test_episode_split_deterministic_disjoint_and_complete():

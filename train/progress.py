@@ -6,7 +6,8 @@ r"""Train the progress reward (an energy f(s | s_start, s_goal)) on video chunks
 Overrides such as ``train.steps=2000`` or ``data.chunk=36`` change any field of the config
 (:class:`wpjax.rewards.progress.ProgressTrainConfig`). Whole episodes are split into train and
 held-out sets (held-out episodes are never trained on). A training example is a chunk of
-``data.chunk`` consecutive frames inside one episode (71 steps = 12.8 s at dt 0.18 s); its first
+``data.chunk`` consecutive frames inside one episode (71 steps = 12.8 s at dt 0.18 s), or with
+``data.min_chunk`` set, of a length drawn uniformly from ``[data.min_chunk, data.chunk]``; its first
 frame is the start, its last the goal, and the Bradley–Terry loss prefers the later of every pair
 of ``model.queries`` frames drawn from it (:mod:`wpjax.rewards.progress`). On play data (until
 goal-directed demonstrations exist) that is progress along each chunk's own path. The run
@@ -61,8 +62,10 @@ from wpjax.data import (
     Dataset,
     DatasetError,
     load_dataset,
+    sample_variable_windows,
     sample_windows,
     train_test_split_episodes,
+    window_table,
 )
 from wpjax.rewards import progress as progress_lib
 from wpjax.rewards.latent import spearman
@@ -170,10 +173,16 @@ def main(argv: list[str] | None = None) -> int:
                              resume)  # fmt: skip
     evaluate = make_evaluator(prog, ds, held_starts, cfg) if held_starts is not None else None
     local_batch = c.batch_size // jax.process_count()
+    table = window_table(ds.episode_lengths, cfg.data.min_chunk, length, train_eps) if (
+        cfg.data.min_chunk) else None  # fmt: skip
 
     def next_batch(rng):
-        return tl.shard_batch(sample_windows(ds, train_starts, rng, local_batch, length, FIELDS),
-                              prog.mesh)  # fmt: skip
+        if table is None:
+            batch = sample_windows(ds, train_starts, rng, local_batch, length, FIELDS)
+        else:
+            batch, lengths = sample_variable_windows(ds, table, rng, local_batch, FIELDS)
+            batch["length"] = lengths
+        return tl.shard_batch(batch, prog.mesh)
 
     state, reason = tl.fit(
         c, state, prog.train_step, next_batch, checkpointer, log,
@@ -182,8 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     checkpointer.close()
     dt = ds.metadata.get("dt")
-    info = {"chunk": length, "dt": dt, "chunk_s": None if dt is None else length * float(dt),
-            "step": state.step, "run": portable_path(out)}  # fmt: skip
+    info = {"chunk": length, "min_chunk": cfg.data.min_chunk or length, "dt": dt,
+            "chunk_s": None if dt is None else length * float(dt), "step": state.step,
+            "run": portable_path(out)}  # fmt: skip
     progress_lib.save(out / "params", prog.reward, state.params, info)
     last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f}, Spearman "

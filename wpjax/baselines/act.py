@@ -62,7 +62,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from wpjax.baselines.diffusion_policy import DPDataConfig, DPNetConfig, ImageEncoder
-from wpjax.checkpoint import PARAMS_DIR, load_params, read_params_config
+from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
 from wpjax.nn import random_shift
 from wpjax.nn.transformer import Transformer, TransformerBlock
 from wpjax.train_loop import LoopConfig, OptimConfig
@@ -445,7 +445,7 @@ def _policy(path: str | os.PathLike | None, ensemble: bool):
         raise ValueError(f"{name} needs a checkpoint: --policy {name}=<run>")
     model, params, saved = load(path)
     c, res = model.config, int(saved["resolution"])
-    info = {"checkpoint": str(Path(path).absolute()), "step": saved.get("step"),
+    info = {"checkpoint": portable_path(path), "step": saved.get("step"),
             "chunk": c.net.chunk, "latent": "prior mean (z = 0)",
             "temporal_ensemble": ensemble}  # fmt: skip
     if ensemble:

@@ -51,7 +51,7 @@ import optax
 from flax import nnx
 
 from wpjax import diffusion
-from wpjax.checkpoint import PARAMS_DIR, load_params, read_params_config
+from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
 from wpjax.diffusion import EDMConfig
 from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3, random_shift
 from wpjax.train_loop import LoopConfig, OptimConfig
@@ -550,7 +550,7 @@ def load_policy(path: str | os.PathLike):
     c = dp.config.net
     return Policy("diffusion_policy", dp.act, params, history=c.obs_horizon,
                   exec_steps=c.action_horizon, resolution=int(info["resolution"]),
-                  info={"checkpoint": str(Path(path).absolute()), "step": info.get("step"),
+                  info={"checkpoint": portable_path(path), "step": info.get("step"),
                         "denoiser_calls": diffusion.num_network_calls(dp.config.edm)})  # fmt: skip
 
 

@@ -13,9 +13,11 @@ from wpjax.data.format import (
 from wpjax.data.windows import (
     choose_window_starts,
     gather_windows,
+    sample_variable_windows,
     sample_windows,
     train_test_split_episodes,
     valid_window_starts,
+    window_table,
 )
 from wpjax.data.writer import DatasetWriter, write_dataset
 
@@ -27,8 +29,10 @@ __all__ = [
     "choose_window_starts",
     "gather_windows",
     "load_dataset",
+    "sample_variable_windows",
     "sample_windows",
     "train_test_split_episodes",
     "valid_window_starts",
+    "window_table",
     "write_dataset",
 ]

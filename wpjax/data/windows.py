@@ -154,25 +154,88 @@ def gather_windows(
     for name, n in lengths.items():
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= window:
             raise ValueError(f"lengths[{name!r}] must be an int in [1, window={window}], got {n!r}")
-    batch = chosen.size
-    reads: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # steps per window -> (unique, inverse)
-    out: dict[str, np.ndarray] = {}
-    for name in fields:
-        n = int(lengths.get(name, window))
-        if n not in reads:
-            index = chosen[:, None] + np.arange(n, dtype=np.int64)  # [B, n]
-            unique, inverse = np.unique(index, return_inverse=True)  # [U] sorted, [B * n]
-            reads[n] = unique, inverse.reshape(batch, n)  # [U], [B, n]
-        unique, inverse = reads[n]
-        array = dataset_or_arrays[name]  # [N, ...]
-        if unique[0] < 0 or unique[-1] >= len(array):
-            raise ValueError(
-                f"field {name!r}: windows reach steps [{unique[0]}, {unique[-1]}], "
-                f"outside the field's {len(array)} steps"
-            )
-        rows = np.take(array, unique, axis=0)  # [U, ...]
-        out[name] = rows[inverse]  # [B, n, ...]
-    return out
+    steps = {name: int(lengths.get(name, window)) for name in fields}
+    index = {n: chosen[:, None] + np.arange(n, dtype=np.int64) for n in set(steps.values())}
+    return {name: _gather(dataset_or_arrays, name, index[n]) for name, n in steps.items()}
+
+
+def _gather(dataset_or_arrays: Dataset | Mapping[str, Any], name: str,
+            index: np.ndarray) -> np.ndarray:  # fmt: skip
+    """``field[index]`` for global step indices ``index [B, n]``, read once per distinct step
+    in ascending order (overlapping windows share reads; memmapped access stays sequential)."""
+    unique, inverse = np.unique(index, return_inverse=True)  # [U] sorted, [B * n]
+    array = dataset_or_arrays[name]  # [N, ...]
+    if unique[0] < 0 or unique[-1] >= len(array):
+        raise ValueError(
+            f"field {name!r}: windows reach steps [{unique[0]}, {unique[-1]}], "
+            f"outside the field's {len(array)} steps"
+        )
+    rows = np.take(array, unique, axis=0)  # [U, ...]
+    return rows[inverse.reshape(index.shape)]  # [B, n, ...]
+
+
+def window_table(
+    episode_lengths: Sequence[int] | np.ndarray,
+    min_window: int,
+    max_window: int,
+    episodes: Sequence[int] | np.ndarray | None = None,
+) -> dict[int, np.ndarray]:
+    """``{n: valid_window_starts(episode_lengths, n, episodes)}`` for every length ``n`` in
+    ``[min_window, max_window]``: the table :func:`sample_variable_windows` draws from.
+
+    Raises:
+        ValueError: ``not 1 <= min_window <= max_window``, or as :func:`valid_window_starts`
+            for ``max_window`` (no selected episode holds a window of the longest length).
+    """
+    if not 1 <= min_window <= max_window:
+        raise ValueError(f"need 1 <= min_window <= max_window, got {min_window}, {max_window}")
+    return {n: valid_window_starts(episode_lengths, n, episodes)
+            for n in range(int(min_window), int(max_window) + 1)}  # fmt: skip
+
+
+def sample_variable_windows(
+    dataset_or_arrays: Dataset | Mapping[str, Any],
+    table: Mapping[int, np.ndarray],
+    rng: np.random.Generator,
+    batch: int,
+    fields: Sequence[str],
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Samples ``batch`` windows of random lengths: a length ``n`` uniformly from the table's
+    lengths, then a start uniformly among the windows of that length (with replacement).
+
+    Every field comes back padded to the longest length ``W`` of the table: steps ``n .. W-1``
+    of a window repeat its last step ``n - 1``, so the shapes stay fixed for ``jit`` and the
+    padding never reaches into the next episode.
+
+    Args:
+        dataset_or_arrays: a :class:`Dataset` or a mapping ``{field: array [N, ...]}``.
+        table: ``{length: window starts}`` from :func:`window_table`.
+        rng: numpy generator; the only source of randomness.
+        batch: number of windows B, >= 1.
+        fields: which fields to gather.
+
+    Returns:
+        ``({field: array [B, W, ...]}, lengths int32 [B])``.
+
+    Raises:
+        ValueError: an empty table or length, ``batch < 1``, no fields, or a window past the
+            arrays' end.
+    """
+    if not table or any(np.asarray(s).size == 0 for s in table.values()):
+        raise ValueError("table must map lengths >= 1 to non-empty start arrays")
+    if batch < 1 or not fields:
+        raise ValueError(f"need batch >= 1 and at least one field, got {batch}, {fields}")
+    sizes = np.array(sorted(table), dtype=np.int64)  # [K]
+    if sizes[0] < 1:
+        raise ValueError(f"window lengths must be >= 1, got {sizes[0]}")
+    n = sizes[rng.integers(0, sizes.size, size=batch)]  # [B]
+    starts = np.empty(batch, dtype=np.int64)
+    for k in np.unique(n):
+        pick = np.flatnonzero(n == k)
+        options = np.asarray(table[int(k)], dtype=np.int64)
+        starts[pick] = options[rng.integers(0, options.size, size=pick.size)]
+    index = starts[:, None] + np.minimum(np.arange(sizes[-1]), n[:, None] - 1)  # [B, W]
+    return {name: _gather(dataset_or_arrays, name, index) for name in fields}, n.astype(np.int32)
 
 
 def train_test_split_episodes(

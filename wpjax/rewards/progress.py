@@ -122,6 +122,10 @@ class ProgressDataConfig:
     Attributes:
         resolution: frame height and width (checked against the data).
         chunk: L, steps per training chunk (71 = 12.8 s at dt 0.18 s).
+        min_chunk: 0 (every training chunk has ``chunk`` steps), or the shortest length of
+            training chunks whose length is drawn uniformly from ``[min_chunk, chunk]`` (start
+            = first frame, goal = last frame of each): a reward that must also rank the frames
+            of shorter stretches of video. Needs ``model.queries`` in ``[2, min_chunk]``.
         held_out_fraction: fraction of whole episodes never trained on.
         split_seed: seed of the train / held-out episode split.
         verify: check the dataset's checksums when opening it.
@@ -129,6 +133,7 @@ class ProgressDataConfig:
 
     resolution: int = 64
     chunk: int = 71
+    min_chunk: int = 0
     held_out_fraction: float = 0.1
     split_seed: int = 0
     verify: bool = False
@@ -136,6 +141,9 @@ class ProgressDataConfig:
     def __post_init__(self) -> None:
         if self.chunk < 2:
             raise ValueError(f"ProgressDataConfig.chunk must be >= 2 steps, got {self.chunk}")
+        if self.min_chunk and not 2 <= self.min_chunk <= self.chunk:
+            raise ValueError(f"ProgressDataConfig.min_chunk must be 0 or in [2, chunk="
+                             f"{self.chunk}], got {self.min_chunk}")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +154,12 @@ class ProgressTrainConfig:
     data: ProgressDataConfig = ProgressDataConfig()
     optim: OptimConfig = OptimConfig()
     train: LoopConfig = LoopConfig()
+
+    def __post_init__(self) -> None:
+        q, m = self.model.queries, self.data.min_chunk
+        if m and not 2 <= q <= m:
+            raise ValueError(f"data.min_chunk={m} (chunks of varied length) needs model.queries "
+                             f"in [2, {m}], got {q}")  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -327,15 +341,30 @@ class ProgressReward:
         v = self.values(params, frames, goal.start, goal.goal)
         return v - self.config.action_cost * jnp.sum(jnp.square(actions), axis=-1)
 
-    def example_loss(self, params: Mapping[str, Any], chunk: jax.Array,
-                     key: jax.Array) -> jax.Array:  # fmt: skip
+    def example_loss(self, params: Mapping[str, Any], chunk: jax.Array, key: jax.Array,
+                     length: jax.Array | None = None) -> jax.Array:  # fmt: skip
         """Bradley–Terry loss of one chunk ``[L, H, W, C]`` (start = first, goal = last frame)
-        over ``queries`` frames drawn without replacement by ``key`` (and the ``shift``)."""
+        over ``queries`` frames drawn without replacement by ``key`` (and the ``shift``).
+
+        ``length`` (an int scalar, traced or not, in ``[2, L]``): only the first ``length``
+        frames form the chunk (its goal is frame ``length - 1``; the frames after it are
+        padding, e.g. from :func:`wpjax.data.sample_variable_windows`); it must be at least
+        ``queries``, which must then be >= 2.
+        """
         key_times, key_shift = jax.random.split(key)
         n = chunk.shape[0]
         k = n if self.config.queries == 0 else min(self.config.queries, n)
-        times = jnp.arange(n) if k == n else jax.random.choice(key_times, n, (k,), replace=False)
-        images = images_to_float(jnp.concatenate([chunk[:1], chunk[-1:], chunk[times]]))
+        if length is None:
+            goal = chunk[-1:]
+            times = jnp.arange(n) if k == n else jax.random.choice(key_times, n, (k,),
+                                                                   replace=False)  # fmt: skip
+        else:
+            if self.config.queries == 0:
+                raise ValueError("variable chunk lengths need ProgressConfig.queries >= 2")
+            goal = jax.lax.dynamic_slice_in_dim(chunk, length - 1, 1)
+            inside = (jnp.arange(n) < length).astype(jnp.float32)
+            times = jax.random.choice(key_times, n, (k,), replace=False, p=inside / length)
+        images = images_to_float(jnp.concatenate([chunk[:1], goal, chunk[times]]))
         images = random_shift(key_shift, images, self.config.shift)  # one offset per chunk
         f = self.features(params, images)
         return bradley_terry_loss(self.energy(params, f[0], f[1], f[2:]), times)
@@ -343,14 +372,23 @@ class ProgressReward:
     def loss(self, params: Mapping[str, Any], batch: Mapping[str, jax.Array],
              key: jax.Array) -> jax.Array:  # fmt: skip
         """Mean Bradley–Terry loss of ``batch["frames"]`` uint8 ``[B, L, H, W, C]`` (chunks of
-        :func:`wpjax.data.sample_windows`); ``key`` draws the query frames."""
+        :func:`wpjax.data.sample_windows`); ``key`` draws the query frames. An optional
+        ``batch["length"]`` int ``[B]`` gives each chunk's own length (padded chunks of
+        :func:`wpjax.data.sample_variable_windows`; see :meth:`example_loss`)."""
         frames = jnp.asarray(batch["frames"])
         c = self.config
         if frames.ndim != 5 or frames.shape[1] < 2 or frames.shape[-1] != c.frame_channels:
             raise ValueError(f"batch['frames'] must be [B, L >= 2, H, W, {c.frame_channels}], "
                              f"got {frames.dtype} {frames.shape}")  # fmt: skip
         keys = jax.random.split(key, frames.shape[0])
-        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0))(params, frames, keys)
+        if "length" not in batch:
+            losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0))(params, frames, keys)
+            return jnp.mean(losses)
+        length = jnp.asarray(batch["length"])
+        if length.shape != frames.shape[:1] or not jnp.issubdtype(length.dtype, jnp.integer):
+            raise ValueError(f"batch['length'] must be int [{frames.shape[0]}], got "
+                             f"{length.dtype} {length.shape}")  # fmt: skip
+        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, keys, length)
         return jnp.mean(losses)
 
 
