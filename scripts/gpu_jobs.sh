@@ -106,7 +106,7 @@ for s in "$@"; do
     progdemos) demoset && step progdemos 200 python3 train/progress.py --data data/push_t_demos \
                     --config configs/progress_push_t_demos.py --out runs/progress_push_t_demos \
                && step progdemosev 150 python3 eval/progress_reward.py --factors 0.25,0.5,0.75,1 \
-                    --run runs/progress_push_t_demos --out "$OUT/progress_reward_demos.json"
+                    --run runs/progress_push_t_demos --out "$OUT/progress_reward.json"
                [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" \
                  --exclude=checkpoints -C runs progress_push_t_demos ;;
     dp) demoset && step dp 330 python3 train/diffusion_policy.py --data data/push_t_demos \

@@ -111,6 +111,32 @@ def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
     assert spearman(d, np.arange(8)[::-1]) > 0.95 and d[0] > 2 * d[-2]
 
 
+def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goal():
+    """The shipped video reward (trained on the demonstrations): provenance, the chunk lengths
+    it was trained on, and on one interpolated approach of the T to its goal pose (rendered,
+    pusher out of view: not a training video) its value rises with time (the full measurement
+    on held-out demonstrations is ``eval/progress_reward.py``)."""
+    import numpy as np
+
+    from wpjax.rewards import progress, spearman
+    from wpjax.sim import make_scene
+
+    path = ROOT / "progress_push_t"
+    info = json.loads((path / "config.json").read_text())
+    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
+    reward, params, meta = progress.load(path)
+    assert (meta["chunk"], meta["min_chunk"]) == (71, 18)
+    scene = make_scene("push_t")
+    start = np.asarray(scene.goal) + np.array([[-0.1, 0.1, -0.8]])
+    lam = np.linspace(0.0, 1.0, 12)[:, None, None]
+    poses = jnp.asarray(start + lam * (np.asarray(scene.goal) - start), jnp.float32)
+    away = jnp.array([1.0, 1.0])
+    frames = jax.jit(jax.vmap(lambda p: scene.render(scene.state_from_poses(p, away))))(poses)
+    v = np.asarray(jax.jit(reward.chunk_values)(params, frames))
+    assert v.shape == (12,) and np.all(np.isfinite(v))
+    assert spearman(v, np.arange(12)) > 0.95 and v[-1] - v[0] > 10
+
+
 def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
     tmp_path,
 ):
