@@ -32,10 +32,11 @@
 #                 second round), training,
 #                 eval/progress_reward.py at 0.25, 0.5, 0.75 and 1x; the run (without its checkpoints)
 #                 as OUT/progress_demos_run.tgz
-#   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py, 4 min each) on data/push_t_demos
-#                 (written first when missing, as for progdemos); the runs' configs and
-#                 metrics as OUT/{dp,act}_run.tgz
-#   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs)
+#   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py; train.max_minutes from DP_MINUTES /
+#                 ACT_MINUTES, whole minutes, default 4) on data/push_t_demos (written first when missing, as
+#                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
+#   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
+#                 into (a copy of) eval/results/baselines_push_t.json
 #   gymdata   10  gym-pusht play data, 300 episodes at 64 px
 #   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
 #                 (configs/prior_push_t.py) on it
@@ -109,17 +110,22 @@ for s in "$@"; do
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward.json"
                [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" \
                  --exclude=checkpoints -C runs progress_push_t_demos ;;
-    dp) demoset && step dp 330 python3 train/diffusion_policy.py --data data/push_t_demos \
-          --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
+    dp) m=${DP_MINUTES:-4}; demoset && step dp $((m * 60 + 90)) python3 train/diffusion_policy.py \
+          --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
+          train.max_minutes="$m" \
         && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' -C runs dp_push_t ;;
-    act) demoset && step act 330 python3 train/act.py --config configs/act_push_t.py \
-           --data data/push_t_demos --out runs/act_push_t \
+    act) m=${ACT_MINUTES:-4}; demoset && step act $((m * 60 + 90)) python3 train/act.py \
+           --config configs/act_push_t.py --data data/push_t_demos --out runs/act_push_t \
+           train.max_minutes="$m" \
          && tar czf "$OUT/act_run.tgz" --exclude=checkpoints --exclude='params*' \
               -C runs act_push_t ;;
     bceval) args=()
             [ -d runs/dp_push_t/params ] && args+=(--policy diffusion_policy=runs/dp_push_t)
             [ -d runs/act_push_t/params ] && args+=(--policy act=runs/act_push_t \
                                                     --policy act_ensemble=runs/act_push_t)
+            # merged into the committed table: the methods evaluated now replace their rows
+            [ -f eval/results/baselines_push_t.json ] \
+              && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
