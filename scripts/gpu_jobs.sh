@@ -2,7 +2,7 @@
 # The GPU steps the open issues wait for, run in order within one time budget.
 #
 #   bash scripts/gpu_jobs.sh OUT BUDGET_S STEP...
-#   WHEELS=.whl bash scripts/gpu_jobs.sh "$OUT" 585 bench data prior priorev
+#   WHEELS=.whl_min bash scripts/gpu_jobs.sh "$OUT" 585 bench data prior priorev
 #
 # Each step runs under its own time limit, cut to what is left of BUDGET_S seconds (a step
 # with under 30 s left is skipped and the script says so); its log is OUT/<step>.log, the
@@ -13,8 +13,10 @@
 # WHEELS=DIR installs DIR/*.whl (no index, no dependencies) into a temporary site folder
 # first, for a machine without network access whose image lacks them: MuJoCo's pair for the
 # push-T steps, gym-pusht's (gym-pusht, pymunk, pygame, shapely, gymnasium, cffi; its cv2 from
-# the image) for the gym steps, which import no MuJoCo. COMMIT=<sha> records that commit in
-# the results' provenance when the checkout has no .git.
+# the image) for the gym steps, which import no MuJoCo. The checkout and the carried wheels
+# must fit the device tool's 64 MiB: carry the MuJoCo pair slimmed by
+# `python scripts/slim_wheels.py .whl .whl_min` (11 MB instead of 33; WHEELS=.whl_min).
+# COMMIT=<sha> records that commit in the results' provenance when the checkout has no .git.
 #
 # Steps (the issue each one is for, and the command it runs):
 #   bench     4   eval/bench_planner.py with the oracle-plan rows (batch 20 and 100)

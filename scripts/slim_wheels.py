@@ -1,0 +1,64 @@
+r"""Copy the wheels the GPU machine needs, without the parts wpjax never imports.
+
+    python scripts/slim_wheels.py .whl .whl_min
+
+The device tool sends the checkout (tracked files, about 32 MB with the shipped checkpoints)
+plus the carried folders, 64 MiB in all. The MuJoCo pair is 33 MB as published, most of it a
+GUI application (``mujoco/experimental``, 15 MB) and MJX's test models (``mujoco/mjx/test_data``,
+6 MB); without them it is 11 MB. Every ``*.whl`` of SRC is copied to DST, those two folders
+dropped from the MuJoCo and MJX wheels (and from their ``RECORD``), so that ``pip install
+--no-index --no-deps`` installs them as before. Wheels that hold neither are copied unchanged.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import zipfile
+from pathlib import Path
+
+DROP = ("mujoco/experimental/", "mujoco/mjx/test_data/")
+
+
+def slim(src: Path, dst: Path) -> int:
+    """Writes ``dst``, a copy of wheel ``src`` without the :data:`DROP` folders; returns how
+    many files were dropped (0: the wheel is copied as it is)."""
+    with zipfile.ZipFile(src) as zin:
+        names = [i.filename for i in zin.infolist()]
+        dropped = sum(n.startswith(DROP) for n in names)
+        if not dropped:
+            shutil.copyfile(src, dst)
+            return 0
+        tmp = dst.with_name(dst.name + ".tmp")
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
+            for info in zin.infolist():
+                if info.filename.startswith(DROP):
+                    continue
+                data = zin.read(info.filename)
+                if info.filename.endswith(".dist-info/RECORD"):
+                    lines = [x for x in data.decode().splitlines() if not x.startswith(DROP)]
+                    data = ("\n".join(lines) + "\n").encode()
+                zout.writestr(info, data)
+    tmp.replace(dst)
+    return dropped
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 2:
+        print(__doc__.split("\n\n")[1], file=sys.stderr)
+        return 2
+    src, dst = Path(argv[0]), Path(argv[1])
+    wheels = sorted(src.glob("*.whl"))
+    if not wheels:
+        print(f"error: no *.whl in {src}", file=sys.stderr)
+        return 2
+    dst.mkdir(parents=True, exist_ok=True)
+    for w in wheels:
+        n = slim(w, dst / w.name)
+        size = (dst / w.name).stat().st_size / 2**20
+        print(f"{w.name}: {size:.1f} MiB" + (f" ({n} files dropped)" if n else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
