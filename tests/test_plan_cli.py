@@ -15,18 +15,25 @@ def test_bad_arguments_are_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plan.parse_args(["--prior", str(tmp_path)])
     assert "is not a checkpoint" in capsys.readouterr().err
+    plan.parse_args(["--progress", str(tmp_path)])  # only checked when it is used
+    with pytest.raises(SystemExit):
+        plan.parse_args(["--reward", "progress", "--progress", str(tmp_path)])
+    assert "--progress" in capsys.readouterr().err
 
 
 def test_defaults_point_at_the_shipped_checkpoints():
     args = plan.parse_args([])
-    for p in (args.world_model, args.prior, args.tracker):
+    assert args.reward == "geometric"
+    for p in (args.world_model, args.prior, args.tracker, args.progress):
         assert (p / "config.json").is_file()
 
 
 @pytest.mark.slow
-def test_main_job_plans_executes_and_writes_its_files(tmp_path):
-    assert plan.main(["--out", str(tmp_path)]) == 0
+@pytest.mark.parametrize("reward", ["geometric", "progress"])
+def test_main_job_plans_executes_and_writes_its_files(tmp_path, reward):
+    assert plan.main(["--out", str(tmp_path), "--reward", reward]) == 0
     out = json.loads((tmp_path / "plan.json").read_text())
+    assert out["reward"] == reward
     assert out["plan_steps"] > 0 and out["executed_steps"] == out["plan_steps"]
     assert {"final_err_cm", "success_5cm", "world_model_end_err_cm"} <= set(out)
     assert (tmp_path / "plan.gif").stat().st_size > 0

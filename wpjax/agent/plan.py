@@ -9,8 +9,10 @@ The problem: a random push-T start (``scene.reset(PRNGKey(--seed))``), then ``--
 of the play policy so the world model starts from a real history of moving frames (it was
 trained on play, where the pusher is rarely at rest); the goal is the T at the board centre.
 The agent (:mod:`wpjax.agent`) searches with MCTS over chunks of the shipped play prior in the
-shipped world model, scored by the shipped pose tracker's geometric reward, and the plan's
-actions are executed open loop on the MJX scene. ``--closed-loop`` instead tracks the plan with
+shipped world model, scored by the shipped pose tracker's geometric reward (``--reward
+progress``: the shipped video reward instead, trained on the demonstrations, which compares
+every generated frame with the start frame and a rendered goal frame), and the plan's actions
+are executed open loop on the MJX scene. ``--closed-loop`` instead tracks the plan with
 CEM-MPC in the world model and re-plans on drift (:func:`wpjax.agent.run_agent`; much slower
 on a CPU).
 
@@ -38,7 +40,7 @@ import numpy as np
 
 from wpjax.agent.core import Agent, AgentConfig, AgentParams
 from wpjax.agent.episode import _replay, run_agent
-from wpjax.agent.tasks import AGENT_BUDGETS, geometric_method
+from wpjax.agent.tasks import AGENT_BUDGETS, geometric_method, goal_image, progress_method
 from wpjax.planning.mcts import plan as mcts_plan
 from wpjax.planning.oracle_settings import PlannerBudgets, planner_configs
 from wpjax.sim import make_scene
@@ -65,13 +67,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--world-model", type=Path, default=CKPT / "world_model_push_t")
     p.add_argument("--prior", type=Path, default=CKPT / "prior_push_t")
     p.add_argument("--tracker", type=Path, default=CKPT / "tracker_push_t")
+    p.add_argument("--reward", choices=("geometric", "progress"), default="geometric",
+                   help="the search's reward: the tracker's pose cost or the video reward")
+    p.add_argument("--progress", type=Path, default=CKPT / "progress_push_t",
+                   help="progress (video) reward params, for --reward progress")
     p.add_argument("--start-qpos", type=Path, help=".npy of the start's qpos (default: --seed)")
     p.add_argument("--goal-pose", type=float, nargs=3, metavar=("X", "Y", "YAW"))
     p.add_argument("--out", type=Path, default=Path("runs/plan"))
     args = p.parse_args(argv)
     if args.warmup < 4:
         p.error(f"--warmup must be >= 4 (the world model's history), got {args.warmup}")
-    for name in ("world_model", "prior", "tracker"):
+    for name in ("world_model", "prior", "tracker") + (("progress",) if (
+            args.reward == "progress") else ()):  # fmt: skip
         if not (getattr(args, name) / "config.json").is_file():
             p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} is not a checkpoint "
                     f"(no config.json)")  # fmt: skip
@@ -131,14 +138,22 @@ def main(argv: list[str] | None = None) -> int:
         scene, start, args.warmup, jax.random.fold_in(key, 1), wm.history)
 
     limit = float(scene.action_limit)
-    method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
+    if args.reward == "progress":
+        from wpjax.rewards.progress import load as load_progress
+
+        progress, p_params, _ = load_progress(args.progress)
+        method = progress_method(progress, p_params)
+    else:
+        method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
     agent = Agent(wm, prior, method.value_fn, AgentConfig(action_limit=limit))
-    params = AgentParams(world_model=wm_params, prior=prior_params, reward=t_params)
+    params = AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
+    goal_arg = method.goal_fn(method.params, frames[-1], goal_image(scene, sim, goal), goal)
     budgets = CPU_BUDGETS if args.budget == "cpu" else AGENT_BUDGETS
     mcts, runner = planner_configs(budgets, limit)
-    env = agent.env_state(scene, params, sim, frames, actions, goal)
+    env = agent.env_state(scene, params, sim, frames, actions, goal_arg)
     print(f"push-T from seed {args.seed} (+{args.warmup} play steps), {jax.devices()[0].platform}; "
-          f"{mcts.num_expansions} expansions of {mcts.num_children} chunks", flush=True)
+          f"{mcts.num_expansions} expansions of {mcts.num_children} chunks, {method.name} "
+          f"reward", flush=True)
 
     t0 = time.perf_counter()
     k_plan = jax.random.PRNGKey(args.plan_seed)
@@ -167,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         wm_frames) else None  # fmt: skip
 
     pos0, yaw0 = (float(x) for x in pose_errors(scene.poses(sim)[0], goal[0]))
-    summary = dict(seed=args.seed, warmup=args.warmup, budget=args.budget,
+    summary = dict(seed=args.seed, warmup=args.warmup, budget=args.budget, reward=method.name,
                    closed_loop=args.closed_loop, plan_steps=int(pl.length),
                    executed_steps=n, predicted_return=float(np.sum(pl.rewards)),
                    start_err_cm=100 * pos0, start_yaw_err_rad=yaw0,
