@@ -22,7 +22,8 @@ the world model's history. Rows:
   10 here, a 4-step window; the other budgets are the table's) in the world model, for one
   problem and for the batch. Target: ≤ 50 ms for one.
 
-Each timing is the best of ``--repeats`` runs after a compile (reported as ``compile_s``).
+Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
+ahead-of-time compiled computation; the compile is timed apart (``compile_s``).
 Output: ``eval/results/bench_planning.json`` (DESIGN §5 shape) and a markdown table.
 """
 
@@ -87,16 +88,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def timed(fn, *xs, repeats: int) -> tuple[float, float]:
-    """``(compile + first run s, best of repeats s)``."""
+    """``(compile s, best of repeats s)`` of the jitted ``fn``, compiled ahead of time so that
+    every timed run is a run (one is enough: a GPU run of the batch takes minutes)."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*xs))
-    first = time.perf_counter() - t0
+    compiled = fn.lower(*xs).compile()
+    compile_s = time.perf_counter() - t0
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*xs))
+        jax.block_until_ready(compiled(*xs))
         best = min(best, time.perf_counter() - t0)
-    return first, best
+    return compile_s, best
 
 
 def stand_in(agent: ag.Agent) -> ag.Agent:
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     c_null, t_null = timed(search_fn(stand_in(agent)), roots, pkeys, repeats=args.repeats)
     rows.append(dict(what="mcts", batch=b, devices=1, wall_s=t_full,
                      wall_s_per_problem=t_full / b, problems_per_s=b / t_full,
-                     compile_s=c_full - t_full, stand_in_wall_s=t_null,
+                     compile_s=c_full, stand_in_wall_s=t_null,
                      outside_world_model_frac=t_null / t_full,
                      expansions=mcts.num_expansions, children=mcts.num_children,
                      sim_rollouts=mcts.num_sim_rollouts, sim_horizon=mcts.sim_horizon,
@@ -167,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         fn = search_fn(agent, data_mesh(jax.local_devices()[:n]))
         c, t = timed(fn, roots, pkeys, repeats=args.repeats)
         rows.append(dict(what="mcts_split", batch=b, devices=n, wall_s=t,
-                         wall_s_per_problem=t / b, problems_per_s=b / t, compile_s=c - t,
+                         wall_s_per_problem=t / b, problems_per_s=b / t, compile_s=c,
                          speedup=t_full / t, scaling_efficiency=t_full / t / n))  # fmt: skip
         print(f"  mcts on {n} devices: {t:.2f} s ({b / t:.2f} problems/s, "
               f"{t_full / t:.2f}x one device)", flush=True)
@@ -188,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
 
     for n in sorted({1, b}):
         sub = jax.tree.map(lambda x, n=n: x[:n], (roots, nominal, frame_spec, pkeys))
-        c, t = timed(jax.jit(jax.vmap(mpc)), *sub, repeats=args.repeats)
+        c, t = timed(jax.jit(jax.vmap(mpc)), *sub, repeats=max(args.repeats, 10))
         rows.append(dict(what="mpc", batch=n, wall_s=t, ms_per_update=1000 * t,
-                         compile_s=c - t, samples=cem.num_samples + cem.num_zero_mean,
+                         compile_s=c, samples=cem.num_samples + cem.num_zero_mean,
                          iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
                          meets_target=bool(1000 * t <= 50.0) if n == 1 else None))  # fmt: skip
         print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)

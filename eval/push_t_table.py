@@ -1,14 +1,14 @@
 r"""The push-T table: MCTS in the learned world model with three rewards, and the BC baselines,
 on the same fixed starts, judged three ways.
 
-    python eval/push_t_table.py --data data/push_t_play --prior runs/prior_push_t/params \
-        --progress runs/progress_push_t/params --encoder runs/encoder_push_t/params \
+    python eval/push_t_table.py --data data/push_t_play \
         --policy diffusion_policy=runs/dp_push_t --policy act=runs/act_push_t   # the table (GPU)
-    python eval/push_t_table.py --tiny --data runs/push_t_play --prior runs/prior_tiny/params \
-        --world-model runs/wm_tiny/params --out runs/push_t_table_tiny.json        # a CPU check
+    python eval/push_t_table.py --tiny --data runs/push_t_play --methods mcts_progress \
+        --out runs/push_t_table_tiny.json          # a CPU check (2 starts, tiny budgets)
 
-Methods (each one only when its checkpoint is given; the world model and the pose tracker
-default to the shipped ``checkpoints/world_model_push_t`` and ``checkpoints/tracker_push_t``):
+Methods (each one only when its checkpoint is there; every checkpoint defaults to the shipped
+one under ``checkpoints/``, and ``--prior none``, ``--progress none``, ``--encoder none`` drop
+the methods that need it):
 ``mcts_geometric`` (pose tracker → pose cost), ``mcts_progress`` (the progress reward, start and
 goal frames), ``mcts_latent_masked`` (latent distance of object-masked frames, in-project
 encoder), and every ``--policy`` (Diffusion Policy, ACT, through the registry of
@@ -103,10 +103,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                 description=__doc__.split("\n\n")[0])  # fmt: skip
     p.add_argument("--data", type=Path, required=True, help="push-T play dataset")
     p.add_argument("--world-model", type=Path, default=ROOT / "checkpoints/world_model_push_t")
-    p.add_argument("--prior", type=Path, help="action prior params (train/prior.py)")
+    p.add_argument("--prior", type=Path, default=ROOT / "checkpoints/prior_push_t",
+                   help="action prior (train/prior.py); 'none' runs no MCTS method")
     p.add_argument("--tracker", type=Path, default=ROOT / "checkpoints/tracker_push_t")
-    p.add_argument("--progress", type=Path, help="progress reward params (train/progress.py)")
-    p.add_argument("--encoder", type=Path, help="latent encoder params (train/encoder.py)")
+    p.add_argument("--progress", type=Path, default=ROOT / "checkpoints/progress_push_t",
+                   help="progress reward (train/progress.py); 'none' drops mcts_progress")
+    p.add_argument("--encoder", type=Path, default=ROOT / "checkpoints/encoder_push_t",
+                   help="latent encoder (train/encoder.py); 'none' drops mcts_latent_masked")
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=PATH",
                    help=f"a BC baseline and its run directory; methods: {sorted(ro.LOADERS)}")
     p.add_argument("--methods", nargs="*", default=None,
@@ -133,6 +136,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.mesh = mesh_from_args(p, args)
+    for name in ("prior", "progress", "encoder"):
+        if str(getattr(args, name)).lower() == "none":
+            setattr(args, name, None)
     if args.num_starts is None:
         args.num_starts = 2 if args.tiny else 100
     if args.runs is None:

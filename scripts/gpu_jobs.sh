@@ -20,6 +20,13 @@
 #
 # Steps (the issue each one is for, and the command it runs):
 #   bench     4   eval/bench_planner.py with the oracle-plan rows (batch 20 and 100)
+#   planbench 7   eval/bench_planning.py (100 MCTS plans in the world model, one MPC update;
+#                 REPEATS timed runs, default 1) -> OUT/bench_planning.json
+#   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
+#                 METHODS (default mcts_progress), --batch TABLE_BATCH (default 25); the table
+#                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
+#                 off by its limit keeps what it finished and the next call continues it;
+#                 carry runs/table to a fresh machine), copied with its figures to OUT
 #   data      3-7 push-T play data: 4 h at 64 px, seed 0 (skipped if data/push_t_play exists)
 #   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
 #                 as OUT/prior_run.tgz
@@ -46,7 +53,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,44p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,54p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -130,6 +137,14 @@ for s in "$@"; do
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
+    planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
+                 --out "$OUT/bench_planning.json" ;;
+    table) mkdir -p runs/table
+           step table 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
+             --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-25}" \
+             --out runs/table/push_t_table.json
+           [ -f runs/table/push_t_table.json ] && cp runs/table/push_t_table.json "$OUT/"
+           for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
