@@ -25,10 +25,14 @@ weight decay 1e-2, clip 1.0, a weight average with decay up to 0.999 (exported; 
 ±4 px random shifts. ``train.max_minutes=4`` stops training, evaluates, checkpoints and exports
 within a 5-minute slot whatever ``train.steps`` is (a ceiling that also sets the cosine
 schedule's length: set it near the measured ``steps_per_s`` × 200 s).
+
+Export: every 1000 steps the weight average runs 50 closed-loop push-T episodes on the simulator
+from validation starts (seed 300: neither the evaluation's 100 nor the demonstrations' 200), and
+the step with the lowest ``val_failure`` is exported (``train.keep_best``), not the last one.
 """
 
 from wpjax.baselines.act import ACTConfig, ACTNetConfig, ACTTrainConfig
-from wpjax.baselines.diffusion_policy import DPDataConfig
+from wpjax.baselines.diffusion_policy import ClosedLoopValConfig, DPDataConfig
 from wpjax.train_loop import LoopConfig, OptimConfig
 
 CONFIG = ACTTrainConfig(
@@ -78,6 +82,8 @@ CONFIG = ACTTrainConfig(
         checkpoint_every=2500,
         keep_checkpoints=2,
         max_minutes=4.0,
+        keep_best="val_failure",
     ),
     ema_decay=0.999,
+    val=ClosedLoopValConfig(starts=50, steps=300, seed=300),
 )

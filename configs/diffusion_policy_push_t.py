@@ -19,9 +19,21 @@ Budget: ``train.max_minutes=4`` stops training, evaluates, checkpoints and expor
 also sets the cosine schedule's length). Batch 256 windows (Diffusion Policy: 64); AdamW lr
 3e-4 with 500 warm-up steps and a cosine decay, weight decay 1e-2 (Diffusion Policy: 1e-4 and
 1e-6), clip 1.0; weight average with decay up to 0.999 (exported).
+
+Export: the held-out loss rises long before the policy stops improving (DP overfits 58
+demonstrations within minutes), so every 1000 steps the weight average runs 50 closed-loop
+push-T episodes on the simulator from validation starts (seed 300: neither the evaluation's
+100 nor the demonstrations' 200), and the step with the lowest ``val_failure`` is exported
+(``train.keep_best``), not the last one.
 """
 
-from wpjax.baselines.diffusion_policy import DPConfig, DPDataConfig, DPNetConfig, DPTrainConfig
+from wpjax.baselines.diffusion_policy import (
+    ClosedLoopValConfig,
+    DPConfig,
+    DPDataConfig,
+    DPNetConfig,
+    DPTrainConfig,
+)
 from wpjax.train_loop import LoopConfig, OptimConfig
 
 CONFIG = DPTrainConfig(
@@ -60,12 +72,14 @@ CONFIG = DPTrainConfig(
         batch_size=256,
         seed=0,
         log_every=100,
-        eval_every=2000,
+        eval_every=1000,
         eval_batches=4,
         sample_every=0,
         checkpoint_every=5000,
         keep_checkpoints=2,
         max_minutes=4.0,
+        keep_best="val_failure",
     ),
     ema_decay=0.999,
+    val=ClosedLoopValConfig(starts=50, steps=300, seed=300),
 )

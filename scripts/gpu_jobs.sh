@@ -122,12 +122,13 @@ for s in "$@"; do
     dp) m=${DP_MINUTES:-4}; demoset && step dp $((m * 60 + 90)) python3 train/diffusion_policy.py \
           --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
           train.max_minutes="$m" \
-        && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' -C runs dp_push_t ;;
+        && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' \
+             --exclude=best_params -C runs dp_push_t ;;
     act) m=${ACT_MINUTES:-4}; demoset && step act $((m * 60 + 90)) python3 train/act.py \
            --config configs/act_push_t.py --data data/push_t_demos --out runs/act_push_t \
            train.max_minutes="$m" \
          && tar czf "$OUT/act_run.tgz" --exclude=checkpoints --exclude='params*' \
-              -C runs act_push_t ;;
+              --exclude=best_params -C runs act_push_t ;;
     bceval) args=()
             [ -d runs/dp_push_t/params ] && args+=(--policy diffusion_policy=runs/dp_push_t)
             [ -d runs/act_push_t/params ] && args+=(--policy act=runs/act_push_t \

@@ -84,6 +84,22 @@ def test_success_and_coverage_of_known_outcomes(rest):
     assert [r["success_mean"] for r in rows] == [0.5, 0.5, 0.75, 0.75, 0.25]
 
 
+def test_closed_loop_validation_scores_known_outcomes():
+    """The trainers' validator on the known starts, twice over (8 episodes, the batch the rest
+    fixture compiled): success fractions, failure and closest approach as documented."""
+    pol = ro.Policy("scripted", scripted_act, None, history=2, exec_steps=EXEC, resolution=H)
+    starts = jax.tree.map(lambda x: jnp.concatenate([x, x]), known_starts())
+    validate = ro.closed_loop_validator(SCENE, pol, 8, STEPS, seed=300, starts=starts)
+    got = validate({"d": jnp.float32(0), "k": jnp.float32(0)})
+    want = {"val_success_2.5cm": 0.5, "val_success_5cm": 0.5, "val_success_7.5cm": 0.75,
+            "val_success_10cm": 0.75, "val_failure": 0.375}  # fmt: skip
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v), k
+    assert got["val_min_err_cm"] == pytest.approx((0 + 6 + 0 + 2) / 4, abs=0.05)
+    with pytest.raises(ValueError, match="num_starts >= 1"):
+        ro.closed_loop_validator(SCENE, pol, 0, STEPS, seed=300)
+
+
 def test_the_runner_executes_chunks_and_feeds_back_observations():
     """Re-query every EXEC steps on the newest two frames and the last executed action."""
     params = {"d": jnp.float32(0.002), "k": jnp.float32(0.01)}

@@ -226,6 +226,27 @@ def test_cli_trains_writes_everything_resumes_and_exports_a_policy(data, tmp_pat
     assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6]
 
 
+def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
+    """val.starts > 0: every evaluation runs the weight average on the simulator (16-px push-T,
+    a few steps), records val_* and, with train.keep_best=val_failure, exports the best one."""
+    out = tmp_path / "run"
+    assert run(data, out, "val.starts=2", "val.steps=3", "train.keep_best=val_failure") == 0
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in log if "val_failure" in r]
+    assert [r["step"] for r in evals] == [2, 4]
+    for r in evals:
+        assert {"held_out_loss", "val_success_5cm", "val_min_err_cm"} <= set(r)
+        assert 0.0 <= r["val_failure"] <= 1.0 and r["val_min_err_cm"] > 0
+    _, _, info = dpl.load(out)
+    best = min(evals, key=lambda r: r["val_failure"])  # the first of equals is kept
+    assert info["best"] == {"metric": "val_failure", "value": best["val_failure"],
+                            "step": best["step"]}  # fmt: skip
+    assert info["step"] == best["step"] and info["last_step"] == 4
+    assert (out / "params_last" / "config.json").is_file()
+    with pytest.raises(C.ConfigError, match="val.starts must be >= 0"):
+        run(data, tmp_path / "v", "val.starts=-1")
+
+
 def test_cli_rejects_data_that_does_not_fit(data, tmp_path):
     with pytest.raises(DatasetError, match=r"frames are 16x16 pixels .* data.resolution=32"):
         run(data, tmp_path / "x", "data.resolution=32")

@@ -47,12 +47,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from train.diffusion_policy import check_dataset, exported_params
+from train.diffusion_policy import check_dataset, exported_params, validation_note
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
+    best_tracker,
     check_batch_size,
     cli,
+    export_params,
     last_record,
     load_train_config,
     open_checkpoints,
@@ -61,13 +63,14 @@ from wpjax.runs import (
     schedule_steps,
     start_state,
 )
-from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig
+from wpjax.baselines.act import ACT, ACTConfig, ACTTrainConfig, as_policy
 from wpjax.baselines.diffusion_policy import (
     ema_tracker,
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import portable_path, save_params
+from wpjax.baselines.rollout import with_validation
+from wpjax.checkpoint import portable_path
 from wpjax.data import Dataset, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -169,6 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     evaluate = None
     if held_out_eps.size:
         evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg), cfg)
+    evaluate = with_validation(evaluate, as_policy(prog.model, None, cfg.data.resolution),
+                               cfg.val)  # fmt: skip
+    info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
+            "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
+    best = best_tracker(out, cfg, info, evaluate, state, resume)
     local_batch = c.batch_size // jax.process_count()
     n_params = sum(x.size for x in jax.tree.leaves(prog.params))
     print(f"act: {ds.num_episodes} episodes ({len(train_eps)} trained on), {len(train_table)} "
@@ -181,16 +189,17 @@ def main(argv: list[str] | None = None) -> int:
     state, reason = tl.fit(
         c, state, prog.train_step, next_batch, checkpointer, log,
         run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
-        desc="act",
+        desc="act", best=best,
+        eval_params=lambda params, opt_state: exported_params(params, opt_state, cfg.ema_decay),
     )  # fmt: skip
     checkpointer.close()
-    info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
-            "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
-    save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
+    exported = exported_params(state.params, state.opt_state, cfg.ema_decay)
     last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f} (L1 {last['held_out_l1']:.4f}, KL "
             f"{last['held_out_kl']:.4f}), action error "
             f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
+    held += validation_note(log)
+    held += export_params(out, exported, info, state.step, best)
     print(f"act: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 

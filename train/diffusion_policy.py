@@ -46,9 +46,11 @@ import optax
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
+    best_tracker,
     check_action_dataset,
     check_batch_size,
     cli,
+    export_params,
     last_record,
     load_train_config,
     open_checkpoints,
@@ -61,11 +63,13 @@ from wpjax.baselines.diffusion_policy import (
     DiffusionPolicy,
     DPConfig,
     DPTrainConfig,
+    as_policy,
     ema_tracker,
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.checkpoint import portable_path, save_params
+from wpjax.baselines.rollout import with_validation
+from wpjax.checkpoint import portable_path
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
 
@@ -115,9 +119,17 @@ def build(model: DPConfig, optim: tl.OptimConfig, ema_decay: float, steps: int, 
     return Programs(dp, params, optimizer, mesh, train_step, eval_step, sample)
 
 
-def exported_params(state: Any, ema_decay: float) -> Any:
-    """The parameters to export: the weight average (in the optimiser state) or the params."""
-    return state.opt_state[-1].ema if ema_decay > 0 else state.params
+def exported_params(params: Any, opt_state: Any, ema_decay: float) -> Any:
+    """The parameters to export (and to evaluate): the weight average (in the optimiser state)
+    or the trained ones."""
+    return opt_state[-1].ema if ema_decay > 0 else params
+
+
+def validation_note(log: tl.MetricsLog) -> str:
+    """The newest closed-loop validation for the trainer's summary line ("" without one)."""
+    v = last_record(log, "val_failure")
+    return (f", closed-loop validation {v['val_success_5cm']:.0%} at 5 cm "
+            f"(val_failure {v['val_failure']:.3f})" if v else "")  # fmt: skip
 
 
 def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: DPTrainConfig):
@@ -177,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     evaluate = None
     if held_out_eps.size:
         evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg, "held-out"), cfg)
+    evaluate = with_validation(evaluate, as_policy(prog.dp, None, cfg.data.resolution), cfg.val)
+    info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
+            "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
+    best = best_tracker(out, cfg, info, evaluate, state, resume)
     local_batch = c.batch_size // jax.process_count()
     print(f"diffusion policy: {ds.num_episodes} episodes ({len(train_eps)} trained on), "
           f"{len(train_table)} training windows, {jax.device_count()} device(s)", flush=True)
@@ -189,15 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     state, reason = tl.fit(
         c, state, prog.train_step, next_batch, checkpointer, log,
         run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
-        desc="diffusion policy",
+        desc="diffusion policy", best=best,
+        eval_params=lambda params, opt_state: exported_params(params, opt_state, cfg.ema_decay),
     )  # fmt: skip
     checkpointer.close()
-    info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
-            "step": state.step, "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
-    save_params(out / "params", exported_params(state, cfg.ema_decay), info, overwrite=True)
+    exported = exported_params(state.params, state.opt_state, cfg.ema_decay)
     last = last_record(log)
     held = (f", held-out loss {last['held_out_loss']:.4f}, action error "
             f"{last['held_out_action_err_m_per_s']:.4f} m/s" if last else "")  # fmt: skip
+    held += validation_note(log)
+    held += export_params(out, exported, info, state.step, best)
     print(f"diffusion policy: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 

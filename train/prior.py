@@ -46,9 +46,11 @@ import numpy as np
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
+    best_tracker,
     check_action_dataset,
     check_batch_size,
     cli,
+    export_params,
     last_record,
     load_train_config,
     open_checkpoints,
@@ -58,7 +60,7 @@ from wpjax.runs import (
     start_state,
     windows,
 )
-from wpjax.checkpoint import load_params, portable_path, save_params
+from wpjax.checkpoint import portable_path
 from wpjax.data import Dataset, load_dataset, sample_windows
 from wpjax.prior import ActionPrior, PriorConfig, PriorTrainConfig
 from wpjax.world_model import WorldModelState
@@ -158,13 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         starts = windows(ds, window, held_out_eps, "held-out")
         evaluate = make_evaluator(prog, ds, starts, cfg, window)
     info = {"prior": config_lib.to_dict(cfg.model), "run": portable_path(out)}
-    best = None
-    if c.keep_best:
-        if evaluate is None:
-            raise config_lib.ConfigError("train.keep_best needs held-out episodes "
-                                         "(data.held_out_fraction > 0)")  # fmt: skip
-        best = tl.BestParams(out / "best_params", c.keep_best, info,
-                             resume_step=state.step if resume else None)  # fmt: skip
+    best = best_tracker(out, cfg, info, evaluate, state, resume)
     local_batch = c.batch_size // jax.process_count()
 
     def next_batch(rng):
@@ -179,16 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpointer.close()
     last = last_record(log)
     held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
-    if best is not None and best.step is not None:
-        save_params(out / "params_last", state.params, {**info, "step": state.step},
-                    overwrite=True)  # fmt: skip
-        kept = load_params(best.path, state.params)
-        chosen = {"metric": best.metric, "value": best.value, "step": best.step}
-        save_params(out / "params", kept, {**info, "step": best.step, "best": chosen,
-                                           "last_step": state.step}, overwrite=True)  # fmt: skip
-        held += f"; exported step {best.step} ({best.metric} {best.value:.4f})"
-    else:
-        save_params(out / "params", state.params, {**info, "step": state.step}, overwrite=True)
+    held += export_params(out, state.params, info, state.step, best)
     print(f"prior: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 

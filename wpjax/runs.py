@@ -29,7 +29,7 @@ from wpjax.fileio import atomic_path
 from wpjax.train_loop import LoopConfig
 
 RESUMABLE = frozenset(
-    {"data.verify", "data.sample_steps"}
+    {"data.verify", "data.sample_steps", "val.starts", "val.steps", "val.seed", "val.scene"}
     | {
         f"train.{f.name}"
         for f in dataclasses.fields(LoopConfig)
@@ -37,8 +37,8 @@ RESUMABLE = frozenset(
     }
 )
 """Config keys that may change when a run resumes (the loop's budgets and logging, not its batch
-size or seed, and data settings that do not change what is trained on); any other difference
-is an error."""
+size or seed, data settings that do not change what is trained on, and the closed-loop
+validation of the BC trainers); any other difference is an error."""
 
 
 def write_json(path: Path, obj: dict) -> None:
@@ -242,6 +242,45 @@ def start_state(
     config_lib.save_json(cfg, out / "config.json")
     log = tl.MetricsLog(out / "metrics.jsonl", resume_step=state.step if resume else None)
     return state, log
+
+
+def best_tracker(out: Path, cfg: Any, info: dict, evaluate: Any, state: Any,
+                 resume: bool) -> tl.BestParams | None:  # fmt: skip
+    """With ``train.keep_best`` set, the :class:`~wpjax.train_loop.BestParams` keeping the best
+    evaluation's parameters in ``out/best_params``; else None.
+
+    Raises:
+        ConfigError: ``keep_best`` without any evaluation (no held-out episodes, no validation).
+    """
+    metric = cfg.train.keep_best
+    if not metric:
+        return None
+    if evaluate is None:
+        raise config_lib.ConfigError(
+            f"train.keep_best={metric!r} needs an evaluation: held-out episodes "
+            "(data.held_out_fraction > 0) or closed-loop validation (val.starts > 0, BC trainers)"
+        )
+    return tl.BestParams(out / "best_params", metric, info,
+                         resume_step=state.step if resume else None)  # fmt: skip
+
+
+def export_params(out: Path, params: Any, info: dict, step: int,
+                  best: tl.BestParams | None) -> str:  # fmt: skip
+    """Writes the inference parameters ``out/params``: those of the best evaluation when
+    ``best`` kept any (the last ones then go to ``out/params_last``; ``config.json`` records
+    ``best`` {metric, value, step} and ``last_step``), else ``params`` of ``step``. Returns a
+    note for the trainer's summary line ("" or "; exported step N (metric value)")."""
+    from wpjax.checkpoint import load_params, save_params
+
+    if best is None or best.step is None:
+        save_params(out / "params", params, {**info, "step": step}, overwrite=True)
+        return ""
+    save_params(out / "params_last", params, {**info, "step": step}, overwrite=True)
+    kept = load_params(best.path, params)
+    chosen = {"metric": best.metric, "value": best.value, "step": best.step}
+    save_params(out / "params", kept, {**info, "step": best.step, "best": chosen,
+                                       "last_step": step}, overwrite=True)  # fmt: skip
+    return f"; exported step {best.step} ({best.metric} {best.value:.4f})"
 
 
 def last_record(log: tl.MetricsLog, key: str = "held_out_loss") -> dict:

@@ -303,6 +303,7 @@ def fit(
     start_time: float | None = None,
     desc: str = "train",
     best: BestParams | None = None,
+    eval_params: Callable[[Any, Any], Any] | None = None,
 ) -> tuple[TrainState, str]:
     """Trains from ``state`` to ``config.steps`` (or until ``config.max_minutes``).
 
@@ -321,13 +322,17 @@ def fit(
         start_time: ``time.monotonic()`` at the start of the run (for ``max_minutes``).
         desc: progress-bar label.
         best: offered the parameters after every evaluation (``config.keep_best``).
+        eval_params: ``eval_params(params, opt_state)``: the parameters ``evaluate`` and
+            ``best`` see (e.g. a weight average kept in the optimiser state); default: the
+            trained ones.
 
     Returns:
         ``(state, reason)`` with reason ``"done"`` or ``"time_limit"``.
     """
     if config.keep_best and best is None:
         raise ValueError(f"train.keep_best={config.keep_best!r}: this trainer does not export "
-                         "the best evaluation's parameters (train/prior.py does); unset it")
+                         "the best evaluation's parameters (train/prior.py, "
+                         "diffusion_policy.py and act.py do); unset it")
     start_time = time.monotonic() if start_time is None else start_time
     budget = math.inf if config.max_minutes is None else 60.0 * config.max_minutes
     params, opt_state, rng, step = state.params, state.opt_state, state.rng, state.step
@@ -359,10 +364,11 @@ def fit(
                 raise FloatingPointError(f"{desc}: loss is {metrics['loss']} at step {step}")
         paused = time.monotonic()  # evaluation, samples and checkpoints don't count in the rate
         if evaluate is not None and due(config.eval_every):
-            evaluation = evaluate(params)
+            shown = params if eval_params is None else eval_params(params, opt_state)
+            evaluation = evaluate(shown)
             record.update(evaluation)
             if best is not None:
-                best.update(params, step, evaluation)
+                best.update(shown, step, evaluation)
             last_eval = step
         if sample is not None and due(config.sample_every):
             sample(params, step)
@@ -376,9 +382,10 @@ def fit(
         bar.update(1)
     bar.close()
     if evaluate is not None and last_eval != step:
-        evaluation = evaluate(params)
+        shown = params if eval_params is None else eval_params(params, opt_state)
+        evaluation = evaluate(shown)
         if best is not None:
-            best.update(params, step, evaluation)
+            best.update(shown, step, evaluation)
         log.write({"step": step, **evaluation, "elapsed_s": time.monotonic() - start_time})
     if sample is not None and last_sample != step:
         sample(params, step)

@@ -61,7 +61,12 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wpjax.baselines.diffusion_policy import DPDataConfig, DPNetConfig, ImageEncoder
+from wpjax.baselines.diffusion_policy import (
+    ClosedLoopValConfig,
+    DPDataConfig,
+    DPNetConfig,
+    ImageEncoder,
+)
 from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
 from wpjax.nn import random_shift
 from wpjax.nn.transformer import Transformer, TransformerBlock
@@ -163,8 +168,9 @@ class ACTConfig:
 class ACTTrainConfig:
     """Everything ``train/act.py`` needs besides the dataset and output paths.
 
-    ``data`` is read as Diffusion Policy's is; ``ema_decay``: the largest decay of the weight
-    average (0: none, as in ACT; the exported parameters are then the trained ones).
+    ``data`` and ``val`` (closed-loop validation, off by default) are read as Diffusion
+    Policy's are; ``ema_decay``: the largest decay of the weight average (0: none, as in ACT;
+    the exported parameters are then the trained ones).
     """
 
     model: ACTConfig = ACTConfig()
@@ -172,6 +178,7 @@ class ACTTrainConfig:
     optim: OptimConfig = OptimConfig()
     train: LoopConfig = LoopConfig()
     ema_decay: float = 0.0
+    val: ClosedLoopValConfig = ClosedLoopValConfig()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema_decay < 1.0:
@@ -438,15 +445,23 @@ def load(path: str | os.PathLike) -> tuple[ACT, nnx.State, dict]:
 
 
 def _policy(path: str | os.PathLike | None, ensemble: bool):
-    from wpjax.baselines.rollout import Policy
-
     name = "act_ensemble" if ensemble else "act"
     if path is None:
         raise ValueError(f"{name} needs a checkpoint: --policy {name}=<run>")
     model, params, saved = load(path)
-    c, res = model.config, int(saved["resolution"])
-    info = {"checkpoint": portable_path(path), "step": saved.get("step"),
-            "chunk": c.net.chunk, "latent": "prior mean (z = 0)",
+    return as_policy(model, params, int(saved["resolution"]), ensemble,
+                     {"checkpoint": portable_path(path), "step": saved.get("step")})  # fmt: skip
+
+
+def as_policy(model: ACT, params, resolution: int, ensemble: bool = False,
+              info: dict | None = None):  # fmt: skip
+    """``model`` with ``params`` as a closed-loop policy (:mod:`wpjax.baselines.rollout`):
+    chunked execution, or temporal ensembling with ``ensemble``."""
+    from wpjax.baselines.rollout import Policy
+
+    name = "act_ensemble" if ensemble else "act"
+    c, res = model.config, resolution
+    info = {**(info or {}), "chunk": c.net.chunk, "latent": "prior mean (z = 0)",
             "temporal_ensemble": ensemble}  # fmt: skip
     if ensemble:
         info.update(ensemble_window=c.ensemble_window, ensemble_decay=c.ensemble_decay)
@@ -472,6 +487,7 @@ __all__ = [
     "ACTNet",
     "ACTNetConfig",
     "ACTTrainConfig",
+    "as_policy",
     "kl_divergence",
     "load",
     "load_ensemble_policy",

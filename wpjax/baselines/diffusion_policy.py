@@ -161,11 +161,34 @@ class DPDataConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ClosedLoopValConfig:
+    """Closed-loop validation while training (Diffusion Policy and ACT): at every evaluation the
+    exported parameters run ``starts`` push-T episodes of ``steps`` steps on the true simulator,
+    one run each, from ``scene.reset(split(PRNGKey(seed), starts)[i])``. The default seed 300
+    draws neither the evaluation's starts (seed 100) nor the demonstrations' (200). The metrics
+    join the evaluation record as ``val_success_<d>cm``, ``val_min_err_cm`` and
+    ``val_failure`` (1 − the mean success over the four thresholds, lower is better), so
+    ``train.keep_best=val_failure`` exports the step that did best in closed loop instead of
+    the one with the lowest loss. ``starts`` 0: off.
+    """
+
+    starts: int = 0
+    steps: int = 300
+    seed: int = 300
+    scene: str = "push_t"
+
+    def __post_init__(self) -> None:
+        if self.starts < 0 or self.steps < 1:
+            raise ValueError(f"val.starts must be >= 0 and val.steps >= 1, got {self.starts}, "
+                             f"{self.steps}")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
 class DPTrainConfig:
     """Everything ``train/diffusion_policy.py`` needs besides the dataset and output paths.
 
     ``ema_decay``: the largest decay of the weight average (0: none; the exported parameters
-    are then the trained ones).
+    are then the trained ones). ``val``: closed-loop validation (off by default).
     """
 
     model: DPConfig = DPConfig()
@@ -173,6 +196,7 @@ class DPTrainConfig:
     optim: OptimConfig = OptimConfig()
     train: LoopConfig = LoopConfig()
     ema_decay: float = 0.999
+    val: ClosedLoopValConfig = ClosedLoopValConfig()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema_decay < 1.0:
@@ -542,20 +566,26 @@ def load(path: str | os.PathLike) -> tuple[DiffusionPolicy, nnx.State, dict]:
 
 def load_policy(path: str | os.PathLike):
     """The closed-loop policy of a trained run (the contract of :mod:`wpjax.baselines.rollout`)."""
-    from wpjax.baselines.rollout import Policy
-
     if path is None:
         raise ValueError("diffusion_policy needs a checkpoint: --policy diffusion_policy=<run>")
     dp, params, info = load(path)
+    return as_policy(dp, params, int(info["resolution"]),
+                     {"checkpoint": portable_path(path), "step": info.get("step")})  # fmt: skip
+
+
+def as_policy(dp: DiffusionPolicy, params: Any, resolution: int, info: dict | None = None):
+    """``dp`` with ``params`` as a closed-loop policy (:mod:`wpjax.baselines.rollout`)."""
+    from wpjax.baselines.rollout import Policy
+
     c = dp.config.net
+    info = {**(info or {}), "denoiser_calls": diffusion.num_network_calls(dp.config.edm)}
     return Policy("diffusion_policy", dp.act, params, history=c.obs_horizon,
-                  exec_steps=c.action_horizon, resolution=int(info["resolution"]),
-                  info={"checkpoint": portable_path(path), "step": info.get("step"),
-                        "denoiser_calls": diffusion.num_network_calls(dp.config.edm)})  # fmt: skip
+                  exec_steps=c.action_horizon, resolution=resolution, info=info)  # fmt: skip
 
 
 __all__ = [
     "DP_EDM",
+    "ClosedLoopValConfig",
     "DPConfig",
     "DPDataConfig",
     "DPNet",
@@ -564,6 +594,7 @@ __all__ = [
     "DiffusionPolicy",
     "EmaState",
     "ImageEncoder",
+    "as_policy",
     "ema_tracker",
     "load",
     "load_policy",

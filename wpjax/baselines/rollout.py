@@ -321,6 +321,51 @@ def evaluate_policy(
     return {k: v.reshape(runs, n, *v.shape[1:]) for k, v in m.items()}, ro
 
 
+def closed_loop_validator(scene: Scene, policy: Policy, num_starts: int, max_steps: int,
+                          seed: int, starts: SimState | None = None,
+                          ) -> Callable[[Any], dict[str, float]]:  # fmt: skip
+    """``validate(params) -> metrics``: ``policy`` with ``params`` on ``num_starts`` fixed starts
+    (:func:`eval_starts` of ``seed``, or ``starts``), one run each, ``max_steps`` steps
+    (compiled once; the parameters are traced). Metrics: ``val_success_<d>cm`` per threshold,
+    ``val_min_err_cm`` (mean closest approach) and ``val_failure`` (1 − mean success over the
+    thresholds)."""
+    if num_starts < 1:
+        raise ValueError(f"closed-loop validation needs num_starts >= 1, got {num_starts}")
+    starts = eval_starts(scene, num_starts, seed) if starts is None else starts
+
+    def validate(params: Any) -> dict[str, float]:
+        m, _ = evaluate_policy(scene, dataclasses.replace(policy, params=params),
+                               num_starts=num_starts, runs=1, max_steps=max_steps,
+                               starts=starts)  # fmt: skip
+        success = np.asarray(m["success"], np.float64).mean(axis=(0, 1))  # [thresholds]
+        out = {f"val_success_{th * 100:g}cm": float(v)
+               for th, v in zip(THRESHOLDS_M, success, strict=True)}  # fmt: skip
+        out["val_min_err_cm"] = float(np.mean(m["min_err_cm"]))
+        out["val_failure"] = float(1.0 - success.mean())
+        return out
+
+    return validate
+
+
+def with_validation(evaluate: Callable[[Any], dict] | None, policy: Policy,
+                    val: Any) -> Callable[[Any], dict] | None:  # fmt: skip
+    """``evaluate`` (None: nothing) followed by :func:`closed_loop_validator` of ``policy`` on
+    scene ``val.scene`` at the policy's resolution, as ``val`` (a
+    :class:`~wpjax.baselines.diffusion_policy.ClosedLoopValConfig`) sets it; ``evaluate``
+    unchanged when ``val.starts`` is 0."""
+    if not val.starts:
+        return evaluate
+    from wpjax.sim import make_scene
+
+    scene = make_scene(val.scene, resolution=policy.resolution)
+    validate = closed_loop_validator(scene, policy, val.starts, val.steps, val.seed)
+
+    def both(params: Any) -> dict:
+        return {**(evaluate(params) if evaluate is not None else {}), **validate(params)}
+
+    return both
+
+
 def summary_rows(method: str, metrics: dict, **common: Any) -> list[dict]:
     """One row per threshold and one for coverage: mean and std over runs of the success
     fraction (``metrics`` as returned by :func:`evaluate_policy`)."""
@@ -370,6 +415,7 @@ __all__ = [
     "ActFn",
     "Policy",
     "Rollout",
+    "closed_loop_validator",
     "episode_metrics",
     "eval_starts",
     "evaluate_policy",
@@ -380,4 +426,5 @@ __all__ = [
     "run_policy",
     "summary_rows",
     "summary_table",
+    "with_validation",
 ]
