@@ -87,3 +87,19 @@ def test_settings_digest_and_resumable(tmp_path):
     assert table.resumable(old, "mcts_geometric", "other") == ({}, [])
     assert table.resumable(old, "mcts_progress", d) == ({}, [])
     assert table.resumable(None, "mcts_geometric", d) == ({}, [])
+
+
+def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    args = table.parse_args(["--data", str(data)])
+    assert args.prior == table.ROOT / "checkpoints/prior_push_t"
+    assert args.methods == list(table.MCTS_METHODS)  # every reward's checkpoint ships
+    args = table.parse_args(["--data", str(data), "--progress", "none", "--encoder", "None"])
+    assert args.progress is None and args.encoder is None and args.methods == ["mcts_geometric"]
+    with pytest.raises(SystemExit):  # a dropped checkpoint cannot be asked for
+        table.parse_args(["--data", str(data), "--progress", "none", "--methods", "mcts_progress"])
+    with pytest.raises(SystemExit):  # no prior: no MCTS method, and no policy either
+        table.parse_args(["--data", str(data), "--prior", "none"])
+    args = table.parse_args(["--data", str(data), "--prior", "none", "--policy", "zero"])
+    assert args.methods == [] and args.specs == [("zero", None)]
