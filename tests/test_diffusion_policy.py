@@ -243,6 +243,15 @@ def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
                             "step": best["step"]}  # fmt: skip
     assert info["step"] == best["step"] and info["last_step"] == 4
     assert (out / "params_last" / "config.json").is_file()
+    # what was validated and exported is the weight average at the kept step (its checkpoint)
+    _, params, _ = dpl.load(out)
+    want_cfg = C.apply_overrides(C.load_config(TINY), ["train.progress=false"])
+    prog = script.build(CFG, want_cfg.optim, want_cfg.ema_decay, 0, 0, tuple(jax.local_devices()))
+    like = tl.init_state(jax.tree.map(jnp.copy, prog.params), prog.optimizer, prog.mesh, 0)
+    kept, _ = ck.Checkpointer(out / "checkpoints").restore(like, step=best["step"])
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(kept.opt_state[-1].ema),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(C.ConfigError, match="val.starts must be >= 0"):
         run(data, tmp_path / "v", "val.starts=-1")
 
