@@ -229,6 +229,38 @@ def test_cli_trains_writes_everything_resumes_and_exports_both_policies(data, tm
     assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6]
 
 
+def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
+    """val.starts > 0: ACT's weight average is run on the simulator (16-px push-T, a few
+    steps) at every evaluation; train.keep_best=val_failure exports the best of them."""
+    out = tmp_path / "run"
+    assert run(data, out, "val.starts=2", "val.steps=3", "train.keep_best=val_failure") == 0
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in log if "val_failure" in r]
+    assert [r["step"] for r in evals] == [2, 4]
+    for r in evals:
+        assert {"held_out_loss", "val_success_5cm", "val_min_err_cm"} <= set(r)
+        assert 0.0 <= r["val_failure"] <= 1.0 and r["val_min_err_cm"] > 0
+    best = min(evals, key=lambda r: r["val_failure"])  # the first of equals is kept
+    _, params, info = actl.load(out)
+    assert info["best"] == {"metric": "val_failure", "value": best["val_failure"],
+                            "step": best["step"]}  # fmt: skip
+    assert info["step"] == best["step"] and info["last_step"] == 4
+    _, last, last_info = actl.load(out / "params_last")
+    assert last_info["step"] == 4
+    # the exported parameters are the weight average in the kept step's checkpoint
+    cfg = C.apply_overrides(C.load_config(TINY), ["train.progress=false"])
+    prog = script.build(CFG, cfg.optim, cfg.ema_decay, 0, 0, tuple(jax.local_devices()))
+    like = tl.init_state(jax.tree.map(jnp.copy, prog.params), prog.optimizer, prog.mesh, 0)
+    cp = ck.Checkpointer(out / "checkpoints")
+    for step, got in ((best["step"], params), (4, last)):
+        kept, _ = cp.restore(like, step=step)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(kept.opt_state[-1].ema),
+                        strict=True):  # fmt: skip
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(C.ConfigError, match="val.starts must be >= 0"):
+        run(data, tmp_path / "v", "val.starts=-1")
+
+
 def test_bad_inputs_are_clear_errors(model, data, tmp_path):
     act, params, _, _ = model
     with pytest.raises(ValueError, match=r"state.frames must be uint8 \[>= 1, H, W, 3\]"):
