@@ -45,7 +45,14 @@ from flax import nnx
 from wpjax import diffusion
 from wpjax.checkpoint import load_params, read_params_config
 from wpjax.diffusion import EDMConfig
-from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3, random_shift
+from wpjax.nn import (
+    AdaGroupNorm,
+    FourierFeatures,
+    GroupNorm,
+    StaticModel,
+    conv3x3,
+    random_shift,
+)
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float
 
@@ -291,7 +298,7 @@ class PriorNet(nnx.Module):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ActionPrior:
+class ActionPrior(StaticModel):
     """Static half of the prior; pair it with ``params`` from :meth:`create` or :func:`load`.
 
     Attributes:
@@ -301,15 +308,11 @@ class ActionPrior:
     """
 
     config: PriorConfig
-    graphdef: nnx.GraphDef
-    buffers: nnx.State
 
     @classmethod
     def create(cls, config: PriorConfig, key: jax.Array) -> tuple[ActionPrior, nnx.State]:
         """Initialise a network; returns ``(prior, params)``."""
-        net = PriorNet(config.net, rngs=nnx.Rngs(params=key))
-        graphdef, params, buffers = nnx.split(net, nnx.Param, ...)
-        return cls(config, graphdef, buffers), params
+        return cls.from_module(config, PriorNet(config.net, rngs=nnx.Rngs(params=key)))
 
     @property
     def chunk(self) -> int:
@@ -320,10 +323,6 @@ class ActionPrior:
     def context(self) -> int:
         """Frames a state (or a training window's context) must hold."""
         return self.config.net.context
-
-    def network(self, params: nnx.State) -> PriorNet:
-        """The network with ``params`` (merge; cheap under ``jit``)."""
-        return nnx.merge(self.graphdef, params, self.buffers)
 
     def _observe(self, net: PriorNet, frames: jax.Array, actions: jax.Array) -> jax.Array:
         """Observation ``[1, D]`` from context frames uint8 ``[n, H, W, C]`` and the actions

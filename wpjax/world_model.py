@@ -32,7 +32,7 @@ from flax import nnx
 
 from wpjax import diffusion
 from wpjax.diffusion import EDMConfig
-from wpjax.nn import Denoiser, DenoiserConfig
+from wpjax.nn import Denoiser, DenoiserConfig, StaticModel
 
 
 def frames_to_float(frames: jax.Array) -> jax.Array:
@@ -98,7 +98,7 @@ class WorldModelConfig:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class WorldModel:
+class WorldModel(StaticModel):
     """Static half of the world model; pair it with ``params`` from :meth:`create`.
 
     Attributes:
@@ -109,24 +109,16 @@ class WorldModel:
     """
 
     config: WorldModelConfig
-    graphdef: nnx.GraphDef
-    buffers: nnx.State
 
     @classmethod
     def create(cls, config: WorldModelConfig, key: jax.Array) -> tuple[WorldModel, nnx.State]:
         """Initialise a denoiser; returns ``(world_model, params)``."""
-        model = Denoiser(config.denoiser, rngs=nnx.Rngs(params=key))
-        graphdef, params, buffers = nnx.split(model, nnx.Param, ...)
-        return cls(config, graphdef, buffers), params
+        return cls.from_module(config, Denoiser(config.denoiser, rngs=nnx.Rngs(params=key)))
 
     @property
     def history(self) -> int:
         """Number h of past frames and actions conditioned on."""
         return self.config.denoiser.history
-
-    def network(self, params: nnx.State) -> Denoiser:
-        """The denoiser module with ``params`` (merge; cheap under ``jit``)."""
-        return nnx.merge(self.graphdef, params, self.buffers)
 
     def net_fn(self, params: nnx.State) -> diffusion.NetFn:
         """Raw network F for one frame: ``F(x_in [H, W, C], c_noise [], cond) -> [H, W, C]``

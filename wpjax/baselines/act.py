@@ -68,7 +68,7 @@ from wpjax.baselines.diffusion_policy import (
     ImageEncoder,
 )
 from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
-from wpjax.nn import random_shift
+from wpjax.nn import StaticModel, random_shift
 from wpjax.nn.transformer import Transformer, TransformerBlock
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float
@@ -296,7 +296,7 @@ class ACTNet(nnx.Module):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ACT:
+class ACT(StaticModel):
     """Static half of the policy; pair it with ``params`` from :meth:`create` or :func:`load`.
 
     Attributes:
@@ -306,24 +306,16 @@ class ACT:
     """
 
     config: ACTConfig
-    graphdef: nnx.GraphDef
-    buffers: nnx.State
 
     @classmethod
     def create(cls, config: ACTConfig, key: jax.Array) -> tuple[ACT, nnx.State]:
         """Initialise a network; returns ``(act, params)``."""
-        net = ACTNet(config.net, rngs=nnx.Rngs(params=key))
-        graphdef, params, buffers = nnx.split(net, nnx.Param, ...)
-        return cls(config, graphdef, buffers), params
+        return cls.from_module(config, ACTNet(config.net, rngs=nnx.Rngs(params=key)))
 
     @property
     def ensemble_history(self) -> int:
         """Frames a temporal-ensembling observation holds: ``obs_horizon + ensemble_window − 1``."""
         return self.config.net.obs_horizon + self.config.ensemble_window - 1
-
-    def network(self, params: nnx.State) -> ACTNet:
-        """The network with ``params`` (merge; cheap under ``jit``)."""
-        return nnx.merge(self.graphdef, params, self.buffers)
 
     def _check_frames(self, frames: jax.Array, need: int, what: str) -> None:
         c = self.config.net

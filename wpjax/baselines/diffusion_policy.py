@@ -53,7 +53,14 @@ from flax import nnx
 from wpjax import diffusion
 from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
 from wpjax.diffusion import EDMConfig
-from wpjax.nn import AdaGroupNorm, FourierFeatures, GroupNorm, conv3x3, random_shift
+from wpjax.nn import (
+    AdaGroupNorm,
+    FourierFeatures,
+    GroupNorm,
+    StaticModel,
+    conv3x3,
+    random_shift,
+)
 from wpjax.train_loop import LoopConfig, OptimConfig
 from wpjax.world_model import WorldModelState, frames_to_float
 
@@ -355,7 +362,7 @@ class DPNet(nnx.Module):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class DiffusionPolicy:
+class DiffusionPolicy(StaticModel):
     """Static half of the policy; pair it with ``params`` from :meth:`create` or :func:`load`.
 
     Attributes:
@@ -365,15 +372,11 @@ class DiffusionPolicy:
     """
 
     config: DPConfig
-    graphdef: nnx.GraphDef
-    buffers: nnx.State
 
     @classmethod
     def create(cls, config: DPConfig, key: jax.Array) -> tuple[DiffusionPolicy, nnx.State]:
         """Initialise a network; returns ``(policy, params)``."""
-        net = DPNet(config.net, rngs=nnx.Rngs(params=key))
-        graphdef, params, buffers = nnx.split(net, nnx.Param, ...)
-        return cls(config, graphdef, buffers), params
+        return cls.from_module(config, DPNet(config.net, rngs=nnx.Rngs(params=key)))
 
     @property
     def obs_horizon(self) -> int:
@@ -386,10 +389,6 @@ class DiffusionPolicy:
     @property
     def pred_horizon(self) -> int:
         return self.config.net.pred_horizon
-
-    def network(self, params: nnx.State) -> DPNet:
-        """The network with ``params`` (merge; cheap under ``jit``)."""
-        return nnx.merge(self.graphdef, params, self.buffers)
 
     def _check_state(self, state: WorldModelState) -> None:
         c = self.config.net
