@@ -49,7 +49,10 @@ rewritten after every slice, so a run cut off by a time limit keeps what it fini
 already in ``--out`` with the same ``settings_digest`` (a hash of the checkpoints' bytes, the
 dataset's file sizes, starts, seeds, ``--batch`` and budgets) are kept and only the others run;
 with other settings the method starts over. A 100-start method takes about 4 × 255 s plus a
-50 s compile at ``--batch 25`` on one H100. Figures beside it
+50 s compile at ``--batch 25`` on one H100; with ``--no-step-progress`` (no host callback in
+the program) and ``JAX_COMPILATION_CACHE_DIR`` set, a later process on the same machine loads
+that program from JAX's persistent cache instead (the tiny CPU check: 106 s to 27 s, identical
+results). Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
 markdown table (methods × thresholds) is printed.
@@ -131,6 +134,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--merge", action="store_true",
                    help="keep the other methods' results already in --out (fill the table "
                    "method by method)")
+    p.add_argument("--no-step-progress", action="store_true",
+                   help="no progress lines from inside the compiled search (a host callback); "
+                   "without it, JAX's persistent compilation cache (JAX_COMPILATION_CACHE_DIR) "
+                   "can keep the compiled slice program for the next process")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
@@ -375,7 +382,8 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         if compiled is None:
             t0 = time.perf_counter()
             compiled = ag.run_agent.lower(agent, scene, params, env, mcts, None, runner, k,
-                                          progress_fn=progress,
+                                          progress_fn=None if args.no_step_progress
+                                          else progress,
                                           mesh=args.mesh).compile()  # fmt: skip
             compile_s = time.perf_counter() - t0
             print(f"  compiled in {compile_s:.1f} s", flush=True)

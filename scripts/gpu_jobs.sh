@@ -58,6 +58,9 @@ OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
+# compiled programs kept for the next call on the same machine (the table's slice program
+# compiles in ~50 s; it runs without in-program progress lines so that it can be cached)
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jax_cache}
 [ -n "${COMMIT:-}" ] && export WPJAX_GIT_COMMIT=$COMMIT
 if [ -n "${WHEELS:-}" ]; then
   site=$(mktemp -d)
@@ -143,7 +146,7 @@ for s in "$@"; do
     table) mkdir -p runs/table
            step table 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-25}" \
-             --out runs/table/push_t_table.json
+             --no-step-progress --out runs/table/push_t_table.json
            [ -f runs/table/push_t_table.json ] && cp runs/table/push_t_table.json "$OUT/"
            for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
