@@ -1,6 +1,7 @@
 """The push-T table script's bookkeeping: summary rows rebuilt from per-start records equal the
 ones computed from the metric arrays, and resuming keeps only slices made with the same
-settings. (The table's episodes themselves are covered by test_agent.)"""
+settings. (The table's episodes themselves are covered by test_agent; a slow test runs the
+whole script.)"""
 
 from __future__ import annotations
 
@@ -103,3 +104,34 @@ def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_pa
         table.parse_args(["--data", str(data), "--prior", "none"])
     args = table.parse_args(["--data", str(data), "--prior", "none", "--policy", "zero"])
     assert args.methods == [] and args.specs == [("zero", None)]
+
+
+@pytest.mark.slow
+def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
+    """The whole script on the shipped checkpoints (``--tiny``: 2 starts, tiny budgets, CPU
+    ~15 min), one start per slice: every protocol's rows, one record per start and protocol,
+    a complete timing and the figure; ``--resume`` keeps both slices and runs none again."""
+    import json
+
+    from wpjax.data.generate import generate_play
+
+    data = generate_play("push_t", tmp_path / "play", hours=10 * 40 * 0.18 / 3600, seed=0,
+                         envs=10, progress=False)  # fmt: skip
+    out = tmp_path / "table" / "push_t_table.json"
+    argv = ["--tiny", "--data", str(data), "--methods", "mcts_progress", "--batch", "1",
+            "--no-step-progress", "--out", str(out)]  # fmt: skip
+    assert table.main(argv) == 0
+    doc = json.loads(out.read_text())
+    protocols = {r["protocol"] for r in doc["rows"]}
+    assert protocols == {"world_model", "open_loop", "closed_loop"}
+    assert all(r["starts"] == 2 and r["complete"] for r in doc["rows"])
+    assert len(doc["per_start"]) == 2 * 3
+    assert sorted({r["start"] for r in doc["per_start"]}) == [0, 1]
+    (t,) = doc["timing"]
+    assert t["complete"] and t["starts_done"] == 2 and set(t["slice_wall_s"]) == {"0", "1"}
+    (fig,) = doc["figures"]
+    assert (out.parent / "figures" / "push_t_table_mcts_progress.png").is_file(), fig
+    assert table.main([*argv, "--resume"]) == 0
+    again = json.loads(out.read_text())
+    assert again["per_start"] == doc["per_start"] and again["rows"] == doc["rows"]
+    assert again["timing"][0]["slice_wall_s"] == t["slice_wall_s"]  # nothing ran again
