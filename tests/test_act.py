@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from bc_validation import check_closed_loop_validation
 from flax import nnx
 
 from scripts import load_script
@@ -230,35 +231,10 @@ def test_cli_trains_writes_everything_resumes_and_exports_both_policies(data, tm
 
 
 def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
-    """val.starts > 0: ACT's weight average is run on the simulator (16-px push-T, a few
-    steps) at every evaluation; train.keep_best=val_failure exports the best of them."""
-    out = tmp_path / "run"
-    assert run(data, out, "val.starts=2", "val.steps=3", "train.keep_best=val_failure") == 0
-    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    evals = [r for r in log if "val_failure" in r]
-    assert [r["step"] for r in evals] == [2, 4]
-    for r in evals:
-        assert {"held_out_loss", "val_success_5cm", "val_min_err_cm"} <= set(r)
-        assert 0.0 <= r["val_failure"] <= 1.0 and r["val_min_err_cm"] > 0
-    best = min(evals, key=lambda r: r["val_failure"])  # the first of equals is kept
-    _, params, info = actl.load(out)
-    assert info["best"] == {"metric": "val_failure", "value": best["val_failure"],
-                            "step": best["step"]}  # fmt: skip
-    assert info["step"] == best["step"] and info["last_step"] == 4
-    _, last, last_info = actl.load(out / "params_last")
-    assert last_info["step"] == 4
-    # the exported parameters are the weight average in the kept step's checkpoint
-    cfg = C.apply_overrides(C.load_config(TINY), ["train.progress=false"])
-    prog = script.build(CFG, cfg.optim, cfg.ema_decay, 0, 0, tuple(jax.local_devices()))
-    like = tl.init_state(jax.tree.map(jnp.copy, prog.params), prog.optimizer, prog.mesh, 0)
-    cp = ck.Checkpointer(out / "checkpoints")
-    for step, got in ((best["step"], params), (4, last)):
-        kept, _ = cp.restore(like, step=step)
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(kept.opt_state[-1].ema),
-                        strict=True):  # fmt: skip
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(C.ConfigError, match="val.starts must be >= 0"):
-        run(data, tmp_path / "v", "val.starts=-1")
+    """val.starts > 0: every evaluation runs ACT's weight average on the simulator; with
+    train.keep_best=val_failure the best step is exported (bc_validation.py)."""
+    check_closed_loop_validation(lambda out, *o: run(data, out, *o), script, actl.load, TINY, CFG,
+                                 tmp_path / "run", tmp_path / "v")  # fmt: skip
 
 
 def test_bad_inputs_are_clear_errors(model, data, tmp_path):

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from bc_validation import check_closed_loop_validation
 
 from scripts import load_script
 from wpjax import checkpoint as ck
@@ -227,33 +228,10 @@ def test_cli_trains_writes_everything_resumes_and_exports_a_policy(data, tmp_pat
 
 
 def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
-    """val.starts > 0: every evaluation runs the weight average on the simulator (16-px push-T,
-    a few steps), records val_* and, with train.keep_best=val_failure, exports the best one."""
-    out = tmp_path / "run"
-    assert run(data, out, "val.starts=2", "val.steps=3", "train.keep_best=val_failure") == 0
-    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    evals = [r for r in log if "val_failure" in r]
-    assert [r["step"] for r in evals] == [2, 4]
-    for r in evals:
-        assert {"held_out_loss", "val_success_5cm", "val_min_err_cm"} <= set(r)
-        assert 0.0 <= r["val_failure"] <= 1.0 and r["val_min_err_cm"] > 0
-    _, _, info = dpl.load(out)
-    best = min(evals, key=lambda r: r["val_failure"])  # the first of equals is kept
-    assert info["best"] == {"metric": "val_failure", "value": best["val_failure"],
-                            "step": best["step"]}  # fmt: skip
-    assert info["step"] == best["step"] and info["last_step"] == 4
-    assert (out / "params_last" / "config.json").is_file()
-    # what was validated and exported is the weight average at the kept step (its checkpoint)
-    _, params, _ = dpl.load(out)
-    want_cfg = C.apply_overrides(C.load_config(TINY), ["train.progress=false"])
-    prog = script.build(CFG, want_cfg.optim, want_cfg.ema_decay, 0, 0, tuple(jax.local_devices()))
-    like = tl.init_state(jax.tree.map(jnp.copy, prog.params), prog.optimizer, prog.mesh, 0)
-    kept, _ = ck.Checkpointer(out / "checkpoints").restore(like, step=best["step"])
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(kept.opt_state[-1].ema),
-                    strict=True):  # fmt: skip
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(C.ConfigError, match="val.starts must be >= 0"):
-        run(data, tmp_path / "v", "val.starts=-1")
+    """val.starts > 0: every evaluation runs the weight average on the simulator; with
+    train.keep_best=val_failure the best step is exported (bc_validation.py)."""
+    check_closed_loop_validation(lambda out, *o: run(data, out, *o), script, dpl.load, TINY, CFG,
+                                 tmp_path / "run", tmp_path / "v")  # fmt: skip
 
 
 def test_cli_rejects_data_that_does_not_fit(data, tmp_path):
