@@ -51,8 +51,8 @@ dataset's file sizes, starts, seeds, ``--batch`` and budgets) are kept and only 
 with other settings the method starts over. A 100-start method takes about 4 × 255 s plus a
 50 s compile at ``--batch 25`` on one H100; with ``--no-step-progress`` (no host callback in
 the program) and ``JAX_COMPILATION_CACHE_DIR`` set, a later process on the same machine loads
-that program from JAX's persistent cache instead (the tiny CPU check: 106 s to 27 s, identical
-results). Figures beside it
+that program from JAX's persistent cache instead of compiling it again (same results).
+Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
 markdown table (methods × thresholds) is printed.
