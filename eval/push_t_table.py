@@ -48,14 +48,16 @@ rewritten after every slice, so a run cut off by a time limit keeps what it fini
 (``complete: false``, ``starts_done``), and ``--resume`` continues it: slices of a method
 already in ``--out`` with the same ``settings_digest`` (a hash of the checkpoints' bytes, the
 dataset's file sizes, starts, seeds, ``--batch`` and budgets) are kept and only the others run;
-with other settings the method starts over. A 100-start method takes about 4 × 255 s plus a
-50 s compile at ``--batch 25`` on one H100; with ``--no-step-progress`` (no host callback in
-the program) and ``JAX_COMPILATION_CACHE_DIR`` set, a later process on the same machine loads
-that program from JAX's persistent cache instead of compiling it again (same results).
+with other settings the method starts over. A 100-start method takes about 5 × 217 s plus an
+80 s compile at ``--batch 20`` on one H100 (measured for ``mcts_progress``); with
+``--no-step-progress`` (no host callback in the program) and ``JAX_COMPILATION_CACHE_DIR`` set,
+a later process on the same machine loads that program from JAX's persistent cache instead of
+compiling it again (same results; 24 s instead of 80 on the H100).
 Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
-markdown table (methods × thresholds) is printed.
+markdown table (methods × thresholds, the published numbers, the methods not yet complete) is
+printed and written next to the JSON (``--out`` with the suffix ``.md``), after every slice too.
 """
 
 from __future__ import annotations
@@ -79,6 +81,7 @@ from wpjax.baselines import rollout as ro  # noqa: E402
 from wpjax.checkpoint import CheckpointError  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
 from wpjax.data import DatasetError, load_dataset  # noqa: E402
+from wpjax.fileio import atomic_path  # noqa: E402
 from wpjax.parallel import add_devices_flag, mesh_from_args  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
     Progress,
@@ -263,6 +266,24 @@ def mcts_rows(name: str, records: list[dict], num_starts: int) -> list[dict]:
     return rows
 
 
+def markdown_table(rows: list[dict], num_starts: int) -> str:
+    """The table as markdown (written next to the JSON): success per method and protocol, then
+    the published numbers, then the methods that do not have all ``num_starts`` starts yet."""
+    if not rows:
+        return "(no results)\n"
+    lines = ro.summary_table(rows).splitlines()
+    crits = list(dict.fromkeys(r["criterion"] for r in rows))
+    for name, values in REFERENCE.items():
+        cells = [f"{100 * v:.0f}%" for v in values][: len(crits)]
+        cells += [""] * (len(crits) - len(cells))
+        lines.append(f"| {name} (published) | " + " | ".join(cells) + " |")
+    partial = {r["method"]: r["starts"] for r in rows if not r.get("complete", True)}
+    if partial:
+        lines += ["", "Not complete: " + "; ".join(f"{m}: {k} of {num_starts} starts"
+                                                   for m, k in partial.items()) + "."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def files_digest(path: Path, content: bool) -> str:
     """A hash of the files under ``path``: their names and sizes, and with ``content`` their
     bytes."""
@@ -305,6 +326,20 @@ def resumable(old: dict | None, name: str, digest: str) -> tuple[dict[int, float
     return {}, []
 
 
+def check_kept_starts(name: str, records: list[dict], starts, out: Path) -> None:
+    """Raise ValueError unless every kept record was made on the current start of its index
+    (same held-out episode and step): the settings digest knows the dataset only by its file
+    sizes, so a dataset regenerated differently would otherwise pass unnoticed."""
+    moved = sorted({r["start"] for r in records
+                    if r["start"] >= len(starts)
+                    or (r["episode"], r["step"]) != (int(starts.episode[r["start"]]),
+                                                     int(starts.step[r["start"]]))})  # fmt: skip
+    if moved:
+        raise ValueError(f"--resume: the kept records of {name} in {out} were made on other "
+                         f"start states (episode and step differ at starts {moved[:5]}); "
+                         f"regenerate the dataset with the same seed or run without --resume")
+
+
 def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
              old: dict | None, save) -> dict:
     """All starts of one MCTS method, slice by slice (``--batch`` problems per jitted call).
@@ -339,6 +374,7 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     if set(reused) - kept:
         raise ValueError(f"--resume: slices {sorted(set(reused) - kept)} of {name} have no "
                          f"per-start records in {args.out}")  # fmt: skip
+    check_kept_starts(name, records, starts, args.out)
     progress = Progress()
     keys = jax.random.split(jax.random.PRNGKey(args.plan_seed), n)
     build = jax.jit(jax.vmap(env_start))
@@ -505,6 +541,8 @@ def main(argv: list[str] | None = None) -> int:
                                             field="source")  # fmt: skip
             extra["figures"] = sorted(set(old.get("figures", [])) | set(extra["figures"]))
         write_results(args.out, all_rows, extra=extra, echo=echo)
+        with atomic_path(args.out.with_suffix(".md")) as tmp:
+            tmp.write_text(markdown_table(all_rows, len(starts)))
         return all_rows
 
     try:

@@ -25,8 +25,9 @@
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
 #                 METHODS (default mcts_progress), --batch TABLE_BATCH (default 25); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
-#                 off by its limit keeps what it finished and the next call continues it;
-#                 carry runs/table to a fresh machine), copied with its figures to OUT
+#                 off by its limit keeps what it finished and the next call continues it; a
+#                 machine without it starts from eval/results/push_t_table.json, the committed
+#                 partial table), copied with its .md and figures to OUT
 #   data      3-7 push-T play data: 4 h at 64 px, seed 0 (skipped if data/push_t_play exists)
 #   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
 #                 as OUT/prior_run.tgz
@@ -53,7 +54,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,54p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,55p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -144,10 +145,14 @@ for s in "$@"; do
     planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
                  --out "$OUT/bench_planning.json" ;;
     table) mkdir -p runs/table
+           # a fresh machine continues the committed (partial) table
+           [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
+             || cp eval/results/push_t_table.json runs/table/
            step table 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-25}" \
              --no-step-progress --out runs/table/push_t_table.json
-           [ -f runs/table/push_t_table.json ] && cp runs/table/push_t_table.json "$OUT/"
+           for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
+             [ -f "$f" ] && cp "$f" "$OUT/"; done
            for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;

@@ -5,6 +5,7 @@ whole script.)"""
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
 import numpy as np
@@ -58,6 +59,22 @@ def test_rows_from_records_match_rows_from_arrays():
     assert not partial[0]["complete"] and partial[0]["starts"] == 3
 
 
+def test_markdown_table_has_every_row_the_published_numbers_and_flags_partial_methods():
+    n = 5
+    m = _metrics(n, 1)
+    records = table.per_start_rows("mcts_progress", "world_model", m, _starts(n))
+    records += table.per_start_rows("mcts_progress", "closed_loop", m, _starts(n))
+    rows = table.mcts_rows("mcts_progress", records[:3] + records[n:], num_starts=n)
+    md = table.markdown_table(rows, n).splitlines()
+    assert md[0].count("|") == len(THRESHOLDS_M) + 3  # method, 4 thresholds, coverage
+    line = next(x for x in md if x.startswith("| mcts_progress (closed_loop) |"))
+    first = ro.summary_rows("x", m)[0]["success_mean"]
+    assert line.split("|")[2].strip().startswith(f"{100 * first:.0f}%")
+    assert "| Diffusion Policy (published) | 49% | 70% | 83% | 88% |  |" in md
+    assert md[-1] == "Not complete: mcts_progress (world_model): 3 of 5 starts."
+    assert table.markdown_table([], n) == "(no results)\n"
+
+
 def _args(tmp_path, **kw):
     ckpt = tmp_path / "prior"
     ckpt.mkdir(exist_ok=True)
@@ -88,6 +105,18 @@ def test_settings_digest_and_resumable(tmp_path):
     assert table.resumable(old, "mcts_geometric", "other") == ({}, [])
     assert table.resumable(old, "mcts_progress", d) == ({}, [])
     assert table.resumable(None, "mcts_geometric", d) == ({}, [])
+
+
+def test_resume_refuses_records_made_on_other_starts(tmp_path):
+    starts = _starts(4)
+    records = table.per_start_rows("mcts_progress", "closed_loop", _metrics(4, 2), starts)
+    table.check_kept_starts("mcts_progress", records, starts, tmp_path / "t.json")  # same: fine
+    shifted = dataclasses.replace(starts, step=starts.step + np.array([0, 0, 1, 0]))
+    with pytest.raises(ValueError, match=r"other start states .*\[2\]"):
+        table.check_kept_starts("mcts_progress", records, shifted, tmp_path / "t.json")
+    with pytest.raises(ValueError, match=r"\[3\]"):  # fewer starts than the kept records
+        fewer = dataclasses.replace(starts, episode=starts.episode[:3], step=starts.step[:3])
+        table.check_kept_starts("mcts_progress", records, fewer, tmp_path)
 
 
 def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_path):
@@ -131,6 +160,7 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert t["complete"] and t["starts_done"] == 2 and set(t["slice_wall_s"]) == {"0", "1"}
     (fig,) = doc["figures"]
     assert (out.parent / "figures" / "push_t_table_mcts_progress.png").is_file(), fig
+    assert "| mcts_progress (closed_loop) |" in out.with_suffix(".md").read_text()
     assert table.main([*argv, "--resume"]) == 0
     again = json.loads(out.read_text())
     assert again["per_start"] == doc["per_start"] and again["rows"] == doc["rows"]
