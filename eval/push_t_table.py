@@ -187,21 +187,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def reward_method(name: str, args, scene) -> tasks.RewardMethod:
-    if name == "mcts_geometric":
-        from wpjax.rewards import GeometricRewardConfig, load_tracker
-
-        tracker, params = load_tracker(args.tracker)
-        cfg = GeometricRewardConfig(action_limit=float(scene.action_limit))
-        return tasks.geometric_method(tracker, params, cfg)
-    if name == "mcts_progress":
-        from wpjax.rewards import load_progress
-
-        reward, params, _ = load_progress(args.progress)
-        return tasks.progress_method(reward, params)
-    from wpjax.rewards import load_encoder
-
-    encode, params = load_encoder(args.encoder)
-    return tasks.latent_masked_method(encode, params, scene)
+    """The reward of MCTS method ``name`` (``mcts_<reward>``) from its checkpoint flag."""
+    reward = name.split("_", 1)[1]
+    path = {"geometric": args.tracker, "progress": args.progress, "latent_masked": args.encoder}
+    return tasks.load_method(reward, path[reward], scene)
 
 
 def tracked_plan_poses(tracker, params, plans) -> np.ndarray:

@@ -193,6 +193,33 @@ def latent_masked_method(encode, encoder_params, scene: Scene) -> RewardMethod:
     )
 
 
+REWARDS = ("geometric", "progress", "latent_masked")
+
+
+def load_method(reward: str, checkpoint, scene: Scene) -> RewardMethod:
+    """One of :data:`REWARDS` from its checkpoint: the pose tracker's for ``"geometric"``, the
+    progress reward's for ``"progress"``, the latent encoder's for ``"latent_masked"``.
+
+    Raises:
+        ValueError: for another name; the loaders' errors for a missing or corrupt checkpoint.
+    """
+    if reward == "geometric":
+        from wpjax.rewards import GeometricRewardConfig, load_tracker
+
+        tracker, params = load_tracker(checkpoint)
+        cfg = GeometricRewardConfig(action_limit=float(scene.action_limit))
+        return geometric_method(tracker, params, cfg)
+    if reward == "progress":
+        from wpjax.rewards import load_progress
+
+        progress, params, _ = load_progress(checkpoint)
+        return progress_method(progress, params)
+    if reward == "latent_masked":
+        from wpjax.rewards import load_encoder
+
+        encode, params = load_encoder(checkpoint)
+        return latent_masked_method(encode, params, scene)
+    raise ValueError(f"unknown reward {reward!r}; expected one of {REWARDS}")
 
 
 def _budgets():
@@ -275,6 +302,7 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
 
 __all__ = [
     "AGENT_BUDGETS",
+    "REWARDS",
     "TINY_AGENT_BUDGETS",
     "RewardMethod",
     "StartSet",
@@ -282,6 +310,7 @@ __all__ = [
     "goal_image",
     "held_out_starts",
     "latent_masked_method",
+    "load_method",
     "progress_method",
     "run_method",
 ]

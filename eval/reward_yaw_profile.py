@@ -1,0 +1,167 @@
+r"""How the push-T table's rewards value the T at the goal position as its yaw turns away from
+the goal's: a diagnostic of spurious optima (a reward that also peaks at a wrong yaw leads a
+short search to centre the T in the wrong orientation).
+
+    python eval/reward_yaw_profile.py --data data/push_t_play      # CPU, about 2 minutes
+    python eval/reward_yaw_profile.py --data runs/push_t_play --num-starts 2 --offsets 13 \
+        --out runs/reward_yaw_profile.json                            # a quick check
+
+Starts: the table's (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed`` 7, the first
+``--num-starts``, default all 100; with ``--held-out-fraction`` and ``--split-seed`` as in
+``eval/push_t_table.py``). For each start and each yaw offset δ of ``--offsets`` evenly spaced
+values in [−π, π], the frame is :func:`wpjax.agent.tasks.goal_image` of the goal pose turned
+by δ (so the T sits at the goal position and the pusher where the goal frame puts it), and
+each reward of ``--rewards`` (default: all three of the table, from the shipped checkpoints)
+scores it against that start's goal exactly as the table's MCTS does (``value_fn`` with the
+goal of ``goal_fn``; the progress reward's start frame is the start's camera frame).
+
+Rows, per reward: ``argmax_offset_median`` (rad, wrap-aware absolute) and
+``argmax_within_0.3rad`` (share of starts whose best yaw is within 0.3 rad of the goal's); a
+*spurious optimum* is a local maximum of a start's (circular) profile farther than ``--margin``
+(0.5 rad) from the goal yaw: ``spurious_frac`` (share of starts with one),
+``spurious_offset_median`` (rad, over those starts) and ``spurious_rel_median`` (over all starts,
+0 where there is none) of the highest one's relative height (v(spurious) − v_min) /
+(v(goal) − v_min), v_min the profile's lowest value: 1 means a wrong yaw scores as well as the
+right one, 0 as badly as the worst. The JSON keeps every profile (``profiles``); the figure
+(``figures/<stem>.png`` next to it) plots, per reward, the median and the maximum over starts
+of the profiles, each min-max scaled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from world_model_fidelity import plot_errors  # noqa: E402
+
+import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
+from wpjax.agent import tasks  # noqa: E402
+from wpjax.checkpoint import portable_path  # noqa: E402
+from wpjax.data import DatasetError, load_dataset  # noqa: E402
+from wpjax.results import write_results  # noqa: E402
+from wpjax.sim import make_scene  # noqa: E402
+from wpjax.sim.metrics import wrap_angle  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINTS = {"geometric": ROOT / "checkpoints/tracker_push_t",
+               "progress": ROOT / "checkpoints/progress_push_t",
+               "latent_masked": ROOT / "checkpoints/encoder_push_t"}  # fmt: skip
+DEFAULT_OUT = ROOT / "eval/results/reward_yaw_profile.json"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python eval/reward_yaw_profile.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--data", type=Path, required=True, help="push-T play dataset (the starts)")
+    p.add_argument("--rewards", nargs="+", default=list(tasks.REWARDS), choices=tasks.REWARDS)
+    for name, path in CHECKPOINTS.items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=Path, default=path,
+                       help=f"checkpoint of the {name} reward (default: the shipped one)")
+    p.add_argument("--num-starts", type=int, default=100, help="the first N of the table's starts")
+    p.add_argument("--start-seed", type=int, default=7, help="the table's start seed")
+    p.add_argument("--held-out-fraction", type=float, default=0.1)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--offsets", type=int, default=73, help="yaw offsets in [-pi, pi]")
+    p.add_argument("--margin", type=float, default=0.5, help="rad around the goal yaw")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = p.parse_args(argv)
+    if args.num_starts < 1 or args.offsets < 5 or not 0 < args.margin < np.pi:
+        p.error("--num-starts must be >= 1, --offsets >= 5 and --margin in (0, pi)")
+    return args
+
+
+def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
+    """Summary of profiles ``values [S, K]`` over yaw ``offsets [K]`` (see the docstring): a
+    spurious optimum is a local maximum (of the circular profile) farther than ``margin``
+    from the goal yaw."""
+    dist = np.abs(np.asarray(wrap_angle(offsets)))
+    v = values[:, :-1] if np.isclose(offsets[-1] - offsets[0], 2 * np.pi) else values
+    d = dist[: v.shape[1]]  # -pi and pi are one yaw: drop the repeat
+    best = d[np.argmax(v, axis=1)]
+    at_goal, low = v[:, np.argmin(d)], v.min(axis=1)
+    local = (v > np.roll(v, 1, axis=1)) & (v >= np.roll(v, -1, axis=1)) & (d[None] > margin)
+    cand = np.where(local, v, -np.inf)
+    k = np.argmax(cand, axis=1)
+    has = local.any(axis=1)
+    rel = np.where(has, (cand[np.arange(len(k)), k] - low) / np.maximum(at_goal - low, 1e-12), 0)
+    return {"argmax_offset_median": float(np.median(best)),
+            "argmax_within_0.3rad": float(np.mean(best <= 0.3)),
+            "spurious_frac": float(np.mean(has)),
+            "spurious_offset_median": float(np.median(d[k][has])) if has.any() else None,
+            "spurious_rel_median": float(np.median(rel))}  # fmt: skip
+
+
+def plot(path: Path, offsets: np.ndarray, profiles: dict[str, np.ndarray]) -> None:
+    """One panel per reward: the median and the maximum over starts of each start's profile,
+    min-max scaled, against the yaw offset (rad)."""
+    panels = []
+    for name, v in profiles.items():
+        lo, hi = v.min(axis=1, keepdims=True), v.max(axis=1, keepdims=True)
+        scaled = (v - lo) / np.maximum(hi - lo, 1e-12)
+        panels.append((f"{name}: value (min-max per start)", np.median(scaled, axis=0),
+                       scaled.max(axis=0)))  # fmt: skip
+    plot_errors(path, offsets, panels, xlabel="yaw offset (rad)", labels=("median", "max"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        ds = load_dataset(args.data, verify=False)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}") from e
+    if ds.metadata.get("scene") != "push_t":
+        raise SystemExit(f"--data: a push_t dataset is needed, got {ds.metadata.get('scene')}")
+    scene = make_scene("push_t", **ds.metadata["scene_config"])
+    starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, 4,
+                                   args.held_out_fraction, args.split_seed)  # fmt: skip
+    offsets = np.linspace(-np.pi, np.pi, args.offsets)
+    goal = jnp.asarray(scene.goal)
+
+    @jax.jit
+    def frames_of(sim):  # [K, H, W, C]: the goal frame with the T turned by each offset
+        turned = jnp.broadcast_to(goal, (len(offsets), *goal.shape))
+        turned = turned.at[:, 0, 2].add(jnp.asarray(offsets, jnp.float32))
+        return jax.vmap(lambda g: tasks.goal_image(scene, sim, g))(turned)
+
+    sims = [jax.tree.map(lambda x, i=i: jnp.asarray(x)[i], starts.sim) for i in range(len(starts))]
+    frames = [frames_of(sim) for sim in sims]
+    profiles, rows = {}, []
+    for name in args.rewards:
+        path = getattr(args, name)
+        try:
+            method = tasks.load_method(name, path, scene)
+        except Exception as e:  # noqa: BLE001  (the loaders raise several kinds)
+            raise SystemExit(f"--{name.replace('_', '-')} {path}: {e}") from e
+        score = jax.jit(lambda f, g, m=method: m.value_fn(m.params, f, g))
+        v = []
+        for i, sim in enumerate(sims):
+            g = method.goal_fn(method.params, jnp.asarray(starts.frames[i, -1]),
+                               tasks.goal_image(scene, sim), goal)  # fmt: skip
+            v.append(np.asarray(score(frames[i], g), np.float64))
+        profiles[name] = np.stack(v)
+        rows.append(dict(reward=name, starts=len(starts), offsets=args.offsets,
+                         **profile_stats(offsets, profiles[name], args.margin)))  # fmt: skip
+        print(f"{name}: {rows[-1]}", flush=True)
+    fig = args.out.parent / "figures" / f"{args.out.stem}.png"
+    plot(fig, offsets, profiles)
+    write_results(args.out, rows, extra=dict(
+        starts=dict(seed=args.start_seed, episode=starts.episode.tolist(),
+                    step=starts.step.tolist()),
+        offsets=offsets.tolist(), margin=args.margin,
+        checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards},
+        profiles={n: v.tolist() for n, v in profiles.items()},
+        figures=[portable_path(fig)],
+    ))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""eval/reward_yaw_profile.py: the spurious-optimum statistics on known profiles, and a tiny
+run on the shipped rewards (the geometric reward must peak at the goal yaw and nowhere else)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from scripts import load_script
+
+profile = load_script("reward_yaw_profile", "eval/reward_yaw_profile.py")
+
+
+def test_profile_stats_on_known_profiles():
+    offsets = np.linspace(-np.pi, np.pi, 73)
+    single = np.cos(offsets) + 2.0  # one peak at the goal yaw
+    # a second peak at +2 rad, half as high above the minimum as the goal's
+    double = np.exp(-(offsets**2) / 0.1) + 0.5 * np.exp(-((offsets - 2.0) ** 2) / 0.1)
+    shifted = np.cos(offsets - 1.0)  # the best yaw is 1 rad off
+    s = profile.profile_stats(offsets, np.stack([single, double, shifted]), margin=0.5)
+    assert s["argmax_offset_median"] == pytest.approx(0.0, abs=1e-9)
+    assert s["argmax_within_0.3rad"] == pytest.approx(2 / 3)
+    # double's second peak and shifted's only one are local maxima beyond the margin
+    assert s["spurious_frac"] == pytest.approx(2 / 3)
+    assert s["spurious_offset_median"] == pytest.approx((2.0 + 1.0) / 2, abs=0.05)
+    # relative heights: single 0, double 0.5, shifted (1 + 1) / (cos 1 + 1) = 1.30
+    rel = profile.profile_stats(offsets, shifted[None], margin=0.5)["spurious_rel_median"]
+    assert rel == pytest.approx(2 / (np.cos(1.0) + 1), abs=0.01)
+    assert s["spurious_rel_median"] == pytest.approx(0.5, abs=0.02)
+    none = profile.profile_stats(offsets, single[None], margin=0.5)
+    assert none["spurious_frac"] == 0.0 and none["spurious_offset_median"] is None
+
+
+def test_tiny_run_on_the_shipped_rewards(tmp_path):
+    from wpjax.data.generate import generate_play
+
+    data = generate_play("push_t", tmp_path / "play", hours=40 * 2 * 0.18 / 3600, seed=3,
+                         envs=2, chunk=40, progress=False)  # fmt: skip
+    out = tmp_path / "res" / "reward_yaw_profile.json"
+    assert profile.main(["--data", str(data), "--rewards", "geometric", "progress",
+                         "--num-starts", "1", "--offsets", "13", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = {r["reward"]: r for r in doc["rows"]}
+    assert set(rows) == {"geometric", "progress"}
+    g = rows["geometric"]
+    assert g["argmax_offset_median"] == 0.0 and g["spurious_frac"] == 0.0
+    assert rows["progress"]["argmax_within_0.3rad"] == 1.0
+    assert len(doc["profiles"]["progress"]) == 1 and len(doc["profiles"]["progress"][0]) == 13
+    assert (out.parent / "figures" / "reward_yaw_profile.png").is_file()
+    with pytest.raises(SystemExit):
+        profile.main(["--data", str(data), "--offsets", "3", "--out", str(out)])
