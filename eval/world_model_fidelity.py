@@ -15,14 +15,16 @@ window starts (all of them if fewer); the model's sampler noise uses ``jax.rando
 
 Each window starts the model from its first ``h`` ground-truth frames (and the actions that led
 to them), then ``jit(vmap(WorldModel.rollout))`` generates ``--steps`` frames with the recorded
-actions. Step ``k`` (1-based) is the ``k``-th generated frame, compared with the true frame at the
-same time. Per step: PSNR (dB, 8-bit frames, capped at 100 dB) and the T's position (cm) and
-wrap-aware yaw (rad) errors between :func:`wpjax.segment.t_pose_from_frame` of the generated and
-of the true frame (first view); medians and 90th percentiles over windows. A generated frame
-with no T pixels has an infinite error (counted in ``t_missing_frac``; a non-finite statistic is
-written as null). ``meas_pos_err_cm_median`` / ``meas_yaw_err_rad_median``: the measurement's
-own error on the true frames against the recorded poses (the floor of the comparison; the
-pusher can occlude the T).
+actions (with the checkpoint's sampler, or the one ``--sampler`` and ``--num-steps`` name; the
+JSON's ``sampler`` records which). Step ``k`` (1-based) is the ``k``-th generated frame,
+compared with the true frame at the same time. Per step: PSNR (dB, 8-bit frames, capped at 100
+dB) and the T's position (cm) and wrap-aware yaw (rad) errors between
+:func:`wpjax.segment.t_pose_from_frame` of the generated and of the true frame (first view);
+medians and 90th percentiles over windows. A generated frame with no T pixels has an infinite
+error (counted in ``t_missing_frac``; a non-finite statistic is written as null).
+``meas_pos_err_cm_median`` / ``meas_yaw_err_rad_median``: the measurement's own error on the
+true frames against the recorded poses (the floor of the comparison; the pusher can occlude the
+T).
 
 Rows: ``what = "step"`` for every step, then ``what = "target"`` rows for steps 16 and 64 (those
 reached) with the issue's targets: median position error <= 1 cm at step 16 and <= 3 cm at step
@@ -34,6 +36,7 @@ for ``--gif-episodes`` windows, the context frames first).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -150,6 +153,19 @@ def save_gif(path: Path, true: np.ndarray, gen: np.ndarray, h: int, size: int = 
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
 
 
+def with_sampler(wm, sampler: str | None, num_steps: int | None):
+    """``wm`` generating with another sampler and/or number of steps (None keeps its own).
+
+    Raises:
+        ValueError: from :class:`wpjax.diffusion.EDMConfig` for an invalid choice.
+    """
+    edm = wm.config.edm
+    sampler = edm.sampler if sampler is None else sampler
+    num_steps = edm.num_steps if num_steps is None else num_steps
+    edm = dataclasses.replace(edm, sampler=sampler, num_steps=num_steps)
+    return dataclasses.replace(wm, config=dataclasses.replace(wm.config, edm=edm))
+
+
 # ---------------------------------------------------------------------- main
 def parse_args(argv):
     p = argparse.ArgumentParser(
@@ -163,6 +179,10 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=32, help="windows to evaluate")
     p.add_argument("--steps", type=int, default=64, help="generated steps per window")
     p.add_argument("--seed", type=int, default=0, help="window choice and sampler noise")
+    p.add_argument("--sampler", choices=("euler", "heun"), default=None,
+                   help="override the checkpoint's sampler (default: its own)")
+    p.add_argument("--num-steps", type=int, default=None,
+                   help="override the checkpoint's number of sampler steps")
     p.add_argument("--gif-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     return p.parse_args(argv)
@@ -183,6 +203,10 @@ def main(argv=None) -> int:
         )
     scene = make_scene("push_t", **ds.metadata["scene_config"])
     wm, params = load_world_model(params_dir)
+    try:
+        wm = with_sampler(wm, args.sampler, args.num_steps)
+    except ValueError as e:
+        raise SystemExit(f"--sampler/--num-steps: {e}") from e
     h, steps = wm.history, args.steps
     if split is not None:
         if split["episode_lengths"] != ds.episode_lengths.tolist():
@@ -269,6 +293,7 @@ def main(argv=None) -> int:
         "history": h,
         "steps": steps,
         "seed": args.seed,
+        "sampler": {"sampler": wm.config.edm.sampler, "num_steps": wm.config.edm.num_steps},
         "rollout_s": rollout_s,
         "figures": [str(fig_dir / f"{stem}_error.png"), str(fig_dir / f"{stem}.gif")],
     }

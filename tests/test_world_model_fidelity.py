@@ -1,0 +1,61 @@
+"""eval/world_model_fidelity.py end to end on the shipped world model (a 2-step rollout), and
+its sampler overrides."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scripts import load_script
+
+fidelity = load_script("world_model_fidelity", "eval/world_model_fidelity.py")
+
+
+@pytest.fixture(scope="module")
+def play64(tmp_path_factory):
+    from wpjax.data.generate import generate_play
+
+    return generate_play("push_t", tmp_path_factory.mktemp("play64") / "push_t",
+                         hours=20 * 2 * 0.18 / 3600, seed=5, envs=2, chunk=20,
+                         progress=False)  # fmt: skip
+
+
+def _run(data, out, *extra):
+    return fidelity.main(["--params", "checkpoints/world_model_push_t", "--data", str(data),
+                          "--episodes", "2", "--steps", "2", "--gif-episodes", "1",
+                          "--out", str(out), *extra])  # fmt: skip
+
+
+def test_writes_per_step_rows_figures_and_the_sampler(play64, tmp_path):
+    out = tmp_path / "fid.json"
+    assert _run(play64, out) == 0
+    doc = json.loads(out.read_text())
+    steps = [r for r in doc["rows"] if r["what"] == "step"]
+    assert [r["step"] for r in steps] == [1, 2]
+    for r in steps:
+        assert r["psnr_db_median"] > 15.0  # one or two steps of the shipped model
+        assert r["pos_err_cm_median"] is not None and r["pos_err_cm_median"] < 5.0
+        assert r["meas_pos_err_cm_median"] < 1.0  # the measurement against recorded poses
+    assert not [r for r in doc["rows"] if r["what"] == "target"]  # steps 16, 64 not reached
+    assert doc["sampler"] == {"sampler": "euler", "num_steps": 3}  # the checkpoint's own
+    assert len(doc["window_starts"]) == 2
+    for f in doc["figures"]:
+        assert (tmp_path / "figures" / f.split("/")[-1]).is_file(), f
+
+
+def test_sampler_overrides_reach_the_model_and_are_checked(play64, tmp_path):
+    from wpjax.diffusion import num_network_calls
+    from wpjax.world_model import load
+
+    wm, _ = load("checkpoints/world_model_push_t")
+    heun = fidelity.with_sampler(wm, "heun", 2)
+    assert (heun.config.edm.sampler, heun.config.edm.num_steps) == ("heun", 2)
+    assert num_network_calls(heun.config.edm) == 3
+    assert fidelity.with_sampler(wm, None, None).config == wm.config
+    assert fidelity.with_sampler(wm, None, 6).config.edm.sampler == "euler"
+    with pytest.raises(ValueError, match="num_steps"):
+        fidelity.with_sampler(wm, None, 0)
+    with pytest.raises(SystemExit, match="num_steps"):  # before any rollout
+        _run(play64, tmp_path / "bad.json", "--num-steps", "0")
+    assert not (tmp_path / "bad.json").exists()
