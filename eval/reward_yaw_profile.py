@@ -22,9 +22,9 @@ Rows, per reward: ``argmax_offset_median`` (rad, wrap-aware absolute) and
 ``spurious_offset_median`` (rad, over those starts) and ``spurious_rel_median`` (over all starts,
 0 where there is none) of the highest one's relative height (v(spurious) − v_min) /
 (v(goal) − v_min), v_min the profile's lowest value: 1 means a wrong yaw scores as well as the
-right one, 0 as badly as the worst. The JSON keeps every profile (``profiles``); the figure
-(``figures/<stem>.png`` next to it) plots, per reward, the median and the maximum over starts
-of the profiles, each min-max scaled.
+right one, 0 as badly as the worst. ``per_start``: those numbers for every start and reward;
+``profiles``: per reward, the median and the maximum over starts of the profiles, each min-max
+scaled, which the figure (``figures/<stem>.png`` next to the JSON) plots.
 """
 
 from __future__ import annotations
@@ -78,25 +78,42 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
-    """Summary of profiles ``values [S, K]`` over yaw ``offsets [K]`` (see the docstring): a
-    spurious optimum is a local maximum (of the circular profile) farther than ``margin``
-    from the goal yaw."""
+def per_start_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
+    """Per start of profiles ``values [S, K]`` over yaw ``offsets [K]``: the best yaw's
+    distance from the goal's (``argmax_offset``, rad) and the highest spurious optimum, a local
+    maximum of the circular profile farther than ``margin`` from the goal yaw
+    (``spurious_offset``, rad, NaN where there is none; ``spurious_rel``, its relative height,
+    0 where there is none). Arrays ``[S]``."""
     dist = np.abs(np.asarray(wrap_angle(offsets)))
     v = values[:, :-1] if np.isclose(offsets[-1] - offsets[0], 2 * np.pi) else values
     d = dist[: v.shape[1]]  # -pi and pi are one yaw: drop the repeat
-    best = d[np.argmax(v, axis=1)]
     at_goal, low = v[:, np.argmin(d)], v.min(axis=1)
     local = (v > np.roll(v, 1, axis=1)) & (v >= np.roll(v, -1, axis=1)) & (d[None] > margin)
     cand = np.where(local, v, -np.inf)
     k = np.argmax(cand, axis=1)
     has = local.any(axis=1)
-    rel = np.where(has, (cand[np.arange(len(k)), k] - low) / np.maximum(at_goal - low, 1e-12), 0)
-    return {"argmax_offset_median": float(np.median(best)),
-            "argmax_within_0.3rad": float(np.mean(best <= 0.3)),
+    rel = (cand[np.arange(len(k)), k] - low) / np.maximum(at_goal - low, 1e-12)
+    return {"argmax_offset": d[np.argmax(v, axis=1)],
+            "spurious_offset": np.where(has, d[k], np.nan),
+            "spurious_rel": np.where(has, rel, 0.0)}  # fmt: skip
+
+
+def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
+    """The rows' summary of :func:`per_start_stats` (see the module docstring)."""
+    s = per_start_stats(offsets, values, margin)
+    has = np.isfinite(s["spurious_offset"])
+    return {"argmax_offset_median": float(np.median(s["argmax_offset"])),
+            "argmax_within_0.3rad": float(np.mean(s["argmax_offset"] <= 0.3)),
             "spurious_frac": float(np.mean(has)),
-            "spurious_offset_median": float(np.median(d[k][has])) if has.any() else None,
-            "spurious_rel_median": float(np.median(rel))}  # fmt: skip
+            "spurious_offset_median": float(np.median(s["spurious_offset"][has]))
+            if has.any() else None,
+            "spurious_rel_median": float(np.median(s["spurious_rel"]))}  # fmt: skip
+
+
+def scaled(values: np.ndarray) -> np.ndarray:
+    """Each profile min-max scaled to [0, 1]."""
+    lo, hi = values.min(axis=1, keepdims=True), values.max(axis=1, keepdims=True)
+    return (values - lo) / np.maximum(hi - lo, 1e-12)
 
 
 def plot(path: Path, offsets: np.ndarray, profiles: dict[str, np.ndarray]) -> None:
@@ -104,10 +121,9 @@ def plot(path: Path, offsets: np.ndarray, profiles: dict[str, np.ndarray]) -> No
     min-max scaled, against the yaw offset (rad)."""
     panels = []
     for name, v in profiles.items():
-        lo, hi = v.min(axis=1, keepdims=True), v.max(axis=1, keepdims=True)
-        scaled = (v - lo) / np.maximum(hi - lo, 1e-12)
-        panels.append((f"{name}: value (min-max per start)", np.median(scaled, axis=0),
-                       scaled.max(axis=0)))  # fmt: skip
+        u = scaled(v)
+        panels.append((f"{name}: value (min-max per start)", np.median(u, axis=0),
+                       u.max(axis=0)))  # fmt: skip
     plot_errors(path, offsets, panels, xlabel="yaw offset (rad)", labels=("median", "max"))
 
 
@@ -153,11 +169,17 @@ def main(argv: list[str] | None = None) -> int:
     fig = args.out.parent / "figures" / f"{args.out.stem}.png"
     plot(fig, offsets, profiles)
     write_results(args.out, rows, extra=dict(
-        starts=dict(seed=args.start_seed, episode=starts.episode.tolist(),
-                    step=starts.step.tolist()),
+        starts=dict(seed=args.start_seed, count=len(starts)),
         offsets=offsets.tolist(), margin=args.margin,
         checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards},
-        profiles={n: v.tolist() for n, v in profiles.items()},
+        profiles={n: {"median_scaled": np.round(np.median(scaled(v), axis=0), 4).tolist(),
+                      "max_scaled": np.round(scaled(v).max(axis=0), 4).tolist()}
+                  for n, v in profiles.items()},
+        per_start=[dict(reward=n, start=i, episode=int(starts.episode[i]),
+                        step=int(starts.step[i]),
+                        **{k: (None if not np.isfinite(x[i]) else round(float(x[i]), 4))
+                           for k, x in per_start_stats(offsets, v, args.margin).items()})
+                   for n, v in profiles.items() for i in range(len(starts))],
         figures=[portable_path(fig)],
     ))  # fmt: skip
     return 0
