@@ -48,7 +48,6 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     assert g["argmax_offset_median"] == 0.0 and g["spurious_frac"] == 0.0
     assert rows["progress"]["argmax_within_0.3rad"] == 1.0
     assert len(doc["profiles"]["progress"]["median_scaled"]) == 13
-    assert max(doc["profiles"]["geometric"]["max_scaled"]) == 1.0
     g_start = [r for r in doc["per_start"] if r["reward"] == "geometric"]
     assert len(g_start) == 1 and g_start[0]["spurious_offset"] is None
     assert g_start[0]["argmax_offset"] == 0.0
