@@ -143,9 +143,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @jax.jit
     def frames_of(sim):  # [K, H, W, C]: the goal frame with the T turned by each offset
-        turned = jnp.broadcast_to(goal, (len(offsets), *goal.shape))
-        turned = turned.at[:, 0, 2].add(jnp.asarray(offsets, jnp.float32))
-        return jax.vmap(lambda g: tasks.goal_image(scene, sim, g))(turned)
+        return tasks.turned_goal_images(scene, sim, goal, offsets)
 
     sims = [jax.tree.map(lambda x, i=i: jnp.asarray(x)[i], starts.sim) for i in range(len(starts))]
     frames = [frames_of(sim) for sim in sims]

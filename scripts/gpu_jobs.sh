@@ -42,6 +42,11 @@
 #                 second round), training,
 #                 eval/progress_reward.py at 0.25, 0.5, 0.75 and 1x; the run (without its checkpoints)
 #                 as OUT/progress_demos_run.tgz
+#   progturns 7   the progress reward with turned goals (configs/progress_push_t_demos_turns.py)
+#                 on data/push_t_demos (written first when missing, as for progdemos), then
+#                 eval/reward_yaw_profile.py with it on data/push_t_play (run step data
+#                 first) -> OUT/reward_yaw_profile_turns.json; its params as
+#                 OUT/progress_turns_params.tgz
 #   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py; train.max_minutes from DP_MINUTES /
 #                 ACT_MINUTES, whole minutes, default 4) on data/push_t_demos (written first when missing, as
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
@@ -54,7 +59,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,55p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,60p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -123,6 +128,15 @@ for s in "$@"; do
                     --run runs/progress_push_t_demos --out "$OUT/progress_reward.json"
                [ -d runs/progress_push_t_demos ] && tar czf "$OUT/progress_demos_run.tgz" \
                  --exclude=checkpoints -C runs progress_push_t_demos ;;
+    progturns) demoset && step progturns 200 python3 train/progress.py --data data/push_t_demos \
+                    --config configs/progress_push_t_demos_turns.py \
+                    --out runs/progress_push_t_demos_turns \
+               && step progturnsev 150 python3 eval/reward_yaw_profile.py --data data/push_t_play \
+                    --rewards progress --progress runs/progress_push_t_demos_turns/params \
+                    --out "$OUT/reward_yaw_profile_turns.json"
+               [ -d runs/progress_push_t_demos_turns/params ] && tar czf \
+                 "$OUT/progress_turns_params.tgz" -C runs/progress_push_t_demos_turns params \
+                 config.json metrics.jsonl split.json ;;
     dp) m=${DP_MINUTES:-4}; demoset && step dp $((m * 60 + 90)) python3 train/diffusion_policy.py \
           --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
           train.max_minutes="$m" \

@@ -256,6 +256,15 @@ def test_cli_trains_resumes_and_evaluates(data, tmp_path):
     for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(params_b), strict=True):
         np.testing.assert_array_equal(x, y)
 
+    f = tmp_path / "f"  # fine-tuned from a: the first step's learning rate is 0 (warm-up)
+    assert train(data, f, f"init={a / 'params'}", "train.steps=1") == 0
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(P.load(f / "params")[1]),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(C.ConfigError, match=r"model differs .* width \(16 vs 8\)"):
+        train(data, tmp_path / "g", f"init={a / 'params'}", "model.width=8")
+    assert not (tmp_path / "g").exists()
+
     out = tmp_path / "eval" / "progress.json"
     argv = ["--run", str(a), "--factors", "1,2", "--chunks", "3", "--plot-runs", "2",
             "--out", str(out)]  # fmt: skip
@@ -335,3 +344,64 @@ def test_cli_errors_clearly_on_bad_input(data, tmp_path):
         capture_output=True, text=True, cwd=ROOT,
     )  # fmt: skip
     assert proc.returncode == 2 and "error:" in proc.stderr and "does not exist" in proc.stderr
+
+
+def test_turned_goals_term_adds_a_yaw_ranking_loss(model):
+    """The turned-goals term is ``turn_weight`` times the Bradley–Terry loss of the turned
+    frames' values (same start and goal) with smaller |δ| preferred; the batch is checked."""
+    reward, params = model
+    rng = np.random.default_rng(3)
+    chunk = jnp.asarray(np.round(moving_square(rng, 8) * 255).astype(np.uint8))
+    turned = jnp.asarray(np.round(moving_square(rng, 3) * 255).astype(np.uint8))
+    turn = jnp.array([0.0, 2.0, 1.0])
+    key = jax.random.key(5)
+    plain = reward.example_loss(params, chunk, key)
+    v = reward.values(params, turned, chunk[0], chunk[-1])
+    want = P.bradley_terry_loss(v, -turn)  # pairs: 0 over 1, 0 over 2, 2 (1 rad) over 1 (2 rad)
+    sp = jax.nn.softplus
+    by_hand = (sp(v[1] - v[0]) + sp(v[2] - v[0]) + sp(v[1] - v[2])) / 3
+    np.testing.assert_allclose(want, by_hand, rtol=1e-5)
+    for w in (1.0, 0.5):
+        r = dataclasses.replace(reward, config=dataclasses.replace(reward.config, turn_weight=w))
+        got = r.example_loss(params, chunk, key, turned=turned, turn=turn)
+        np.testing.assert_allclose(got, plain + w * want, rtol=1e-5)
+    batch = {"frames": chunk[None], "turned": turned[None], "turn": turn[None]}
+    one = reward.example_loss(params, chunk, jax.random.split(key, 1)[0], turned=turned,
+                              turn=turn)  # fmt: skip
+    np.testing.assert_allclose(reward.loss(params, batch, key), one, rtol=1e-5)
+    with pytest.raises(ValueError, match="come together; got only turned"):
+        reward.loss(params, {"frames": chunk[None], "turned": turned[None]}, key)
+    with pytest.raises(ValueError, match=r"batch\['turn'\] must be \[1, 3\]"):
+        reward.loss(params, {**batch, "turn": turn}, key)
+    with pytest.raises(ValueError, match=r"batch\['turned'\] must be \[1, K"):
+        reward.loss(params, {**batch, "turned": turned}, key)
+    with pytest.raises(ValueError, match="turns must be 0"):
+        dataclasses.replace(CFG, turns=1)
+
+
+def test_turned_goal_images_turn_only_the_t():
+    from wpjax.agent import tasks
+    from wpjax.sim import make_scene
+
+    scene = make_scene("push_t", resolution=16)
+    state = scene.reset(jax.random.key(0))
+    goal = jnp.asarray(scene.goal)
+    out = jax.jit(lambda s: tasks.turned_goal_images(scene, s, goal, jnp.array([0.0, 1.5])))(state)
+    assert out.shape == (2, 16, 16, 3) and out.dtype == jnp.uint8
+    np.testing.assert_array_equal(out[0], tasks.goal_image(scene, state, goal))
+    turned = goal.at[0, 2].add(1.5)
+    np.testing.assert_array_equal(out[1], tasks.goal_image(scene, state, turned))
+    assert np.abs(out[0].astype(int) - out[1].astype(int)).sum() > 0
+
+
+def test_cli_trains_with_turned_goals_on_push_t(play_push_t16, data, tmp_path):
+    out = tmp_path / "turns"
+    assert train(play_push_t16, out, "model.turns=3", "train.steps=2") == 0
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in log)
+    assert -1 <= log[-1]["held_out_turn_spearman"] <= 1
+    assert P.load(out / "params")[0].config.turns == 3
+    bad = tmp_path / "bad"
+    with pytest.raises(DatasetError, match="turns the T of a push_t dataset with field 'qpos'"):
+        train(data, bad, "model.turns=3")
+    assert not bad.exists()

@@ -10,8 +10,13 @@ held-out sets (held-out episodes are never trained on). A training example is a 
 ``data.min_chunk`` set, of a length drawn uniformly from ``[data.min_chunk, data.chunk]``; its first
 frame is the start, its last the goal, and the Bradley–Terry loss prefers the later of every pair
 of ``model.queries`` frames drawn from it (:mod:`wpjax.rewards.progress`). On play data (until
-goal-directed demonstrations exist) that is progress along each chunk's own path. The run
-directory ``--out`` receives::
+goal-directed demonstrations exist) that is progress along each chunk's own path.
+
+With ``model.turns=K`` (push-T datasets with ``qpos``) every training chunk also brings K frames
+of its goal with the T turned about its centre of mass by yaw offsets δ (the first 0, the others
+uniform in [−π, π)), rendered from the goal frame's recorded state with the pusher placed as
+:func:`wpjax.agent.tasks.goal_image` places it, and the loss ranks them by ``|δ|``
+(:func:`wpjax.agent.tasks.turned_goal_images`). The run directory ``--out`` receives::
 
     config.json        the resolved config
     split.json         the dataset and its train / held-out episodes
@@ -19,7 +24,9 @@ directory ``--out`` receives::
                        evaluation held_out_loss (fixed chunks and query draws) and
                        held_out_spearman (mean over one batch of held-out chunks of the rank
                        correlation of f with time over every frame of the chunk, 0 where f
-                       is constant)
+                       is constant); with model.turns also held_out_turn_spearman
+                       (the same correlation of f with −|δ| over 13 turned goals, δ evenly
+                       spaced in [−π, π), of each of those chunks)
     checkpoints/<N>/   Orbax training checkpoints (the newest few)
     params/            inference-only parameters + config.json (wpjax.rewards.progress.load)
 
@@ -30,6 +37,7 @@ devices); ``--resume`` insists on one. ``train.max_minutes`` stops cleanly withi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import sys
 import time
@@ -69,9 +77,16 @@ from wpjax.data import (
 )
 from wpjax.rewards import progress as progress_lib
 from wpjax.rewards.latent import spearman
-from wpjax.rewards.progress import ProgressConfig, ProgressReward, ProgressTrainConfig
+from wpjax.rewards.progress import (
+    OBJECTIVE_FIELDS,
+    ProgressConfig,
+    ProgressReward,
+    ProgressTrainConfig,
+)
 
 FIELDS = ("frames",)
+EVAL_TURNS = 13
+"""Turned goals per held-out chunk in the ``held_out_turn_spearman`` evaluation."""
 
 
 def check_dataset(ds: Dataset, cfg: ProgressTrainConfig) -> None:
@@ -91,6 +106,62 @@ def check_dataset(ds: Dataset, cfg: ProgressTrainConfig) -> None:
             f"data.resolution={res} is too small for {len(cfg.model.encoder_channels)} stride-2 "
             f"encoder levels (model.encoder_channels={list(cfg.model.encoder_channels)})"
         )
+
+
+def make_turner(ds: Dataset, cfg: ProgressTrainConfig):
+    """``None`` without ``model.turns``, else ``turn(qpos [B, nq], offsets [B, K]) ->
+    uint8 [B, K, H, W, C]``: each state's frame with the T turned by each offset (jitted).
+
+    Raises:
+        DatasetError: the dataset lacks ``qpos`` or its scene is not push-T.
+    """
+    if not cfg.model.turns:
+        return None
+    scene_name = ds.metadata.get("scene")
+    if scene_name != "push_t" or not ds.has("qpos"):
+        raise DatasetError(f"{ds.path}: model.turns={cfg.model.turns} turns the T of a push_t "
+                           f"dataset with field 'qpos'; this one has scene {scene_name!r} and "
+                           f"fields {sorted(ds.fields)}")  # fmt: skip
+    from wpjax.agent.tasks import turned_goal_images
+    from wpjax.sim import make_scene
+
+    scene = make_scene("push_t", **ds.metadata["scene_config"])
+
+    def one(qpos, offsets):
+        state = scene.set_state(None, qpos)
+        return turned_goal_images(scene, state, scene.poses(state), offsets)
+
+    render = jax.jit(jax.vmap(one))
+    return lambda qpos, offsets: np.asarray(render(np.asarray(qpos, np.float32),
+                                                   np.asarray(offsets, np.float32)))  # fmt: skip
+
+
+def initial_params(cfg: ProgressTrainConfig, like: Any) -> Any:
+    """The parameters of the checkpoint ``cfg.init``, checked against ``cfg.model``.
+
+    Raises:
+        ConfigError: its model has other sizes (fields outside ``OBJECTIVE_FIELDS``).
+        CheckpointError: it cannot be read.
+    """
+    reward, params, _ = progress_lib.load(cfg.init)
+    sizes = {f.name for f in dataclasses.fields(ProgressConfig)} - set(OBJECTIVE_FIELDS)
+    differ = sorted(f for f in sizes if getattr(reward.config, f) != getattr(cfg.model, f))
+    if differ:
+        raise config_lib.ConfigError(
+            f"init={cfg.init}: its model differs from this config's in "
+            + ", ".join(f"{f} ({getattr(reward.config, f)} vs {getattr(cfg.model, f)})"
+                        for f in differ)  # fmt: skip
+        )
+    if jax.tree.structure(params) != jax.tree.structure(like):
+        raise config_lib.ConfigError(f"init={cfg.init}: its parameters do not fit this model")
+    return params
+
+
+def goal_qpos(batch: dict, length: int) -> np.ndarray:
+    """``qpos [B, nq]`` of each chunk's goal frame (its last, or frame ``length - 1``)."""
+    q = batch["qpos"]
+    last = batch["length"] - 1 if "length" in batch else np.full(q.shape[0], length - 1)
+    return q[np.arange(q.shape[0]), last]
 
 
 class Programs(NamedTuple):
@@ -118,25 +189,51 @@ def build(model: ProgressConfig, optim: tl.OptimConfig, steps: int, seed: int, d
     return Programs(reward, params, optimizer, mesh, train_step, eval_step, values)
 
 
-def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: ProgressTrainConfig):
-    """``evaluate(params)``: held-out loss on fixed chunks and query draws, and the mean
-    Spearman correlation of f with time over every frame of the first batch's chunks."""
+def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: ProgressTrainConfig, turner=None):
+    """``evaluate(params)``: held-out loss on fixed chunks and query draws (the chunk term
+    alone, comparable with or without ``model.turns``), the mean Spearman correlation of f
+    with time over every frame of the first batch's chunks, and with ``turner``
+    (:func:`make_turner`'s) that of f with −|δ| over :data:`EVAL_TURNS` evenly spaced turns of
+    each of their goals."""
     rng = np.random.default_rng([cfg.train.seed, 1])
     batch, length = cfg.train.batch_size // jax.process_count(), cfg.data.chunk
-    batches = [tl.shard_batch(sample_windows(ds, starts, rng, batch, length, FIELDS), prog.mesh)
-               for _ in range(cfg.train.eval_batches)]  # fmt: skip
+    fields = FIELDS + (("qpos",) if turner else ())
+    host = [sample_windows(ds, starts, rng, batch, length, fields)
+            for _ in range(cfg.train.eval_batches)]  # fmt: skip
+    if turner:
+        even = np.linspace(-np.pi, np.pi, EVAL_TURNS, endpoint=False)
+        offsets = np.broadcast_to(even, (batch, EVAL_TURNS))
+        turned = turner(goal_qpos(host[0], length), offsets)  # [B, K, H, W, C]
+        chunks = host[0]["frames"]
+        turn_values = jax.jit(jax.vmap(prog.reward.values, in_axes=(None, 0, 0, 0)))
+    batches = [tl.shard_batch({k: v for k, v in b.items() if k != "qpos"}, prog.mesh)
+               for b in host]  # fmt: skip
     keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
     times = np.arange(length)
 
     def evaluate(params):
         losses = [prog.eval_step(params, b, k) for b, k in zip(batches, keys, strict=True)]
         v = np.asarray(prog.values(params, batches[0]["frames"]))  # [B, L]
-        return {
+        out = {
             "held_out_loss": float(np.mean(jax.device_get(losses))),
             "held_out_spearman": float(np.mean(np.nan_to_num([spearman(x, times) for x in v]))),
         }
+        if turner:
+            tv = np.asarray(turn_values(params, turned, chunks[:, 0], chunks[:, -1]))  # [B, K]
+            out["held_out_turn_spearman"] = float(np.mean(np.nan_to_num(
+                [spearman(x, -np.abs(even)) for x in tv])))  # fmt: skip
+        return out
 
     return evaluate
+
+
+def turn_batch(turner, batch: dict, length: int, turns: int, rng: np.random.Generator) -> dict:
+    """``{"turned" uint8 [B, K, H, W, C], "turn" [B, K]}`` for ``batch`` (which holds
+    ``qpos``): each goal turned by 0 and ``K − 1`` offsets uniform in [−π, π)."""
+    b = batch["qpos"].shape[0]
+    offsets = rng.uniform(-np.pi, np.pi, (b, turns)).astype(np.float32)
+    offsets[:, 0] = 0.0
+    return {"turned": turner(goal_qpos(batch, length), offsets), "turn": np.abs(offsets)}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -155,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)
+    turner = make_turner(ds, cfg)  # before anything is written: it checks the dataset
     length = cfg.data.chunk
     # Checked before anything is written: chunks must fit inside the episodes of both sets
     # (record_split below draws the same split again and records it).
@@ -164,24 +262,30 @@ def main(argv: list[str] | None = None) -> int:
     train_starts = windows(ds, length, train_eps, "training (data.chunk)")
     held_starts = windows(ds, length, held_out_eps, "held-out (data.chunk)") if (
         held_out_eps.size) else None  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)
-    record_split(out, ds, cfg, resume)
     c = cfg.train
     check_batch_size(c.batch_size)
     prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()))
-    state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
+    params = initial_params(cfg, prog.params) if cfg.init else prog.params
+    out.mkdir(parents=True, exist_ok=True)
+    record_split(out, ds, cfg, resume)
+    state, log = start_state(out, cfg, params, prog.optimizer, prog.mesh, checkpointer,
                              resume)  # fmt: skip
-    evaluate = make_evaluator(prog, ds, held_starts, cfg) if held_starts is not None else None
+    evaluate = make_evaluator(prog, ds, held_starts, cfg, turner) if (
+        held_starts is not None) else None  # fmt: skip
     local_batch = c.batch_size // jax.process_count()
     table = window_table(ds.episode_lengths, cfg.data.min_chunk, length, train_eps) if (
         cfg.data.min_chunk) else None  # fmt: skip
+    fields = FIELDS + (("qpos",) if turner else ())
 
     def next_batch(rng):
         if table is None:
-            batch = sample_windows(ds, train_starts, rng, local_batch, length, FIELDS)
+            batch = sample_windows(ds, train_starts, rng, local_batch, length, fields)
         else:
-            batch, lengths = sample_variable_windows(ds, table, rng, local_batch, FIELDS)
+            batch, lengths = sample_variable_windows(ds, table, rng, local_batch, fields)
             batch["length"] = lengths
+        if turner:
+            batch.update(turn_batch(turner, batch, length, cfg.model.turns, rng))
+            del batch["qpos"]
         return tl.shard_batch(batch, prog.mesh)
 
     state, reason = tl.fit(

@@ -77,6 +77,12 @@ class ProgressConfig:
         shift: training augmentation: every frame of a chunk is shifted by the same random
             offset of up to ``shift`` pixels per axis (edge padding, DrQ-style); 0: none.
         action_cost: weight of ``‖a‖²`` (a in m/s) subtracted by :meth:`ProgressReward.reward`.
+        turns: training objective, *turned goals* (0: off, else >= 2): ``turns`` frames of each
+            chunk's goal with its object 0 (the T) turned about its centre by yaw offsets δ_k,
+            conditioned on the same start and goal, are ranked by a second Bradley–Terry term
+            that prefers the smaller ``|δ|``, so that the reward falls monotonically as the T
+            turns away from the goal's yaw (the batch brings the frames; see :meth:`loss`).
+        turn_weight: weight of that term.
         dtype: compute dtype, ``"float32"`` or ``"bfloat16"`` (parameters stay float32).
     """
 
@@ -91,6 +97,8 @@ class ProgressConfig:
     queries: int = 16
     shift: int = 0
     action_cost: float = 0.0
+    turns: int = 0
+    turn_weight: float = 1.0
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -109,6 +117,10 @@ class ProgressConfig:
             raise ValueError(f"ProgressConfig.queries must be 0 (all) or >= 2: {self.queries}")
         if self.shift < 0:
             raise ValueError(f"ProgressConfig.shift must be >= 0, got {self.shift}")
+        if self.turns == 1 or self.turns < 0:
+            raise ValueError(f"ProgressConfig.turns must be 0 (off) or >= 2: {self.turns}")
+        if self.turn_weight < 0:
+            raise ValueError(f"ProgressConfig.turn_weight must be >= 0: {self.turn_weight}")
         if self.action_cost < 0:
             raise ValueError(f"ProgressConfig.action_cost must be >= 0: {self.action_cost}")
         if self.dtype not in ("float32", "bfloat16"):
@@ -146,14 +158,24 @@ class ProgressDataConfig:
                              f"{self.chunk}], got {self.min_chunk}")  # fmt: skip
 
 
+OBJECTIVE_FIELDS = ("queries", "shift", "action_cost", "turns", "turn_weight")
+"""Fields of :class:`ProgressConfig` that shape training or the reward, not the parameters."""
+
+
 @dataclasses.dataclass(frozen=True)
 class ProgressTrainConfig:
-    """Everything ``train/progress.py`` needs besides the dataset and output paths."""
+    """Everything ``train/progress.py`` needs besides the dataset and output paths.
+
+    ``init``: "" (a fresh model), or a progress checkpoint (:func:`save`'s directory) whose
+    parameters training starts from (fine-tuning); its model must have the sizes of ``model``
+    (the objective fields :data:`OBJECTIVE_FIELDS` may differ).
+    """
 
     model: ProgressConfig = ProgressConfig()
     data: ProgressDataConfig = ProgressDataConfig()
     optim: OptimConfig = OptimConfig()
     train: LoopConfig = LoopConfig()
+    init: str = ""
 
     def __post_init__(self) -> None:
         q, m = self.model.queries, self.data.min_chunk
@@ -342,7 +364,8 @@ class ProgressReward:
         return v - self.config.action_cost * jnp.sum(jnp.square(actions), axis=-1)
 
     def example_loss(self, params: Mapping[str, Any], chunk: jax.Array, key: jax.Array,
-                     length: jax.Array | None = None) -> jax.Array:  # fmt: skip
+                     length: jax.Array | None = None, turned: jax.Array | None = None,
+                     turn: jax.Array | None = None) -> jax.Array:  # fmt: skip
         """Bradley–Terry loss of one chunk ``[L, H, W, C]`` (start = first, goal = last frame)
         over ``queries`` frames drawn without replacement by ``key`` (and the ``shift``).
 
@@ -350,6 +373,10 @@ class ProgressReward:
         frames form the chunk (its goal is frame ``length - 1``; the frames after it are
         padding, e.g. from :func:`wpjax.data.sample_variable_windows`); it must be at least
         ``queries``, which must then be >= 2.
+
+        ``turned`` ``[K, H, W, C]`` and ``turn`` ``[K]`` (both or neither): frames of the goal
+        turned by yaw offsets of absolute value ``turn`` (rad); ``turn_weight`` times their
+        Bradley–Terry loss, smaller ``turn`` preferred, is added (same start, goal and shift).
         """
         key_times, key_shift = jax.random.split(key)
         n = chunk.shape[0]
@@ -364,32 +391,56 @@ class ProgressReward:
             goal = jax.lax.dynamic_slice_in_dim(chunk, length - 1, 1)
             inside = (jnp.arange(n) < length).astype(jnp.float32)
             times = jax.random.choice(key_times, n, (k,), replace=False, p=inside / length)
-        images = images_to_float(jnp.concatenate([chunk[:1], goal, chunk[times]]))
+        parts = [chunk[:1], goal, chunk[times]] + ([] if turned is None else [turned])
+        images = images_to_float(jnp.concatenate(parts))
         images = random_shift(key_shift, images, self.config.shift)  # one offset per chunk
         f = self.features(params, images)
-        return bradley_terry_loss(self.energy(params, f[0], f[1], f[2:]), times)
+        v = self.energy(params, f[0], f[1], f[2:])
+        loss = bradley_terry_loss(v[:k], times)
+        if turned is None:
+            return loss
+        return loss + self.config.turn_weight * bradley_terry_loss(v[k:], -turn)
 
     def loss(self, params: Mapping[str, Any], batch: Mapping[str, jax.Array],
              key: jax.Array) -> jax.Array:  # fmt: skip
         """Mean Bradley–Terry loss of ``batch["frames"]`` uint8 ``[B, L, H, W, C]`` (chunks of
         :func:`wpjax.data.sample_windows`); ``key`` draws the query frames. An optional
         ``batch["length"]`` int ``[B]`` gives each chunk's own length (padded chunks of
-        :func:`wpjax.data.sample_variable_windows`; see :meth:`example_loss`)."""
+        :func:`wpjax.data.sample_variable_windows`; see :meth:`example_loss`). Optional
+        ``batch["turned"]`` uint8 ``[B, K, H, W, C]`` and ``batch["turn"]`` float ``[B, K]``
+        (both or neither): each chunk's turned goals and their absolute yaw offsets (rad),
+        the *turned goals* term of ``ProgressConfig.turns``."""
         frames = jnp.asarray(batch["frames"])
         c = self.config
         if frames.ndim != 5 or frames.shape[1] < 2 or frames.shape[-1] != c.frame_channels:
             raise ValueError(f"batch['frames'] must be [B, L >= 2, H, W, {c.frame_channels}], "
                              f"got {frames.dtype} {frames.shape}")  # fmt: skip
-        keys = jax.random.split(key, frames.shape[0])
-        if "length" not in batch:
-            losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0))(params, frames, keys)
-            return jnp.mean(losses)
-        length = jnp.asarray(batch["length"])
-        if length.shape != frames.shape[:1] or not jnp.issubdtype(length.dtype, jnp.integer):
-            raise ValueError(f"batch['length'] must be int [{frames.shape[0]}], got "
-                             f"{length.dtype} {length.shape}")  # fmt: skip
-        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, keys, length)
-        return jnp.mean(losses)
+        b = frames.shape[0]
+        extra = {}
+        if "length" in batch:
+            length = jnp.asarray(batch["length"])
+            if length.shape != (b,) or not jnp.issubdtype(length.dtype, jnp.integer):
+                raise ValueError(f"batch['length'] must be int [{b}], got "
+                                 f"{length.dtype} {length.shape}")  # fmt: skip
+            extra["length"] = length
+        if ("turned" in batch) != ("turn" in batch):
+            raise ValueError("batch['turned'] and batch['turn'] come together; got only "
+                             f"{'turned' if 'turned' in batch else 'turn'}")  # fmt: skip
+        if "turned" in batch:
+            turned, turn = jnp.asarray(batch["turned"]), jnp.asarray(batch["turn"])
+            if turned.ndim != 5 or turned.shape[0] != b or turned.shape[2:] != frames.shape[2:]:
+                raise ValueError(f"batch['turned'] must be [{b}, K, *{frames.shape[2:]}], got "
+                                 f"{turned.shape}")  # fmt: skip
+            if turn.shape != turned.shape[:2]:
+                raise ValueError(f"batch['turn'] must be {list(turned.shape[:2])}, got "
+                                 f"{turn.shape}")  # fmt: skip
+            extra.update(turned=turned, turn=turn)
+        keys = jax.random.split(key, b)
+
+        def one(chunk, k, kw):
+            return self.example_loss(params, chunk, k, **kw)
+
+        return jnp.mean(jax.vmap(one)(frames, keys, extra))
 
 
 def _pure(params: Mapping[str, Any]) -> dict[str, Any]:
