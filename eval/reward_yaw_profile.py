@@ -22,9 +22,13 @@ Rows, per reward: ``argmax_offset_median`` (rad, wrap-aware absolute) and
 ``spurious_offset_median`` (rad, over those starts) and ``spurious_rel_median`` (over all starts,
 0 where there is none) of the highest one's relative height (v(spurious) − v_min) /
 (v(goal) − v_min), v_min the profile's lowest value: 1 means a wrong yaw scores as well as the
-right one, 0 as badly as the worst. ``per_start``: those numbers for every start and reward;
-``profiles``: per reward, the median and the maximum over starts of the profiles, each min-max
-scaled, which the figure (``figures/<stem>.png`` next to the JSON) plots.
+right one, 0 as badly as the worst. A local maximum can be a wiggle of a few thousandths or
+the top of a second hill: ``trap_depth`` (per start, in the same relative units) is how far a
+search must go down from a spurious optimum to reach higher ground, the easier way round, for
+the deepest one (0 where there is none); the rows give its median and ``trap_frac_0.1``, the
+share of starts with a trap 0.1 deep or deeper. ``per_start``: those numbers for every start
+and reward; ``profiles``: per reward, the median and the maximum over starts of the profiles,
+each min-max scaled, which the figure (``figures/<stem>.png`` next to the JSON) plots.
 """
 
 from __future__ import annotations
@@ -78,6 +82,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+TRAP = 0.1  # a spurious optimum this deep (relative units) or deeper is counted as a trap
+
+
 def per_start_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
     """Per start of profiles ``values [S, K]`` over yaw ``offsets [K]``: the best yaw's
     distance from the goal's (``argmax_offset``, rad) and the highest spurious optimum, a local
@@ -93,9 +100,27 @@ def per_start_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> d
     k = np.argmax(cand, axis=1)
     has = local.any(axis=1)
     rel = (cand[np.arange(len(k)), k] - low) / np.maximum(at_goal - low, 1e-12)
+    depth = np.array([max((descent(row, j) for j in np.flatnonzero(is_max)), default=0.0)
+                      for row, is_max in zip(v, local, strict=True)])  # fmt: skip
     return {"argmax_offset": d[np.argmax(v, axis=1)],
             "spurious_offset": np.where(has, d[k], np.nan),
-            "spurious_rel": np.where(has, rel, 0.0)}  # fmt: skip
+            "spurious_rel": np.where(has, rel, 0.0),
+            "trap_depth": depth / np.maximum(at_goal - low, 1e-12)}  # fmt: skip
+
+
+def descent(v: np.ndarray, j: int) -> float:
+    """How far one must go down from the local maximum ``j`` of the circular profile ``v`` to
+    reach a higher value, the easier way round: for each direction, ``v[j]`` minus the lowest
+    value passed before the first higher one, and the smaller of the two (0 for the global
+    maximum, which has no higher ground)."""
+    k = len(v)
+    drops = []
+    for step in (1, -1):
+        path = v[(j + step * np.arange(1, k)) % k]
+        above = np.flatnonzero(path > v[j])
+        if above.size:
+            drops.append(v[j] - path[: above[0]].min(initial=v[j]))
+    return float(min(drops, default=0.0))
 
 
 def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dict:
@@ -107,7 +132,9 @@ def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dic
             "spurious_frac": float(np.mean(has)),
             "spurious_offset_median": float(np.median(s["spurious_offset"][has]))
             if has.any() else None,
-            "spurious_rel_median": float(np.median(s["spurious_rel"]))}  # fmt: skip
+            "spurious_rel_median": float(np.median(s["spurious_rel"])),
+            "trap_depth_median": float(np.median(s["trap_depth"])),
+            f"trap_frac_{TRAP:g}": float(np.mean(s["trap_depth"] >= TRAP))}  # fmt: skip
 
 
 def scaled(values: np.ndarray) -> np.ndarray:

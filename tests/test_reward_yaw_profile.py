@@ -31,6 +31,26 @@ def test_profile_stats_on_known_profiles():
     assert s["spurious_rel_median"] == pytest.approx(0.5, abs=0.02)
     none = profile.profile_stats(offsets, single[None], margin=0.5)
     assert none["spurious_frac"] == 0.0 and none["spurious_offset_median"] is None
+    assert none["trap_depth_median"] == 0.0 and none["trap_frac_0.1"] == 0.0
+
+
+def test_trap_depth_tells_a_second_hill_from_a_wiggle():
+    offsets = np.linspace(-np.pi, np.pi, 73)
+    hill = np.exp(-(offsets**2) / 0.1) + 0.5 * np.exp(-((offsets - 2.0) ** 2) / 0.1)
+    # a slope down from the goal (about 0.03 a grid step there) with one value 0.05 higher at
+    # 1.5 rad: a local maximum, but only about 0.02 above the way to higher ground; no trap
+    wiggle = np.cos(offsets / 2)
+    wiggle[np.argmin(np.abs(offsets - 1.5))] += 0.05
+    s = profile.per_start_stats(offsets, np.stack([hill, wiggle]), margin=0.5)
+    assert np.isfinite(s["spurious_offset"]).all()  # both have a spurious local maximum
+    lo = wiggle.min()
+    assert s["trap_depth"][0] == pytest.approx(0.5, abs=0.01)  # down to ~0 between the hills
+    assert 0 < s["trap_depth"][1] < 0.03 / (wiggle.max() - lo)
+    rows = profile.profile_stats(offsets, np.stack([hill, wiggle]), margin=0.5)
+    assert rows["trap_frac_0.1"] == 0.5
+    # the descent, by hand: from 3 down to 1, then up to 4 one way; down to 0 the other way
+    assert profile.descent(np.array([4.0, 1.0, 3.0, 0.0, 2.0]), 2) == 2.0
+    assert profile.descent(np.array([4.0, 1.0, 3.0, 0.0, 2.0]), 0) == 0.0
 
 
 def test_tiny_run_on_the_shipped_rewards(tmp_path):

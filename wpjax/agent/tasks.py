@@ -136,8 +136,9 @@ def goal_image(scene: Scene, start: SimState, goal: Array | None = None) -> Arra
 
 def turned_goal_images(scene: Scene, start: SimState, goal: Array, turns: Array) -> Array:
     """:func:`goal_image` of ``goal`` poses ``[n_objects, 3]`` with object 0 turned about its
-    centre of mass by each yaw offset of ``turns`` ``[K]`` (rad): uint8 ``[K, H, W, C]``. The pusher is
-    placed for each turned pose as :func:`goal_image` places it (jit- and vmap-able)."""
+    centre of mass by each yaw offset of ``turns`` ``[K]`` (rad): uint8 ``[K, H, W, C]``. The
+    pusher is placed for each turned pose as :func:`goal_image` places it (jit- and
+    vmap-able)."""
     goal = jnp.asarray(goal, jnp.float32)
     turns = jnp.asarray(turns, jnp.float32)
     turned = jnp.broadcast_to(goal, (turns.shape[0], *goal.shape)).at[:, 0, 2].add(turns)
