@@ -7,10 +7,13 @@ on the same fixed starts, judged three ways.
         --out runs/push_t_table_tiny.json          # a CPU check (2 starts, tiny budgets)
 
 Methods (each one only when its checkpoint is there; every checkpoint defaults to the shipped
-one under ``checkpoints/``, and ``--prior none``, ``--progress none``, ``--encoder none`` drop
-the methods that need it):
+one under ``checkpoints/``, and ``--prior none``, ``--progress none``, ``--progress-turns none``,
+``--encoder none`` drop the methods that need it):
 ``mcts_geometric`` (pose tracker → pose cost), ``mcts_progress`` (the progress reward, start and
-goal frames), ``mcts_latent_masked`` (latent distance of object-masked frames, in-project
+goal frames), ``mcts_progress_turns`` (the same reward fine-tuned to rank the goal above the goal
+with the T turned, ``configs/progress_push_t_demos_turns.py``: the turned goals are rendered from
+the demonstrations' states, so it has pose supervision that the plain video reward does not),
+``mcts_latent_masked`` (latent distance of object-masked frames, in-project
 encoder), and every ``--policy`` (Diffusion Policy, ACT, through the registry of
 :mod:`wpjax.baselines.rollout`). The MCTS methods run :func:`wpjax.agent.run_agent`: MCTS over
 prior chunks in the world model, CEM-MPC tracking in the world model, execution on the MJX
@@ -101,7 +104,19 @@ REFERENCE = {  # REFERENCE.md, push-T, success at 2.5 / 5 / 7.5 / 10 cm and 0.3 
     "Diffusion Policy": [0.49, 0.70, 0.83, 0.88],
     "ACT": [0.32, 0.54, 0.57, 0.60],
 }
-MCTS_METHODS = ("mcts_geometric", "mcts_progress", "mcts_latent_masked")
+# Each MCTS method: its reward (:data:`wpjax.agent.tasks.REWARDS`) and the flag of its checkpoint.
+METHOD_REWARDS = {
+    "mcts_geometric": ("geometric", "tracker"),
+    "mcts_progress": ("progress", "progress"),
+    "mcts_progress_turns": ("progress", "progress_turns"),
+    "mcts_latent_masked": ("latent_masked", "encoder"),
+}
+MCTS_METHODS = tuple(METHOD_REWARDS)
+# The checkpoints stamped into every method's settings digest. The first MCTS runs stamped all
+# of these, whichever reward a method uses; the list stays as it was so that their committed
+# slices can still be resumed. A checkpoint added later is stamped only into the digest of the
+# method that uses it (``progress_turns``).
+DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -114,6 +129,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tracker", type=Path, default=ROOT / "checkpoints/tracker_push_t")
     p.add_argument("--progress", type=Path, default=ROOT / "checkpoints/progress_push_t",
                    help="progress reward (train/progress.py); 'none' drops mcts_progress")
+    p.add_argument("--progress-turns", type=Path,
+                   default=ROOT / "checkpoints/progress_push_t_turns",
+                   help="progress reward fine-tuned with turned goals (configs/"
+                   "progress_push_t_demos_turns.py); 'none' drops mcts_progress_turns")
     p.add_argument("--encoder", type=Path, default=ROOT / "checkpoints/encoder_push_t",
                    help="latent encoder (train/encoder.py); 'none' drops mcts_latent_masked")
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=PATH",
@@ -146,7 +165,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.mesh = mesh_from_args(p, args)
-    for name in ("prior", "progress", "encoder"):
+    for name in ("prior", "progress", "progress_turns", "encoder"):
         if str(getattr(args, name)).lower() == "none":
             setattr(args, name, None)
     if args.num_starts is None:
@@ -159,15 +178,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
-    have = {"mcts_geometric": args.tracker, "mcts_progress": args.progress,
-            "mcts_latent_masked": args.encoder}  # fmt: skip
+    have = {m: getattr(args, flag) for m, (_, flag) in METHOD_REWARDS.items()}
     if args.methods is None:
         args.methods = [m for m in MCTS_METHODS if have[m] is not None] if args.prior else []
     for m in args.methods:
         if m not in MCTS_METHODS:
             p.error(f"--methods: unknown {m!r}; known: {list(MCTS_METHODS)}")
         if have[m] is None:
-            p.error(f"--methods {m} needs its checkpoint (--{m.split('_', 1)[1].split('_')[0]})")
+            flag = METHOD_REWARDS[m][1].replace("_", "-")
+            p.error(f"--methods {m} needs its checkpoint (--{flag})")
     if args.methods and args.prior is None:
         p.error("the MCTS methods need --prior")
     specs = []
@@ -179,7 +198,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.specs = specs
     if not args.methods and not specs:
         p.error("nothing to evaluate: give --prior with a reward checkpoint, or --policy")
-    for name in ("data", "world_model", "prior", "tracker", "progress", "encoder"):
+    for name in ("data", "world_model", "prior", "tracker", "progress", "progress_turns",
+                 "encoder"):  # fmt: skip
         path = getattr(args, name)
         if path is not None and not path.exists():
             p.error(f"--{name.replace('_', '-')}: {path} does not exist")
@@ -187,10 +207,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def reward_method(name: str, args, scene) -> tasks.RewardMethod:
-    """The reward of MCTS method ``name`` (``mcts_<reward>``) from its checkpoint flag."""
-    reward = name.split("_", 1)[1]
-    path = {"geometric": args.tracker, "progress": args.progress, "latent_masked": args.encoder}
-    return tasks.load_method(reward, path[reward], scene)
+    """The reward of MCTS method ``name`` (:data:`METHOD_REWARDS`) from its checkpoint flag."""
+    reward, flag = METHOD_REWARDS[name]
+    return tasks.load_method(reward, getattr(args, flag), scene)
 
 
 def tracked_plan_poses(tracker, params, plans) -> np.ndarray:
@@ -291,7 +310,8 @@ def settings_digest(name: str, args, n: int, batch: int) -> str:
     """A hash of everything a method's episodes depend on: checkpoints (by content), the
     dataset (by file names and sizes), starts, seeds, slice size and budgets."""
     stamp = {}
-    for k in ("data", "world_model", "prior", "tracker", "progress", "encoder"):
+    own = METHOD_REWARDS[name][1] if name in METHOD_REWARDS else None
+    for k in DIGEST_FILES + ((own,) if own not in DIGEST_FILES and own else ()):
         p = getattr(args, k)
         if p is not None:
             stamp[k] = files_digest(Path(p), content=k != "data")

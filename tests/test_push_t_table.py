@@ -83,7 +83,8 @@ def _args(tmp_path, **kw):
     data.mkdir(exist_ok=True)
     (data / "frames.npy").write_bytes(b"0" * 10)
     base = dict(data=data, world_model=None, prior=ckpt, tracker=None, progress=None,
-                encoder=None, start_seed=7, held_out_fraction=0.1, split_seed=0, plan_seed=1,
+                progress_turns=None, encoder=None, start_seed=7, held_out_fraction=0.1,
+                split_seed=0, plan_seed=1,
                 budgets=table.tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     base.update(kw)
     return types.SimpleNamespace(**base)
@@ -96,6 +97,15 @@ def test_settings_digest_and_resumable(tmp_path):
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, plan_seed=2), 100, 25)
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
+    # a checkpoint added after the first runs is stamped only into its own method's digest
+    turns = tmp_path / "turns"
+    turns.mkdir()
+    (turns / "params").write_bytes(b"xyz")
+    with_turns = _args(tmp_path, progress_turns=turns)
+    assert d == table.settings_digest("mcts_geometric", with_turns, 100, 25)
+    t = table.settings_digest("mcts_progress_turns", with_turns, 100, 25)
+    (turns / "params").write_bytes(b"xyw")
+    assert t != table.settings_digest("mcts_progress_turns", with_turns, 100, 25)
     records = [dict(source="mcts_geometric", protocol="closed_loop", start=i) for i in range(4)]
     other = dict(source="act", protocol="closed_loop", start=0)
     old = {"timing": [dict(source="mcts_geometric", settings_digest=d, slice_wall_s={"0": 12.5})],
@@ -119,16 +129,21 @@ def test_resume_refuses_records_made_on_other_starts(tmp_path):
         table.check_kept_starts("mcts_progress", records, fewer, tmp_path)
 
 
-def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_path):
+def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_path, capsys):
     data = tmp_path / "data"
     data.mkdir()
     args = table.parse_args(["--data", str(data)])
     assert args.prior == table.ROOT / "checkpoints/prior_push_t"
     assert args.methods == list(table.MCTS_METHODS)  # every reward's checkpoint ships
     args = table.parse_args(["--data", str(data), "--progress", "none", "--encoder", "None"])
-    assert args.progress is None and args.encoder is None and args.methods == ["mcts_geometric"]
+    assert args.progress is None and args.encoder is None
+    assert args.methods == ["mcts_geometric", "mcts_progress_turns"]
     with pytest.raises(SystemExit):  # a dropped checkpoint cannot be asked for
         table.parse_args(["--data", str(data), "--progress", "none", "--methods", "mcts_progress"])
+    with pytest.raises(SystemExit):
+        table.parse_args(["--data", str(data), "--progress-turns", "none",
+                          "--methods", "mcts_progress_turns"])  # fmt: skip
+    assert "needs its checkpoint (--progress-turns)" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # no prior: no MCTS method, and no policy either
         table.parse_args(["--data", str(data), "--prior", "none"])
     args = table.parse_args(["--data", str(data), "--prior", "none", "--policy", "zero"])

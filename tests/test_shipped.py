@@ -111,17 +111,19 @@ def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
     assert spearman(d, np.arange(8)[::-1]) > 0.95 and d[0] > 2 * d[-2]
 
 
-def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goal():
-    """The shipped video reward (trained on the demonstrations): provenance, the chunk lengths
-    it was trained on, and on one interpolated approach of the T to its goal pose (rendered,
-    pusher out of view: not a training video) its value rises with time (the full measurement
-    on held-out demonstrations is ``eval/progress_reward.py``)."""
+@pytest.mark.parametrize("name", ["progress_push_t", "progress_push_t_turns"])
+def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goal(name):
+    """The shipped video rewards (trained on the demonstrations; ``_turns`` fine-tuned with
+    turned goals): provenance, the chunk lengths they were trained on, and on one interpolated
+    approach of the T to its goal pose (rendered, pusher out of view: not a training video)
+    the value rises with time (the full measurement on held-out demonstrations is
+    ``eval/progress_reward.py``)."""
     import numpy as np
 
     from wpjax.rewards import progress, spearman
     from wpjax.sim import make_scene
 
-    path = ROOT / "progress_push_t"
+    path = ROOT / name
     info = json.loads((path / "config.json").read_text())
     assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
     reward, params, meta = progress.load(path)
@@ -135,6 +137,37 @@ def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goa
     v = np.asarray(jax.jit(reward.chunk_values)(params, frames))
     assert v.shape == (12,) and np.all(np.isfinite(v))
     assert spearman(v, np.arange(12)) > 0.95 and v[-1] - v[0] > 10
+
+
+def test_shipped_turned_goals_reward_has_no_second_yaw_optimum_where_the_first_one_has():
+    """At the goal position, the reward of the T turned by δ (as MCTS scores it, for one start):
+    the turned-goals checkpoint falls off with |δ| on both sides, while the plain progress
+    reward rises again to a second maximum near 2 rad (the failure ``eval/reward_yaw_profile.py``
+    measures on the table's 100 starts)."""
+    import numpy as np
+
+    from wpjax.agent import tasks
+    from wpjax.rewards import spearman
+    from wpjax.sim import make_scene
+
+    scene = make_scene("push_t")
+    start = scene.state_from_poses(jnp.asarray(scene.goal) + jnp.array([[-0.1, 0.08, -1.0]]),
+                                   jnp.array([0.15, -0.15]))  # fmt: skip
+    offsets = np.linspace(-np.pi, np.pi, 25)
+    frames = jax.jit(lambda s: tasks.turned_goal_images(scene, s, scene.goal, offsets))(start)
+    values = {}
+    for name in ("progress_push_t", "progress_push_t_turns"):
+        m = tasks.load_method("progress", ROOT / name, scene)
+        goal = m.goal_fn(m.params, scene.render(start), tasks.goal_image(scene, start), scene.goal)
+        values[name] = np.asarray(jax.jit(m.value_fn)(m.params, frames, goal), np.float64)
+    near = np.abs(offsets) <= 1.0
+    far = (np.abs(offsets) >= 1.5) & (np.abs(offsets) <= 2.5)
+    v = values["progress_push_t_turns"]
+    assert np.argmax(v) == np.argmin(np.abs(offsets))
+    assert spearman(v, -np.abs(offsets)) > 0.9
+    assert v[far].max() < v[near & (np.abs(offsets) >= 0.5)].min()  # nothing rises again
+    old = values["progress_push_t"]
+    assert old[far].max() > old[near & (np.abs(offsets) >= 0.5)].min()  # the second hill
 
 
 def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
