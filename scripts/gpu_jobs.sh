@@ -23,7 +23,8 @@
 #   planbench 7   eval/bench_planning.py (100 MCTS plans in the world model, one MPC update;
 #                 REPEATS timed runs, default 1) -> OUT/bench_planning.json
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
-#                 METHODS (default mcts_progress), --batch TABLE_BATCH (default 25); the table
+#                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
+#                 mcts_latent_masked), --batch TABLE_BATCH (default 25); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
@@ -59,7 +60,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,60p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,61p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
