@@ -153,16 +153,17 @@ def save_gif(path: Path, true: np.ndarray, gen: np.ndarray, h: int, size: int = 
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
 
 
-def with_sampler(wm, sampler: str | None, num_steps: int | None):
-    """``wm`` generating with another sampler and/or number of steps (None keeps its own).
+def with_sampler(wm, sampler: str | None = None, num_steps: int | None = None,
+                 init_noise: str | None = None, sigma_min: float | None = None):
+    """``wm`` generating with another sampler, number of steps, starting noise and/or smallest
+    non-zero σ of the schedule (None keeps its own).
 
     Raises:
         ValueError: from :class:`wpjax.diffusion.EDMConfig` for an invalid choice.
     """
     edm = wm.config.edm
-    sampler = edm.sampler if sampler is None else sampler
-    num_steps = edm.num_steps if num_steps is None else num_steps
-    edm = dataclasses.replace(edm, sampler=sampler, num_steps=num_steps)
+    new = dict(sampler=sampler, num_steps=num_steps, init_noise=init_noise, sigma_min=sigma_min)
+    edm = dataclasses.replace(edm, **{k: v for k, v in new.items() if v is not None})
     return dataclasses.replace(wm, config=dataclasses.replace(wm.config, edm=edm))
 
 
@@ -183,6 +184,11 @@ def parse_args(argv):
                    help="override the checkpoint's sampler (default: its own)")
     p.add_argument("--num-steps", type=int, default=None,
                    help="override the checkpoint's number of sampler steps")
+    p.add_argument("--init-noise", choices=("unit", "sigma_max"), default=None,
+                   help="override the starting noise: 'unit' N(0, I) (DIAMOND) or "
+                   "'sigma_max' σ_max·N(0, I) (EDM; default: the checkpoint's own)")
+    p.add_argument("--sigma-min", type=float, default=None,
+                   help="override the schedule's smallest non-zero σ (default: the checkpoint's)")
     p.add_argument("--gif-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     return p.parse_args(argv)
@@ -204,9 +210,9 @@ def main(argv=None) -> int:
     scene = make_scene("push_t", **ds.metadata["scene_config"])
     wm, params = load_world_model(params_dir)
     try:
-        wm = with_sampler(wm, args.sampler, args.num_steps)
+        wm = with_sampler(wm, args.sampler, args.num_steps, args.init_noise, args.sigma_min)
     except ValueError as e:
-        raise SystemExit(f"--sampler/--num-steps: {e}") from e
+        raise SystemExit(f"--sampler/--num-steps/--init-noise/--sigma-min: {e}") from e
     h, steps = wm.history, args.steps
     if split is not None:
         if split["episode_lengths"] != ds.episode_lengths.tolist():
@@ -293,7 +299,9 @@ def main(argv=None) -> int:
         "history": h,
         "steps": steps,
         "seed": args.seed,
-        "sampler": {"sampler": wm.config.edm.sampler, "num_steps": wm.config.edm.num_steps},
+        "sampler": {"sampler": wm.config.edm.sampler, "num_steps": wm.config.edm.num_steps,
+                    "init_noise": wm.config.edm.init_noise,
+                    "sigma_min": wm.config.edm.sigma_min},
         "rollout_s": rollout_s,
         "figures": [str(fig_dir / f"{stem}_error.png"), str(fig_dir / f"{stem}.gif")],
     }

@@ -1,6 +1,7 @@
 """Tests of the EDM core: preconditioners, schedule, noise, loss and samplers."""
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -101,7 +102,14 @@ def test_config_validation():
     with pytest.raises(ValueError, match="num_steps"):
         edm.EDMConfig(num_steps=0)
     assert edm.num_network_calls(edm.EDMConfig()) == 3
-    assert edm.num_network_calls(edm.EDMConfig(sampler="heun", num_steps=18)) == 35
+    with pytest.warns(UserWarning, match="offset_noise"):  # Heun's correction at σ_min 0.002
+        heun = edm.EDMConfig(sampler="heun", num_steps=18)
+    assert edm.num_network_calls(heun) == 35
+    with warnings.catch_warnings():  # no warning without offset noise, or with σ_min ≥ offset
+        warnings.simplefilter("error")
+        edm.EDMConfig(sampler="heun", offset_noise=0.0)
+        edm.EDMConfig(sampler="heun", sigma_min=0.3)
+        edm.EDMConfig(sampler="euler")
 
 
 def test_training_sigma_distribution():

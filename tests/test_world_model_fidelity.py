@@ -38,7 +38,8 @@ def test_writes_per_step_rows_figures_and_the_sampler(play64, tmp_path):
         assert r["pos_err_cm_median"] is not None and r["pos_err_cm_median"] < 5.0
         assert r["meas_pos_err_cm_median"] < 1.0  # the measurement against recorded poses
     assert not [r for r in doc["rows"] if r["what"] == "target"]  # steps 16, 64 not reached
-    assert doc["sampler"] == {"sampler": "euler", "num_steps": 3}  # the checkpoint's own
+    assert doc["sampler"] == {"sampler": "euler", "num_steps": 3, "init_noise": "unit",
+                              "sigma_min": 0.002}  # the checkpoint's own
     assert len(doc["window_starts"]) == 2
     for f in doc["figures"]:
         assert (tmp_path / "figures" / f.split("/")[-1]).is_file(), f
@@ -49,11 +50,17 @@ def test_sampler_overrides_reach_the_model_and_are_checked(play64, tmp_path):
     from wpjax.world_model import load
 
     wm, _ = load("checkpoints/world_model_push_t")
-    heun = fidelity.with_sampler(wm, "heun", 2)
+    with pytest.warns(UserWarning, match="offset_noise"):  # the shipped model's offset noise
+        heun = fidelity.with_sampler(wm, "heun", 2)
     assert (heun.config.edm.sampler, heun.config.edm.num_steps) == ("heun", 2)
     assert num_network_calls(heun.config.edm) == 3
     assert fidelity.with_sampler(wm, None, None).config == wm.config
     assert fidelity.with_sampler(wm, None, 6).config.edm.sampler == "euler"
+    edm = fidelity.with_sampler(wm, "heun", None, "sigma_max", 0.3).config.edm
+    assert (edm.sampler, edm.num_steps, edm.init_noise, edm.sigma_min) == ("heun", 3,
+                                                                           "sigma_max", 0.3)
+    with pytest.raises(ValueError, match="init_noise"):
+        fidelity.with_sampler(wm, None, None, "gaussian")
     with pytest.raises(ValueError, match="num_steps"):
         fidelity.with_sampler(wm, None, 0)
     with pytest.raises(SystemExit, match="num_steps"):  # before any rollout

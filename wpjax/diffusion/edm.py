@@ -18,6 +18,7 @@ and Diffusion Policy. Write ``net_fn`` for one example and ``jax.vmap`` the call
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -101,6 +102,15 @@ class EDMConfig:
         low, high = self.clamp_range
         if not low < high:
             raise ValueError(f"EDMConfig.clamp_range must be (low, high), got {self.clamp_range}")
+        if (self.sampler == "heun" and self.num_steps > 1 and self.offset_noise > 0
+                and self.sigma_min < self.offset_noise):  # fmt: skip
+            warnings.warn(
+                f"EDMConfig: Heun with offset_noise {self.offset_noise} and sigma_min "
+                f"{self.sigma_min} < offset_noise: its correction at small σ amplifies the "
+                "network's error (see wpjax.diffusion.samplers); use sampler='euler' or "
+                "sigma_min >= offset_noise",
+                stacklevel=3,
+            )
 
 
 class Preconditioners(NamedTuple):

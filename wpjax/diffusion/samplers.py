@@ -12,6 +12,20 @@ begins at σ_max = 5 (REFERENCE.md, DIAMOND / EDM: "start from unit-variance noi
 default (``init_noise="unit"``). With so few steps the model acts as a conditional predictor
 and this works well; it does not sample the data distribution exactly. ``init_noise="sigma_max"``
 gives EDM's start σ_max·N(0, I), the correct one for sampling a distribution.
+
+Heun and offset noise do not mix at small σ. With DIAMOND's offset noise folded into the
+preconditioners (:mod:`wpjax.diffusion.edm`), the denoiser at a small σ does not pass its
+input through: as σ → 0, c_skip tends to σ_d²/(offset² + σ_d²) (0.74 with the defaults) and
+c_out to offset·σ_d/√(offset² + σ_d²) (0.26), where plain EDM has c_skip → 1 and c_out → 0. The
+slope (x − D)/σ at a small σ is then a difference of terms of order 1 divided by σ, and an error
+δ of the network's output enters it as c_out·δ/σ. Heun's correction at σ_next = σ_min weights
+that slope by |σ_next − σ|/2: for the step 0.283 → 0.002 of the DIAMOND schedule, an error δ
+moves the sample by about 0.26 × 70·δ ≈ 18·δ. The shipped world model's frames fall apart
+(first generated step, 8 windows of fresh play: median PSNR 18.8 dB with Heun against 48.0 dB
+with Euler, 42.2 dB with Heun and σ_min 0.3; ``eval/world_model_fidelity.py --steps 4
+--episodes 8 --sampler heun [--sigma-min 0.3]``). Euler never forms a slope at σ_min, because its last step
+returns D. :class:`EDMConfig` warns about Heun with ``sigma_min`` below ``offset_noise``. The
+action prior and Diffusion Policy use Heun without offset noise.
 """
 
 from __future__ import annotations
