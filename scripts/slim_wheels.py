@@ -1,6 +1,13 @@
 r"""Copy the wheels the GPU machine needs, without the parts wpjax never imports.
 
-    python scripts/slim_wheels.py .whl .whl_min
+    for p in mujoco==3.17.0 mujoco-mjx==3.17.0 glfw websockets trimesh imageio tqdm mctx chex \
+             toolz; do
+      python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
+        --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+        --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+        --platform manylinux1_x86_64 --platform any -d .whl "$p"
+    done                                        # what the GPU image lacks, for Python 3.12
+    python scripts/slim_wheels.py .whl .whl_min  # 35 MB -> 14 MB; carry .whl_min
 
 The device tool sends the checkout (tracked files, about 32 MB with the shipped checkpoints)
 plus the carried folders, 64 MiB in all. The MuJoCo pair is 33 MB as published, most of it a
