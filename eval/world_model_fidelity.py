@@ -303,7 +303,8 @@ def main(argv=None) -> int:
                     "init_noise": wm.config.edm.init_noise,
                     "sigma_min": wm.config.edm.sigma_min},
         "rollout_s": rollout_s,
-        "figures": [str(fig_dir / f"{stem}_error.png"), str(fig_dir / f"{stem}.gif")],
+        "figures": [str(fig_dir / f"{stem}_error.png")]
+                   + ([str(fig_dir / f"{stem}.gif")] if g > 0 else []),  # written ones only
     }
     write_results(args.out, rows, command=" ".join(sys.argv), extra=extra)
     return 0

@@ -23,9 +23,10 @@ that slope by |σ_next − σ|/2: for the step 0.283 → 0.002 of the DIAMOND sc
 moves the sample by about 0.26 × 70·δ ≈ 18·δ. The shipped world model's frames fall apart
 (first generated step, 8 windows of fresh play: median PSNR 18.8 dB with Heun against 48.0 dB
 with Euler, 42.2 dB with Heun and σ_min 0.3; ``eval/world_model_fidelity.py --steps 4
---episodes 8 --sampler heun [--sigma-min 0.3]``). Euler never forms a slope at σ_min, because
-its last step returns D. :class:`EDMConfig` warns about Heun with ``sigma_min`` below
-``offset_noise``. The action prior and Diffusion Policy use Heun without offset noise.
+--episodes 8 --sampler heun [--sigma-min 0.3]``, ``eval/results/world_model_sampler_*``).
+Euler never forms a slope at σ_min, because its last step returns D. :class:`EDMConfig` warns
+about Heun with ``sigma_min`` below ``offset_noise``. The action prior and Diffusion Policy use
+Heun without offset noise.
 """
 
 from __future__ import annotations
