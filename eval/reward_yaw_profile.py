@@ -26,7 +26,15 @@ right one, 0 as badly as the worst. A local maximum can be a wiggle of a few tho
 the top of a second hill: ``trap_depth`` (per start, in the same relative units) is how far a
 search must go down from a spurious optimum to reach higher ground, the easier way round, for
 the deepest one (0 where there is none); the rows give its median and ``trap_frac_0.1``, the
-share of starts with a trap 0.1 deep or deeper. ``per_start``: those numbers for every start
+share of starts with a trap 0.1 deep or deeper.
+
+The position sweep asks whether a reward sees a miss in position as well as one in yaw: the
+T at the goal yaw moved by each of ``--radii`` (cm, default 1, 2.5, 5, 7.5, 10) in
+``--directions`` (8) evenly spaced directions. ``shift_drop_<r>cm_median`` is the goal's value
+minus the mean over directions at that radius, in the yaw profile's units (per start, the goal
+yaw's value minus the profile's lowest is 1), so 0 means the reward cannot tell a T
+``r`` cm off from one on the goal; ``yaw_drop_0.3rad_median`` is the same for a turn of ±0.3
+rad, the success threshold in yaw, for comparison. ``per_start``: those numbers for every start
 and reward; ``profiles``: per reward, the median and the maximum over starts of the profiles,
 each min-max scaled, which the figure (``figures/<stem>.png`` next to the JSON) plots.
 """
@@ -75,10 +83,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--offsets", type=int, default=73, help="yaw offsets in [-pi, pi]")
     p.add_argument("--margin", type=float, default=0.5, help="rad around the goal yaw")
+    p.add_argument("--radii", type=float, nargs="*", default=[1.0, 2.5, 5.0, 7.5, 10.0],
+                   help="cm: the position sweep's distances (none: no position sweep)")
+    p.add_argument("--directions", type=int, default=8, help="position sweep directions")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = p.parse_args(argv)
     if args.num_starts < 1 or args.offsets < 5 or not 0 < args.margin < np.pi:
         p.error("--num-starts must be >= 1, --offsets >= 5 and --margin in (0, pi)")
+    if any(not 0 < r <= 15 for r in args.radii) or args.directions < 1:
+        p.error("--radii must be in (0, 15] cm and --directions >= 1")
     return args
 
 
@@ -137,6 +150,34 @@ def profile_stats(offsets: np.ndarray, values: np.ndarray, margin: float) -> dic
             f"trap_frac_{TRAP:g}": float(np.mean(s["trap_depth"] >= TRAP))}  # fmt: skip
 
 
+YAW_STEP = 0.3  # rad: the success threshold, the yaw miss a position miss is compared with
+
+
+def shift_moves(radii_cm, directions: int) -> np.ndarray:
+    """The position sweep: ``[R * D, 3]`` moves ``(dx, dy, 0)`` in metres, radius-major."""
+    ang = 2 * np.pi * np.arange(directions) / directions
+    return np.array([(r / 100 * np.cos(a), r / 100 * np.sin(a), 0.0)
+                     for r in radii_cm for a in ang])  # fmt: skip
+
+
+def shift_stats(offsets: np.ndarray, values: np.ndarray, shifted: np.ndarray,
+                radii_cm) -> dict:
+    """What a position miss costs each start, next to a yaw miss, in the units of the yaw
+    profile ``values [S, K]`` (its range from the goal yaw's value down to its lowest value is
+    1). ``shifted [S, R, D]``: the values of the T at the goal yaw moved by each radius and
+    direction. ``shift_drop_<r>cm``: the goal's value minus the mean over directions at that
+    radius (0: the reward cannot see the miss; negative: it prefers the miss);
+    ``yaw_drop_0.3rad``: the same for a turn of ±0.3 rad (interpolated). Arrays ``[S]``."""
+    d = np.asarray(wrap_angle(offsets))
+    at_goal = values[:, np.argmin(np.abs(d))]
+    scale = np.maximum(at_goal - values.min(axis=1), 1e-12)
+    yaw = np.array([np.mean(np.interp([-YAW_STEP, YAW_STEP], offsets, v)) for v in values])
+    out = {f"yaw_drop_{YAW_STEP:g}rad": (at_goal - yaw) / scale}
+    for j, r in enumerate(radii_cm):
+        out[f"shift_drop_{r:g}cm"] = (at_goal - shifted[:, j].mean(axis=1)) / scale
+    return out
+
+
 def scaled(values: np.ndarray) -> np.ndarray:
     """Each profile min-max scaled to [0, 1]."""
     lo, hi = values.min(axis=1, keepdims=True), values.max(axis=1, keepdims=True)
@@ -172,8 +213,17 @@ def main(argv: list[str] | None = None) -> int:
     def frames_of(sim):  # [K, H, W, C]: the goal frame with the T turned by each offset
         return tasks.turned_goal_images(scene, sim, goal, offsets)
 
+    moves = shift_moves(args.radii, args.directions)
+    shape = (len(args.radii), args.directions)
+
+    @jax.jit
+    def moved_of(sim):  # [R * D, H, W, C]: the goal frame with the T moved by each shift
+        return tasks.moved_goal_images(scene, sim, goal, moves)
+
     sims = [jax.tree.map(lambda x, i=i: jnp.asarray(x)[i], starts.sim) for i in range(len(starts))]
     frames = [frames_of(sim) for sim in sims]
+    shift_frames = [moved_of(sim) for sim in sims] if args.radii else None
+    stats = {}
     profiles, rows = {}, []
     for name in args.rewards:
         path = getattr(args, name)
@@ -182,20 +232,26 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # noqa: BLE001  (the loaders raise several kinds)
             raise SystemExit(f"--{name.replace('_', '-')} {path}: {e}") from e
         score = jax.jit(lambda f, g, m=method: m.value_fn(m.params, f, g))
-        v = []
+        v, w = [], []
         for i, sim in enumerate(sims):
             g = method.goal_fn(method.params, jnp.asarray(starts.frames[i, -1]),
                                tasks.goal_image(scene, sim), goal)  # fmt: skip
             v.append(np.asarray(score(frames[i], g), np.float64))
+            if shift_frames is not None:
+                w.append(np.asarray(score(shift_frames[i], g), np.float64).reshape(shape))
         profiles[name] = np.stack(v)
+        drops = shift_stats(offsets, profiles[name], np.stack(w), args.radii) if w else {}
+        stats[name] = {**per_start_stats(offsets, profiles[name], args.margin), **drops}
         rows.append(dict(reward=name, starts=len(starts), offsets=args.offsets,
-                         **profile_stats(offsets, profiles[name], args.margin)))  # fmt: skip
+                         **profile_stats(offsets, profiles[name], args.margin),
+                         **{f"{k}_median": float(np.median(x)) for k, x in drops.items()}))
         print(f"{name}: {rows[-1]}", flush=True)
     fig = args.out.parent / "figures" / f"{args.out.stem}.png"
     plot(fig, offsets, profiles)
     write_results(args.out, rows, extra=dict(
         starts=dict(seed=args.start_seed, count=len(starts)),
         offsets=offsets.tolist(), margin=args.margin,
+        shifts=dict(radii_cm=list(args.radii), directions=args.directions),
         checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards},
         profiles={n: {"median_scaled": np.round(np.median(scaled(v), axis=0), 4).tolist(),
                       "max_scaled": np.round(scaled(v).max(axis=0), 4).tolist()}
@@ -203,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         per_start=[dict(reward=n, start=i, episode=int(starts.episode[i]),
                         step=int(starts.step[i]),
                         **{k: (None if not np.isfinite(x[i]) else round(float(x[i]), 4))
-                           for k, x in per_start_stats(offsets, v, args.margin).items()})
-                   for n, v in profiles.items() for i in range(len(starts))],
+                           for k, x in stats[n].items()})
+                   for n in profiles for i in range(len(starts))],
         figures=[portable_path(fig)],
     ))  # fmt: skip
     return 0

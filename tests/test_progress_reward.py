@@ -394,6 +394,25 @@ def test_turned_goal_images_turn_only_the_t():
     assert np.abs(out[0].astype(int) - out[1].astype(int)).sum() > 0
 
 
+def test_moved_goal_images_shift_and_turn_the_t():
+    from wpjax.agent import tasks
+    from wpjax.sim import make_scene
+
+    scene = make_scene("push_t", resolution=16)
+    state = scene.reset(jax.random.key(0))
+    goal = jnp.asarray(scene.goal)
+    moves = jnp.array([[0.0, 0.0, 0.0], [0.05, -0.025, 0.0], [0.0, 0.0, 1.5]])
+    out = jax.jit(lambda s: tasks.moved_goal_images(scene, s, goal, moves))(state)
+    assert out.shape == (3, 16, 16, 3) and out.dtype == jnp.uint8
+    np.testing.assert_array_equal(out[0], tasks.goal_image(scene, state, goal))
+    shifted = goal.at[0, :2].add(jnp.array([0.05, -0.025]))
+    np.testing.assert_array_equal(out[1], tasks.goal_image(scene, state, shifted))
+    turned = tasks.turned_goal_images(scene, state, goal, jnp.array([1.5]))
+    np.testing.assert_array_equal(out[2], turned[0])
+    with pytest.raises(ValueError, match=r"moves must be \[K, 3\]"):
+        tasks.moved_goal_images(scene, state, goal, jnp.zeros((2, 2)))
+
+
 def test_cli_trains_with_turned_goals_on_push_t(play_push_t16, data, tmp_path):
     out = tmp_path / "turns"
     assert train(play_push_t16, out, "model.turns=3", "train.steps=2") == 0

@@ -53,6 +53,23 @@ def test_trap_depth_tells_a_second_hill_from_a_wiggle():
     assert profile.descent(np.array([4.0, 1.0, 3.0, 0.0, 2.0]), 0) == 0.0
 
 
+def test_shift_stats_in_the_yaw_profiles_units():
+    offsets = np.linspace(-np.pi, np.pi, 73)
+    yaw = np.stack([np.cos(offsets), np.cos(offsets)])  # goal 1, lowest -1: range 2
+    # start 0 loses 0.5 at 1 cm and 1.0 at 5 cm (a mean over 4 directions); start 1 cannot
+    # see a shift at all
+    shifted = np.stack([np.stack([np.full(4, 0.0), [0.0, -0.5, 0.5, -1.0]]),
+                        np.ones((2, 4))])  # fmt: skip
+    s = profile.shift_stats(offsets, yaw, shifted, [1.0, 5.0])
+    np.testing.assert_allclose(s["shift_drop_1cm"], [0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(s["shift_drop_5cm"], [0.625, 0.0], atol=1e-12)
+    expected = (1 - np.cos(0.3)) / 2  # interpolated on the 73-point grid
+    np.testing.assert_allclose(s["yaw_drop_0.3rad"], expected, rtol=0.05)
+    moves = profile.shift_moves([1.0, 5.0], 4)
+    assert moves.shape == (8, 3) and np.all(moves[:, 2] == 0)
+    np.testing.assert_allclose(np.linalg.norm(moves[:, :2], axis=1), [0.01] * 4 + [0.05] * 4)
+
+
 def test_tiny_run_on_the_shipped_rewards(tmp_path):
     from wpjax.data.generate import generate_play
 
@@ -60,12 +77,17 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
                          envs=2, chunk=40, progress=False)  # fmt: skip
     out = tmp_path / "res" / "reward_yaw_profile.json"
     assert profile.main(["--data", str(data), "--rewards", "geometric", "progress",
-                         "--num-starts", "1", "--offsets", "13", "--out", str(out)]) == 0
+                         "--num-starts", "1", "--offsets", "13", "--radii", "2.5", "10",
+                         "--directions", "4", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     rows = {r["reward"]: r for r in doc["rows"]}
     assert set(rows) == {"geometric", "progress"}
     g = rows["geometric"]
     assert g["argmax_offset_median"] == 0.0 and g["spurious_frac"] == 0.0
+    # the pose tracker sees a 10 cm miss, and more than a 2.5 cm one
+    assert g["shift_drop_10cm_median"] > g["shift_drop_2.5cm_median"] > 0
+    assert np.isfinite(rows["progress"]["yaw_drop_0.3rad_median"])
+    assert doc["shifts"] == {"radii_cm": [2.5, 10.0], "directions": 4}
     assert rows["progress"]["argmax_within_0.3rad"] == 1.0
     assert len(doc["profiles"]["progress"]["median_scaled"]) == 13
     g_start = [r for r in doc["per_start"] if r["reward"] == "geometric"]
@@ -74,3 +96,5 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     assert (out.parent / "figures" / "reward_yaw_profile.png").is_file()
     with pytest.raises(SystemExit):
         profile.main(["--data", str(data), "--offsets", "3", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        profile.main(["--data", str(data), "--radii", "0", "--out", str(out)])

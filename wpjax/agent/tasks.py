@@ -139,10 +139,22 @@ def turned_goal_images(scene: Scene, start: SimState, goal: Array, turns: Array)
     centre of mass by each yaw offset of ``turns`` ``[K]`` (rad): uint8 ``[K, H, W, C]``. The
     pusher is placed for each turned pose as :func:`goal_image` places it (jit- and
     vmap-able)."""
-    goal = jnp.asarray(goal, jnp.float32)
     turns = jnp.asarray(turns, jnp.float32)
-    turned = jnp.broadcast_to(goal, (turns.shape[0], *goal.shape)).at[:, 0, 2].add(turns)
-    return jax.vmap(lambda g: goal_image(scene, start, g))(turned)
+    moves = jnp.zeros((turns.shape[0], 3), jnp.float32).at[:, 2].set(turns)
+    return moved_goal_images(scene, start, goal, moves)
+
+
+def moved_goal_images(scene: Scene, start: SimState, goal: Array, moves: Array) -> Array:
+    """:func:`goal_image` of ``goal`` poses ``[n_objects, 3]`` with object 0 moved by each row
+    ``(dx, dy, dyaw)`` of ``moves`` ``[K, 3]`` (m, m, rad; the turn about its centre of mass):
+    uint8 ``[K, H, W, C]``, the pusher placed as :func:`goal_image` places it (jit- and
+    vmap-able)."""
+    goal = jnp.asarray(goal, jnp.float32)
+    moves = jnp.asarray(moves, jnp.float32)
+    if moves.ndim != 2 or moves.shape[-1] != 3:
+        raise ValueError(f"moves must be [K, 3] (dx, dy, dyaw), got shape {moves.shape}")
+    moved = jnp.broadcast_to(goal, (moves.shape[0], *goal.shape)).at[:, 0].add(moves)
+    return jax.vmap(lambda g: goal_image(scene, start, g))(moved)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -322,6 +334,8 @@ __all__ = [
     "held_out_starts",
     "latent_masked_method",
     "load_method",
+    "moved_goal_images",
     "progress_method",
     "run_method",
+    "turned_goal_images",
 ]
