@@ -28,6 +28,12 @@ search must go down from a spurious optimum to reach higher ground, the easier w
 the deepest one (0 where there is none); the rows give its median and ``trap_frac_0.1``, the
 share of starts with a trap 0.1 deep or deeper.
 
+With ``--at start`` the T sits at the start's position instead (the goal yaw turned by each
+offset, the pusher placed clear of it): the landscape a search sees before the T has been
+moved, where a reward that knows the goal should still prefer the goal's yaw (a progress
+reward need not: from far away a demonstration may pass through other yaws first). No
+position sweep is taken then.
+
 The position sweep asks whether a reward sees a miss in position as well as one in yaw: the
 T at the goal yaw moved by each of ``--radii`` (cm, default 1, 2.5, 5, 7.5, 10) in
 ``--directions`` (8) evenly spaced directions. ``shift_drop_<r>cm_median`` is the goal's value
@@ -86,6 +92,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--radii", type=float, nargs="*", default=[1.0, 2.5, 5.0, 7.5, 10.0],
                    help="cm: the position sweep's distances (none: no position sweep)")
     p.add_argument("--directions", type=int, default=8, help="position sweep directions")
+    p.add_argument("--at", choices=("goal", "start"), default="goal",
+                   help="where the T sits for the yaw profile: the goal position, or the "
+                        "start's (no position sweep then)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = p.parse_args(argv)
     if args.num_starts < 1 or args.offsets < 5 or not 0 < args.margin < np.pi:
@@ -211,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
 
     @jax.jit
     def frames_of(sim):  # [K, H, W, C]: the goal frame with the T turned by each offset
-        return tasks.turned_goal_images(scene, sim, goal, offsets)
+        at = goal if args.at == "goal" else goal.at[0, :2].set(scene.poses(sim)[0, :2])
+        return tasks.turned_goal_images(scene, sim, at, offsets)
 
     moves = shift_moves(args.radii, args.directions)
     shape = (len(args.radii), args.directions)
@@ -222,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
 
     sims = [jax.tree.map(lambda x, i=i: jnp.asarray(x)[i], starts.sim) for i in range(len(starts))]
     frames = [frames_of(sim) for sim in sims]
-    shift_frames = [moved_of(sim) for sim in sims] if args.radii else None
+    sweep = bool(args.radii) and args.at == "goal"
+    shift_frames = [moved_of(sim) for sim in sims] if sweep else None
     stats = {}
     profiles, rows = {}, []
     for name in args.rewards:
@@ -251,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     write_results(args.out, rows, extra=dict(
         starts=dict(seed=args.start_seed, count=len(starts)),
         offsets=offsets.tolist(), margin=args.margin,
-        shifts=dict(radii_cm=list(args.radii), directions=args.directions),
+        at=args.at,
+        shifts=dict(radii_cm=list(args.radii), directions=args.directions) if sweep else None,
         checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards},
         profiles={n: {"median_scaled": np.round(np.median(scaled(v), axis=0), 4).tolist(),
                       "max_scaled": np.round(scaled(v).max(axis=0), 4).tolist()}

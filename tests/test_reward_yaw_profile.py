@@ -94,6 +94,14 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     assert len(g_start) == 1 and g_start[0]["spurious_offset"] is None
     assert g_start[0]["argmax_offset"] == 0.0
     assert (out.parent / "figures" / "reward_yaw_profile.png").is_file()
+    # the T at the start's position: the yaw profile only
+    at = tmp_path / "res" / "at_start.json"
+    assert profile.main(["--data", str(data), "--rewards", "geometric", "--num-starts", "1",
+                         "--offsets", "13", "--at", "start", "--out", str(at)]) == 0
+    doc = json.loads(at.read_text())
+    assert doc["at"] == "start" and doc["shifts"] is None
+    (row,) = doc["rows"]
+    assert row["argmax_offset_median"] <= 0.6 and not any("drop" in k for k in row)
     with pytest.raises(SystemExit):
         profile.main(["--data", str(data), "--offsets", "3", "--out", str(out)])
     with pytest.raises(SystemExit):
