@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -72,6 +73,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tiny", action="store_true", help="CPU-check sizes")
     p.add_argument("--devices", type=int, nargs="*", default=None,
                    help="device counts for the split-batch rows (default: all local devices)")
+    p.add_argument("--only", choices=("mcts", "mpc"), default=None,
+                   help="run only the MCTS rows (mcts, mcts_split) or only the MPC rows")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -153,6 +156,19 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     pkeys = jax.random.split(jax.random.PRNGKey(1), b)
+    if args.only != "mpc":
+        rows += mcts_rows(args, agent, search_fn, roots, pkeys, mcts)
+    if args.only != "mcts":
+        rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
+    write_results(args.out, rows, extra=dict(
+        budgets=dataclasses.asdict(args.budgets), only=args.only,
+        xla_flags=os.environ.get("XLA_FLAGS", "")))  # fmt: skip
+    return 0
+
+
+def mcts_rows(args, agent, search_fn, roots, pkeys, mcts) -> list[dict]:
+    """The ``mcts`` row and, for each of ``--devices``, an ``mcts_split`` row."""
+    b, rows = args.batch, []
     c_full, t_full = timed(search_fn(agent), roots, pkeys, repeats=args.repeats)
     c_null, t_null = timed(search_fn(stand_in(agent)), roots, pkeys, repeats=args.repeats)
     rows.append(dict(what="mcts", batch=b, devices=1, wall_s=t_full,
@@ -173,8 +189,12 @@ def main(argv: list[str] | None = None) -> int:
                          speedup=t_full / t, scaling_efficiency=t_full / t / n))  # fmt: skip
         print(f"  mcts on {n} devices: {t:.2f} s ({b / t:.2f} problems/s, "
               f"{t_full / t:.2f}x one device)", flush=True)
+    return rows
 
-    bu = args.budgets
+
+def mpc_rows(args, agent, params, roots, frames, pkeys, limit) -> list[dict]:
+    """One ``mpc`` row for one problem and, with ``--batch`` > 1, one for the batch."""
+    b, bu, rows = args.batch, args.budgets, []
     cem = CEMConfig(window=bu.mpc_window, num_knots=bu.mpc_knots, num_samples=bu.mpc_samples,
                     num_zero_mean=bu.mpc_zero_mean, num_elites=bu.mpc_elites,
                     num_iterations=bu.mpc_iterations, sigma_init=bu.mpc_sigma,
@@ -196,8 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                          iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
                          meets_target=bool(1000 * t <= 50.0) if n == 1 else None))  # fmt: skip
         print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)
-    write_results(args.out, rows, extra=dict(budgets=dataclasses.asdict(args.budgets)))
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

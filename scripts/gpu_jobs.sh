@@ -22,6 +22,11 @@
 #   bench     4   eval/bench_planner.py with the oracle-plan rows (batch 20 and 100)
 #   planbench 7   eval/bench_planning.py (100 MCTS plans in the world model, one MPC update;
 #                 REPEATS timed runs, default 1) -> OUT/bench_planning.json
+#   mpcsweep  7   one CEM-MPC update (16 samples x 10 iterations, one problem) under XLA's
+#                 default flags, with CUDA-graph command buffers extended to while loops
+#                 (cmdbuf_while) and switched off (cmdbuf_off), and with 3 iterations (the
+#                 table's tracking) -> OUT/bench_mpc_{base,cmdbuf_while,cmdbuf_off,iters3}.json:
+#                 is the 219 ms update bound by kernel launches?
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
 #                 mcts_latent_masked), --batch TABLE_BATCH (default 25); the table
@@ -60,7 +65,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,61p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,66p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -157,6 +162,15 @@ for s in "$@"; do
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
+    mpcsweep) cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
+              for v in "base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb" \
+                       "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:"; do
+                name=${v%%:*} flags=${v#*:} extra=()
+                [ "$name" = iters3 ] && extra=(--mpc-iterations 3)
+                XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$flags" JAX_ENABLE_COMPILATION_CACHE=false \
+                  step "mpc_$name" 150 python3 eval/bench_planning.py --only mpc --batch 1 \
+                    --repeats 20 "${extra[@]}" --out "$OUT/bench_mpc_$name.json"
+              done ;;
     planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
                  --out "$OUT/bench_planning.json" ;;
     table) mkdir -p runs/table

@@ -1,0 +1,25 @@
+"""eval/bench_planning.py runs at CPU-check sizes and writes its rows (timings are not checked:
+the benchmark runs on the GPU)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from scripts import load_script
+
+bench = load_script("bench_planning", "eval/bench_planning.py")
+
+
+@pytest.mark.slow  # ten timed MPC updates at the tiny budget: ~3.5 min on 2 CPU cores
+def test_tiny_mpc_rows_only(tmp_path):
+    out = tmp_path / "bench_planning.json"
+    assert bench.main(["--tiny", "--only", "mpc", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["only"] == "mpc" and doc["xla_flags"] == os.environ.get("XLA_FLAGS", "")
+    rows = doc["rows"]
+    assert [(r["what"], r["batch"]) for r in rows] == [("mpc", 1), ("mpc", 2)]
+    assert all(r["ms_per_update"] > 0 and r["window"] == 4 for r in rows)
+    assert rows[0]["meets_target"] in (True, False) and rows[1]["meets_target"] is None
