@@ -11,7 +11,9 @@ Starts: the table's (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed``
 ``eval/push_t_table.py``). For each start and each yaw offset δ of ``--offsets`` evenly spaced
 values in [−π, π], the frame is :func:`wpjax.agent.tasks.goal_image` of the goal pose turned
 by δ (so the T sits at the goal position and the pusher where the goal frame puts it), and
-each reward of ``--rewards`` (default: all three of the table, from the shipped checkpoints)
+each reward of ``--rewards`` (default: all three of the table, from the shipped checkpoints;
+also ``pixels_masked``, the masked latent distance on the raw frame with no encoder, which
+shows what plain image similarity makes of a turned T)
 scores it against that start's goal exactly as the table's MCTS does (``value_fn`` with the
 goal of ``goal_fn``; the progress reward's start frame is the start's camera frame).
 
@@ -79,7 +81,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/reward_yaw_profile.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("--data", type=Path, required=True, help="push-T play dataset (the starts)")
-    p.add_argument("--rewards", nargs="+", default=list(tasks.REWARDS), choices=tasks.REWARDS)
+    p.add_argument("--rewards", nargs="+", default=list(tasks.REWARDS),
+                   choices=(*tasks.REWARDS, PIXELS))
     for name, path in CHECKPOINTS.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=Path, default=path,
                        help=f"checkpoint of the {name} reward (default: the shipped one)")
@@ -104,6 +107,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+PIXELS = "pixels_masked"  # the untrained baseline: masked latent distance on the raw frame
 TRAP = 0.1  # a spurious optimum this deep (relative units) or deeper is counted as a trap
 
 
@@ -237,11 +241,16 @@ def main(argv: list[str] | None = None) -> int:
     stats = {}
     profiles, rows = {}, []
     for name in args.rewards:
-        path = getattr(args, name)
-        try:
-            method = tasks.load_method(name, path, scene)
-        except Exception as e:  # noqa: BLE001  (the loaders raise several kinds)
-            raise SystemExit(f"--{name.replace('_', '-')} {path}: {e}") from e
+        if name == PIXELS:
+            from wpjax.rewards.encoders import pixel_encoder
+
+            method = tasks.latent_masked_method(*pixel_encoder(scene.config.resolution), scene)
+        else:
+            path = getattr(args, name)
+            try:
+                method = tasks.load_method(name, path, scene)
+            except Exception as e:  # noqa: BLE001  (the loaders raise several kinds)
+                raise SystemExit(f"--{name.replace('_', '-')} {path}: {e}") from e
         score = jax.jit(lambda f, g, m=method: m.value_fn(m.params, f, g))
         v, w = [], []
         for i, sim in enumerate(sims):
@@ -264,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         offsets=offsets.tolist(), margin=args.margin,
         at=args.at,
         shifts=dict(radii_cm=list(args.radii), directions=args.directions) if sweep else None,
-        checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards},
+        checkpoints={n: portable_path(getattr(args, n)) for n in args.rewards if n != PIXELS},
         profiles={n: {"median_scaled": np.round(np.median(scaled(v), axis=0), 4).tolist(),
                       "max_scaled": np.round(scaled(v).max(axis=0), 4).tolist()}
                   for n, v in profiles.items()},

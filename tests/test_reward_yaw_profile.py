@@ -96,12 +96,14 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     assert (out.parent / "figures" / "reward_yaw_profile.png").is_file()
     # the T at the start's position: the yaw profile only
     at = tmp_path / "res" / "at_start.json"
-    assert profile.main(["--data", str(data), "--rewards", "geometric", "--num-starts", "1",
-                         "--offsets", "13", "--at", "start", "--out", str(at)]) == 0
+    assert profile.main(["--data", str(data), "--rewards", "geometric", "pixels_masked",
+                         "--num-starts", "1", "--offsets", "13", "--at", "start",
+                         "--out", str(at)]) == 0
     doc = json.loads(at.read_text())
     assert doc["at"] == "start" and doc["shifts"] is None
-    (row,) = doc["rows"]
+    row, pixels = doc["rows"]
     assert row["argmax_offset_median"] <= 0.6 and not any("drop" in k for k in row)
+    assert pixels["reward"] == "pixels_masked" and set(doc["checkpoints"]) == {"geometric"}
     with pytest.raises(SystemExit):
         profile.main(["--data", str(data), "--offsets", "3", "--out", str(out)])
     with pytest.raises(SystemExit):
