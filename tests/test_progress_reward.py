@@ -413,6 +413,51 @@ def test_moved_goal_images_shift_and_turn_the_t():
         tasks.moved_goal_images(scene, state, goal, jnp.zeros((2, 2)))
 
 
+def test_turn_batch_turns_the_goal_or_any_frame_with_the_goal_yaw():
+    calls = []
+
+    def turner(qpos, offsets, yaw_from=None):
+        calls.append((qpos, yaw_from))
+        return np.zeros((*offsets.shape, 2, 2, 3), np.uint8)
+
+    qpos = np.arange(3 * 5 * 4, dtype=np.float32).reshape(3, 5, 4)  # [B, L, nq]
+    rng = np.random.default_rng(0)
+    out = train_script.turn_batch(turner, {"qpos": qpos}, 5, 4, rng)
+    assert out["turned"].shape == (3, 4, 2, 2, 3) and np.all(out["turn"][:, 0] == 0)
+    assert np.all((out["turn"] >= 0) & (out["turn"] <= np.pi))
+    np.testing.assert_array_equal(calls[-1][0], qpos[:, -1])  # the goal frames
+    assert calls[-1][1] is None
+    lengths = np.array([1, 3, 5])  # variable chunks: draw only inside each
+    for _ in range(20):
+        train_script.turn_batch(turner, {"qpos": qpos, "length": lengths}, 5, 4, rng, "any")
+        at, yaw_from = calls[-1]
+        np.testing.assert_array_equal(yaw_from, qpos[np.arange(3), lengths - 1])
+        t = [int(np.flatnonzero((qpos[i] == at[i]).all(axis=1))[0]) for i in range(3)]
+        assert t[0] == 0 and 0 <= t[1] < 3 and 0 <= t[2] < 5
+    with pytest.raises(ValueError, match="turn_at must be goal or any"):
+        dataclasses.replace(CFG, turn_at="start")
+
+
+def test_turner_gives_the_t_the_goal_yaw_where_it_stands(play_push_t16):
+    from wpjax.agent import tasks
+    from wpjax.data import load_dataset
+    from wpjax.sim import make_scene
+
+    ds = load_dataset(play_push_t16)
+    cfg = dataclasses.replace(C.load_config(TINY), model=dataclasses.replace(CFG, turns=2))
+    turner = train_script.make_turner(ds, cfg)
+    q = np.asarray(ds.episode(0)["qpos"][[0, -1]], np.float32)  # two states of episode 0
+    scene = make_scene("push_t", **ds.metadata["scene_config"])
+    out = turner(q[:1], np.array([[0.0, 0.7]]), yaw_from=q[1:2])
+    state = scene.set_state(None, q[0])
+    pose = scene.poses(state).at[0, 2].set(scene.poses(scene.set_state(None, q[1]))[0, 2])
+    want = tasks.turned_goal_images(scene, state, pose, jnp.array([0.0, 0.7]))
+    np.testing.assert_array_equal(out[0], np.asarray(want))
+    yaws = [float(scene.poses(scene.set_state(None, x))[0, 2]) for x in q]
+    if abs(np.angle(np.exp(1j * (yaws[1] - yaws[0])))) > 0.1:  # the goal's yaw was applied
+        assert not np.array_equal(out, turner(q[:1], np.array([[0.0, 0.7]])))
+
+
 def test_cli_trains_with_turned_goals_on_push_t(play_push_t16, data, tmp_path):
     out = tmp_path / "turns"
     assert train(play_push_t16, out, "model.turns=3", "train.steps=2") == 0
@@ -420,6 +465,10 @@ def test_cli_trains_with_turned_goals_on_push_t(play_push_t16, data, tmp_path):
     assert all(np.isfinite(r["loss"]) for r in log)
     assert -1 <= log[-1]["held_out_turn_spearman"] <= 1
     assert P.load(out / "params")[0].config.turns == 3
+    anywhere = tmp_path / "turns_any"
+    assert train(play_push_t16, anywhere, "model.turns=2", "model.turn_at=any",
+                 "train.steps=1") == 0
+    assert P.load(anywhere / "params")[0].config.turn_at == "any"
     bad = tmp_path / "bad"
     with pytest.raises(DatasetError, match="turns the T of a push_t dataset with field 'qpos'"):
         train(data, bad, "model.turns=3")

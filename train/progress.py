@@ -16,7 +16,8 @@ With ``model.turns=K`` (push-T datasets with ``qpos``) every training chunk also
 of its goal with the T turned about its centre of mass by yaw offsets δ (the first 0, the others
 uniform in [−π, π)), rendered from the goal frame's recorded state with the pusher placed as
 :func:`wpjax.agent.tasks.goal_image` places it, and the loss ranks them by ``|δ|``
-(:func:`wpjax.agent.tasks.turned_goal_images`). The run directory ``--out`` receives::
+(:func:`wpjax.agent.tasks.turned_goal_images`). With ``model.turn_at=any`` the turned frame is
+drawn uniformly from the chunk instead, its T given the goal frame's yaw before it is turned. The run directory ``--out`` receives::
 
     config.json        the resolved config
     split.json         the dataset and its train / held-out episodes
@@ -109,8 +110,9 @@ def check_dataset(ds: Dataset, cfg: ProgressTrainConfig) -> None:
 
 
 def make_turner(ds: Dataset, cfg: ProgressTrainConfig):
-    """``None`` without ``model.turns``, else ``turn(qpos [B, nq], offsets [B, K]) ->
-    uint8 [B, K, H, W, C]``: each state's frame with the T turned by each offset (jitted).
+    """``None`` without ``model.turns``, else ``turn(qpos [B, nq], offsets [B, K],
+    yaw_from=None) -> uint8 [B, K, H, W, C]``: each state's frame with the T turned by each
+    offset (jitted); with ``yaw_from`` ``[B, nq]`` the T is first given that state's yaw.
 
     Raises:
         DatasetError: the dataset lacks ``qpos`` or its scene is not push-T.
@@ -127,13 +129,20 @@ def make_turner(ds: Dataset, cfg: ProgressTrainConfig):
 
     scene = make_scene("push_t", **ds.metadata["scene_config"])
 
-    def one(qpos, offsets):
+    def one(qpos, offsets, yaw_qpos):
         state = scene.set_state(None, qpos)
-        return turned_goal_images(scene, state, scene.poses(state), offsets)
+        poses = scene.poses(state)
+        poses = poses.at[0, 2].set(scene.poses(scene.set_state(None, yaw_qpos))[0, 2])
+        return turned_goal_images(scene, state, poses, offsets)
 
     render = jax.jit(jax.vmap(one))
-    return lambda qpos, offsets: np.asarray(render(np.asarray(qpos, np.float32),
-                                                   np.asarray(offsets, np.float32)))  # fmt: skip
+
+    def turn(qpos, offsets, yaw_from=None):
+        qpos = np.asarray(qpos, np.float32)
+        yaw_qpos = qpos if yaw_from is None else np.asarray(yaw_from, np.float32)
+        return np.asarray(render(qpos, np.asarray(offsets, np.float32), yaw_qpos))
+
+    return turn
 
 
 def initial_params(cfg: ProgressTrainConfig, like: Any) -> Any:
@@ -227,13 +236,21 @@ def make_evaluator(prog: Programs, ds: Dataset, starts, cfg: ProgressTrainConfig
     return evaluate
 
 
-def turn_batch(turner, batch: dict, length: int, turns: int, rng: np.random.Generator) -> dict:
+def turn_batch(turner, batch: dict, length: int, turns: int, rng: np.random.Generator,
+               turn_at: str = "goal") -> dict:  # fmt: skip
     """``{"turned" uint8 [B, K, H, W, C], "turn" [B, K]}`` for ``batch`` (which holds
-    ``qpos``): each goal turned by 0 and ``K − 1`` offsets uniform in [−π, π)."""
+    ``qpos``): each goal turned by 0 and ``K − 1`` offsets uniform in [−π, π); with
+    ``turn_at="any"`` a frame drawn uniformly from each chunk instead, its T given the goal's
+    yaw first (``ProgressConfig.turn_at``)."""
     b = batch["qpos"].shape[0]
     offsets = rng.uniform(-np.pi, np.pi, (b, turns)).astype(np.float32)
     offsets[:, 0] = 0.0
-    return {"turned": turner(goal_qpos(batch, length), offsets), "turn": np.abs(offsets)}
+    goal = goal_qpos(batch, length)
+    if turn_at == "goal":
+        return {"turned": turner(goal, offsets), "turn": np.abs(offsets)}
+    n = batch["length"] if "length" in batch else np.full(b, length)
+    at = batch["qpos"][np.arange(b), rng.integers(0, n)]
+    return {"turned": turner(at, offsets, yaw_from=goal), "turn": np.abs(offsets)}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -284,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
             batch, lengths = sample_variable_windows(ds, table, rng, local_batch, fields)
             batch["length"] = lengths
         if turner:
-            batch.update(turn_batch(turner, batch, length, cfg.model.turns, rng))
+            batch.update(turn_batch(turner, batch, length, cfg.model.turns, rng,
+                                    cfg.model.turn_at))  # fmt: skip
             del batch["qpos"]
         return tl.shard_batch(batch, prog.mesh)
 

@@ -83,6 +83,10 @@ class ProgressConfig:
             that prefers the smaller ``|δ|``, so that the reward falls monotonically as the T
             turns away from the goal's yaw (the batch brings the frames; see :meth:`loss`).
         turn_weight: weight of that term.
+        turn_at: which frame of a chunk is turned: ``"goal"`` (its goal frame, as above) or
+            ``"any"`` (a frame drawn uniformly from the chunk, the T placed where it is in that
+            frame but with the goal frame's yaw before it is turned, so that the ranking
+            prefers the goal's yaw wherever the T is).
         dtype: compute dtype, ``"float32"`` or ``"bfloat16"`` (parameters stay float32).
     """
 
@@ -99,6 +103,7 @@ class ProgressConfig:
     action_cost: float = 0.0
     turns: int = 0
     turn_weight: float = 1.0
+    turn_at: str = "goal"
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -121,6 +126,8 @@ class ProgressConfig:
             raise ValueError(f"ProgressConfig.turns must be 0 (off) or >= 2: {self.turns}")
         if self.turn_weight < 0:
             raise ValueError(f"ProgressConfig.turn_weight must be >= 0: {self.turn_weight}")
+        if self.turn_at not in ("goal", "any"):
+            raise ValueError(f"ProgressConfig.turn_at must be goal or any: {self.turn_at!r}")
         if self.action_cost < 0:
             raise ValueError(f"ProgressConfig.action_cost must be >= 0: {self.action_cost}")
         if self.dtype not in ("float32", "bfloat16"):
@@ -158,7 +165,7 @@ class ProgressDataConfig:
                              f"{self.chunk}], got {self.min_chunk}")  # fmt: skip
 
 
-OBJECTIVE_FIELDS = ("queries", "shift", "action_cost", "turns", "turn_weight")
+OBJECTIVE_FIELDS = ("queries", "shift", "action_cost", "turns", "turn_weight", "turn_at")
 """Fields of :class:`ProgressConfig` that shape training or the reward, not the parameters."""
 
 
