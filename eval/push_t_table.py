@@ -8,11 +8,14 @@ on the same fixed starts, judged three ways.
 
 Methods (each one only when its checkpoint is there; every checkpoint defaults to the shipped
 one under ``checkpoints/``, and ``--prior none``, ``--progress none``, ``--progress-turns none``,
-``--encoder none`` drop the methods that need it):
+``--progress-turns-any none``, ``--encoder none`` drop the methods that need it):
 ``mcts_geometric`` (pose tracker → pose cost), ``mcts_progress`` (the progress reward, start and
 goal frames), ``mcts_progress_turns`` (the same reward fine-tuned to rank the goal above the goal
 with the T turned, ``configs/progress_push_t_demos_turns.py``: the turned goals are rendered from
 the demonstrations' states, so it has pose supervision that the plain video reward does not),
+``mcts_progress_turns_any`` (the same with turned frames from anywhere in the demonstrations,
+each given the goal's yaw first, ``configs/progress_push_t_demos_turns_any.py``: more pose
+supervision),
 ``mcts_latent_masked`` (latent distance of object-masked frames, in-project
 encoder), and every ``--policy`` (Diffusion Policy, ACT, through the registry of
 :mod:`wpjax.baselines.rollout`). The MCTS methods run :func:`wpjax.agent.run_agent`: MCTS over
@@ -109,13 +112,14 @@ METHOD_REWARDS = {
     "mcts_geometric": ("geometric", "tracker"),
     "mcts_progress": ("progress", "progress"),
     "mcts_progress_turns": ("progress", "progress_turns"),
+    "mcts_progress_turns_any": ("progress", "progress_turns_any"),
     "mcts_latent_masked": ("latent_masked", "encoder"),
 }
 MCTS_METHODS = tuple(METHOD_REWARDS)
 # The checkpoints stamped into every method's settings digest. The first MCTS runs stamped all
 # of these, whichever reward a method uses; the list stays as it was so that their committed
 # slices can still be resumed. A checkpoint added later is stamped only into the digest of the
-# method that uses it (``progress_turns``).
+# method that uses it (``progress_turns``, ``progress_turns_any``).
 DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
 
 
@@ -133,6 +137,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    default=ROOT / "checkpoints/progress_push_t_turns",
                    help="progress reward fine-tuned with turned goals (configs/"
                    "progress_push_t_demos_turns.py); 'none' drops mcts_progress_turns")
+    p.add_argument("--progress-turns-any", type=Path,
+                   default=ROOT / "checkpoints/progress_push_t_turns_any",
+                   help="progress reward fine-tuned with turned frames from anywhere (configs/"
+                   "progress_push_t_demos_turns_any.py); 'none' drops mcts_progress_turns_any")
     p.add_argument("--encoder", type=Path, default=ROOT / "checkpoints/encoder_push_t",
                    help="latent encoder (train/encoder.py); 'none' drops mcts_latent_masked")
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=PATH",
@@ -165,7 +173,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.mesh = mesh_from_args(p, args)
-    for name in ("prior", "progress", "progress_turns", "encoder"):
+    for name in ("prior", "progress", "progress_turns", "progress_turns_any", "encoder"):
         if str(getattr(args, name)).lower() == "none":
             setattr(args, name, None)
     if args.num_starts is None:
@@ -199,7 +207,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not args.methods and not specs:
         p.error("nothing to evaluate: give --prior with a reward checkpoint, or --policy")
     for name in ("data", "world_model", "prior", "tracker", "progress", "progress_turns",
-                 "encoder"):  # fmt: skip
+                 "progress_turns_any", "encoder"):  # fmt: skip
         path = getattr(args, name)
         if path is not None and not path.exists():
             p.error(f"--{name.replace('_', '-')}: {path} does not exist")

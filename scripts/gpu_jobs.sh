@@ -29,7 +29,8 @@
 #                 is the 219 ms update bound by kernel launches?
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
-#                 mcts_latent_masked), --batch TABLE_BATCH (default 25); the table
+#                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
+#                 (default 25); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
@@ -65,7 +66,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,66p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n 2,67p "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"

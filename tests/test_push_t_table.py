@@ -83,8 +83,8 @@ def _args(tmp_path, **kw):
     data.mkdir(exist_ok=True)
     (data / "frames.npy").write_bytes(b"0" * 10)
     base = dict(data=data, world_model=None, prior=ckpt, tracker=None, progress=None,
-                progress_turns=None, encoder=None, start_seed=7, held_out_fraction=0.1,
-                split_seed=0, plan_seed=1,
+                progress_turns=None, progress_turns_any=None, encoder=None, start_seed=7,
+                held_out_fraction=0.1, split_seed=0, plan_seed=1,
                 budgets=table.tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     base.update(kw)
     return types.SimpleNamespace(**base)
@@ -137,7 +137,7 @@ def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_pa
     assert args.methods == list(table.MCTS_METHODS)  # every reward's checkpoint ships
     args = table.parse_args(["--data", str(data), "--progress", "none", "--encoder", "None"])
     assert args.progress is None and args.encoder is None
-    assert args.methods == ["mcts_geometric", "mcts_progress_turns"]
+    assert args.methods == ["mcts_geometric", "mcts_progress_turns", "mcts_progress_turns_any"]
     with pytest.raises(SystemExit):  # a dropped checkpoint cannot be asked for
         table.parse_args(["--data", str(data), "--progress", "none", "--methods", "mcts_progress"])
     with pytest.raises(SystemExit):

@@ -17,7 +17,8 @@ of its goal with the T turned about its centre of mass by yaw offsets δ (the fi
 uniform in [−π, π)), rendered from the goal frame's recorded state with the pusher placed as
 :func:`wpjax.agent.tasks.goal_image` places it, and the loss ranks them by ``|δ|``
 (:func:`wpjax.agent.tasks.turned_goal_images`). With ``model.turn_at=any`` the turned frame is
-drawn uniformly from the chunk instead, its T given the goal frame's yaw before it is turned. The run directory ``--out`` receives::
+drawn uniformly from the chunk instead, its T given the goal frame's yaw before it is turned.
+The run directory ``--out`` receives::
 
     config.json        the resolved config
     split.json         the dataset and its train / held-out episodes
