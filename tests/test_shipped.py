@@ -111,13 +111,14 @@ def test_shipped_encoder_loads_and_its_distance_falls_as_the_t_nears_its_goal():
     assert spearman(d, np.arange(8)[::-1]) > 0.95 and d[0] > 2 * d[-2]
 
 
-@pytest.mark.parametrize("name", ["progress_push_t", "progress_push_t_turns"])
+@pytest.mark.parametrize("name", ["progress_push_t", "progress_push_t_turns",
+                                  "progress_push_t_turns_any"])
 def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goal(name):
-    """The shipped video rewards (trained on the demonstrations; ``_turns`` fine-tuned with
-    turned goals): provenance, the chunk lengths they were trained on, and on one interpolated
-    approach of the T to its goal pose (rendered, pusher out of view: not a training video)
-    the value rises with time (the full measurement on held-out demonstrations is
-    ``eval/progress_reward.py``)."""
+    """The shipped video rewards (trained on the demonstrations; ``_turns`` and ``_turns_any``
+    fine-tuned with turned goals or turned frames): provenance, the chunk lengths they were
+    trained on, and on one interpolated approach of the T to its goal pose (rendered, pusher
+    out of view: not a training video) the value rises with time (the full measurement on
+    held-out demonstrations is ``eval/progress_reward.py``)."""
     import numpy as np
 
     from wpjax.rewards import progress, spearman
