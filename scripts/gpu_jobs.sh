@@ -36,6 +36,12 @@
 #                 machine without it starts from eval/results/push_t_table.json, the committed
 #                 partial table), copied with its .md and figures to OUT
 #   data      3-7 push-T play data: 4 h at 64 px, seed 0 (skipped if data/push_t_play exists)
+#   wm        3   the push-T world model (configs/world_model_push_t.py) on that data for
+#                 WM_MINUTES (whole minutes, default 8) into runs/wm_push_t; a second call on
+#                 the same machine resumes it for another WM_MINUTES. Then
+#                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/); the
+#                 run's params, config, metrics, samples and fidelity files as
+#                 OUT/wm_push_t_run.tgz (the Orbax training checkpoints stay behind)
 #   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
 #                 as OUT/prior_run.tgz
 #   priorev   5   eval/prior_play.py on that run
@@ -66,7 +72,7 @@
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
-if [ $# -lt 3 ]; then sed -n 2,67p "$0"; exit 2; fi
+if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 T0=$(date +%s)
 mkdir -p "$OUT"
@@ -121,6 +127,14 @@ for s in "$@"; do
              --oracle-repeats 1 --out "$OUT/bench_planner.json" ;;
     data) [ -f data/push_t_play/meta.json ] || step data 300 python3 -m wpjax.data.generate \
             --scene push_t --hours 4 --resolution 64 --seed 0 --out data/push_t_play ;;
+    wm) m=${WM_MINUTES:-8}
+        step wm $((m * 60 + 120)) python3 train/world_model.py --config \
+          configs/world_model_push_t.py --data data/push_t_play --out runs/wm_push_t \
+          train.max_minutes="$m" \
+        && step wmfid 240 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
+          --data data/push_t_play --out runs/wm_push_t/fidelity/world_model_fidelity.json
+        [ -d runs/wm_push_t/params ] && tar czf "$OUT/wm_push_t_run.tgz" -C runs \
+          --exclude=wm_push_t/checkpoints wm_push_t ;;
     prior) step prior 330 python3 train/prior.py --config configs/prior_push_t.py \
              --data data/push_t_play --out runs/prior_push_t \
            && tar czf "$OUT/prior_run.tgz" --exclude=checkpoints -C runs prior_push_t ;;
