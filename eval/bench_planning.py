@@ -22,6 +22,10 @@ the world model's history. Rows:
   10 here, a 4-step window; the other budgets are the table's) in the world model, for one
   problem and for the batch. Target: ≤ 50 ms for one.
 
+``--wm-num-steps N`` makes the world model generate with N Euler steps instead of its
+checkpoint's (3) in every row, a speed-for-fidelity trade (``wm_num_steps`` in each row; how
+well the model then predicts is measured by ``eval/world_model_fidelity.py --num-steps N``).
+
 Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
 ahead-of-time compiled computation; the compile is timed apart (``compile_s``).
 Output: ``eval/results/bench_planning.json`` (DESIGN §5 shape) and a markdown table.
@@ -75,6 +79,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="device counts for the split-batch rows (default: all local devices)")
     p.add_argument("--only", choices=("mcts", "mpc"), default=None,
                    help="run only the MCTS rows (mcts, mcts_split) or only the MPC rows")
+    p.add_argument("--wm-num-steps", type=int, default=None,
+                   help="the world model's sampler steps (default: its checkpoint's)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -133,6 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     from wpjax.rewards import GeometricRewardConfig, load_tracker
 
     wm, wm_params = wm_lib.load(args.world_model)
+    try:
+        wm = wm_lib.with_sampler(wm, num_steps=args.wm_num_steps)
+    except ValueError as e:
+        raise SystemExit(f"--wm-num-steps: {e}") from e
     prior, prior_params = prior_lib.load(args.prior)
     tracker, t_params = load_tracker(args.tracker)
     scene = make_scene("push_t", resolution=int(tracker.image_shape[0]))
@@ -160,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         rows += mcts_rows(args, agent, search_fn, roots, pkeys, mcts)
     if args.only != "mcts":
         rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
+    for r in rows:
+        r["wm_num_steps"] = int(wm.config.edm.num_steps)
     write_results(args.out, rows, extra=dict(
         budgets=dataclasses.asdict(args.budgets), only=args.only,
         xla_flags=os.environ.get("XLA_FLAGS", "")))  # fmt: skip

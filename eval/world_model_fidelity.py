@@ -36,7 +36,6 @@ for ``--gif-episodes`` windows, the context frames first).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -54,7 +53,7 @@ from wpjax.results import write_results
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
 from wpjax.world_model import load as load_world_model
-from wpjax.world_model import recorded_rollout
+from wpjax.world_model import recorded_rollout, with_sampler
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "world_model_fidelity.json"
 # step -> {statistic: maximum}: the issue's targets.
@@ -151,20 +150,6 @@ def save_gif(path: Path, true: np.ndarray, gen: np.ndarray, h: int, size: int = 
         frames.append(Image.fromarray(tile))
     path.parent.mkdir(parents=True, exist_ok=True)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=120, loop=0)
-
-
-def with_sampler(wm, sampler: str | None = None, num_steps: int | None = None,
-                 init_noise: str | None = None, sigma_min: float | None = None):
-    """``wm`` generating with another sampler, number of steps, starting noise and/or smallest
-    non-zero σ of the schedule (None keeps its own).
-
-    Raises:
-        ValueError: from :class:`wpjax.diffusion.EDMConfig` for an invalid choice.
-    """
-    edm = wm.config.edm
-    new = dict(sampler=sampler, num_steps=num_steps, init_noise=init_noise, sigma_min=sigma_min)
-    edm = dataclasses.replace(edm, **{k: v for k, v in new.items() if v is not None})
-    return dataclasses.replace(wm, config=dataclasses.replace(wm.config, edm=edm))
 
 
 # ---------------------------------------------------------------------- main

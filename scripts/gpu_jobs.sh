@@ -24,9 +24,11 @@
 #                 REPEATS timed runs, default 1) -> OUT/bench_planning.json
 #   mpcsweep  7   one CEM-MPC update (16 samples x 10 iterations, one problem) under XLA's
 #                 default flags, with CUDA-graph command buffers extended to while loops
-#                 (cmdbuf_while) and switched off (cmdbuf_off), and with 3 iterations (the
-#                 table's tracking) -> OUT/bench_mpc_{base,cmdbuf_while,cmdbuf_off,iters3}.json:
-#                 is the 219 ms update bound by kernel launches?
+#                 (cmdbuf_while) and switched off (cmdbuf_off), with 3 iterations (the
+#                 table's tracking), with one Euler step of the world model instead of 3
+#                 (euler1) and with a 2-step window (window2)
+#                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz: is the
+#                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
 #                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
@@ -177,15 +179,26 @@ for s in "$@"; do
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
-    mpcsweep) cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
+    mpcsweep) cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE; mkdir -p runs/mpcsweep
               for v in "base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb" \
-                       "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:"; do
+                       "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" \
+                       "window2:"; do
                 name=${v%%:*} flags=${v#*:} extra=()
-                [ "$name" = iters3 ] && extra=(--mpc-iterations 3)
+                case $name in
+                  iters3) extra=(--mpc-iterations 3) ;;
+                  euler1) extra=(--wm-num-steps 1) ;;
+                  window2) extra=(--mpc-window 2) ;;
+                esac
+                # logs and results under runs/mpcsweep (OUT takes few files), one archive back
                 XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$flags" JAX_ENABLE_COMPILATION_CACHE=false \
-                  step "mpc_$name" 150 python3 eval/bench_planning.py --only mpc --batch 1 \
-                    --repeats 20 "${extra[@]}" --out "$OUT/bench_mpc_$name.json"
-              done ;;
+                  OUT=runs/mpcsweep step "mpc_$name" 150 python3 eval/bench_planning.py \
+                    --only mpc --batch 1 --repeats 20 "${extra[@]}" \
+                    --out "runs/mpcsweep/bench_mpc_$name.json"
+              done
+              python3 -c "import glob, json
+for f in sorted(glob.glob('runs/mpcsweep/*.json')):
+    print(f, [round(r['ms_per_update'], 1) for r in json.load(open(f))['rows']], 'ms')"
+              tar czf "$OUT/mpcsweep.tgz" -C runs mpcsweep ;;
     planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
                  --out "$OUT/bench_planning.json" ;;
     table) mkdir -p runs/table

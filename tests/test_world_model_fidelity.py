@@ -47,22 +47,22 @@ def test_writes_per_step_rows_figures_and_the_sampler(play64, tmp_path):
 
 def test_sampler_overrides_reach_the_model_and_are_checked(play64, tmp_path):
     from wpjax.diffusion import num_network_calls
-    from wpjax.world_model import load
+    from wpjax.world_model import load, with_sampler
 
     wm, _ = load("checkpoints/world_model_push_t")
     with pytest.warns(UserWarning, match="offset_noise"):  # the shipped model's offset noise
-        heun = fidelity.with_sampler(wm, "heun", 2)
+        heun = with_sampler(wm, "heun", 2)
     assert (heun.config.edm.sampler, heun.config.edm.num_steps) == ("heun", 2)
     assert num_network_calls(heun.config.edm) == 3
-    assert fidelity.with_sampler(wm, None, None).config == wm.config
-    assert fidelity.with_sampler(wm, None, 6).config.edm.sampler == "euler"
-    edm = fidelity.with_sampler(wm, "heun", None, "sigma_max", 0.3).config.edm
+    assert with_sampler(wm, None, None).config == wm.config
+    assert with_sampler(wm, None, 6).config.edm.sampler == "euler"
+    edm = with_sampler(wm, "heun", None, "sigma_max", 0.3).config.edm
     assert (edm.sampler, edm.num_steps, edm.init_noise, edm.sigma_min) == ("heun", 3,
                                                                            "sigma_max", 0.3)
     with pytest.raises(ValueError, match="init_noise"):
-        fidelity.with_sampler(wm, None, None, "gaussian")
+        with_sampler(wm, None, None, "gaussian")
     with pytest.raises(ValueError, match="num_steps"):
-        fidelity.with_sampler(wm, None, 0)
+        with_sampler(wm, None, 0)
     with pytest.raises(SystemExit, match="num_steps"):  # before any rollout
         _run(play64, tmp_path / "bad.json", "--num-steps", "0")
     assert not (tmp_path / "bad.json").exists()

@@ -346,6 +346,22 @@ def recorded_rollout(
     return rollout(params, state, actions[:, h - 1 :], keys)[1]
 
 
+def with_sampler(world_model: WorldModel, sampler: str | None = None,
+                 num_steps: int | None = None, init_noise: str | None = None,
+                 sigma_min: float | None = None) -> WorldModel:
+    """``world_model`` generating with another sampler, number of steps, starting noise and/or
+    smallest non-zero σ of the schedule (None keeps its own); the parameters are unchanged.
+
+    Raises:
+        ValueError: from :class:`wpjax.diffusion.EDMConfig` for an invalid choice.
+    """
+    new = dict(sampler=sampler, num_steps=num_steps, init_noise=init_noise, sigma_min=sigma_min)
+    edm = dataclasses.replace(world_model.config.edm,
+                              **{k: v for k, v in new.items() if v is not None})  # fmt: skip
+    return dataclasses.replace(world_model,
+                               config=dataclasses.replace(world_model.config, edm=edm))
+
+
 def load(path: str | os.PathLike) -> tuple[WorldModel, nnx.State]:
     """``(world_model, params)`` from an inference checkpoint written by
     ``train/world_model.py`` (``<run>/params``, or a shipped copy such as
