@@ -37,16 +37,22 @@
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
 #                 partial table), copied with its .md and figures to OUT
-#   data      3-7 push-T play data: 4 h at 64 px, seed 0 (skipped if data/push_t_play exists)
-#   wm        3   the push-T world model (configs/world_model_push_t.py) on that data for
-#                 WM_MINUTES (whole minutes, default 8) into runs/wm_push_t; a second call on
-#                 the same machine resumes it for another WM_MINUTES. Then
+#   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
+#   data, wm, prior, encoder and sceneeval; the others are push-T's.
+#   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
+#   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
+#                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
+#                 the same machine resumes it for another WM_MINUTES. For push-T then
 #                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/); the
-#                 run's params, config, metrics, samples and fidelity files as
-#                 OUT/wm_push_t_run.tgz (the Orbax training checkpoints stay behind)
-#   prior     5   train/prior.py configs/prior_push_t.py; the run (without its checkpoints)
-#                 as OUT/prior_run.tgz
-#   priorev   5   eval/prior_play.py on that run
+#                 run's params, config, metrics, samples (and fidelity files) as
+#                 OUT/wm_<scene>_run.tgz (the Orbax training checkpoints stay behind)
+#   prior     5,8 train/prior.py configs/prior_<scene>.py; the run (without its checkpoints)
+#                 as OUT/prior_<scene>_run.tgz
+#   encoder   6,8 train/encoder.py configs/encoder_push_t.py (any scene) into
+#                 runs/encoder_<scene>, returned likewise
+#   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs,
+#                 EVAL_ARGS appended -> OUT/<scene>.json and its figures
+#   priorev   5   eval/prior_play.py on the push-T prior run
 #   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
 #                 checkpoints/push_t_demos_seed200.work; every round's states and actions
 #                 (not the frames, which exceed what comes back; the command rewrites them
@@ -83,6 +89,7 @@ export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
 # compiles in ~50 s; it runs without in-program progress lines so that it can be cached)
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jax_cache}
 [ -n "${COMMIT:-}" ] && export WPJAX_GIT_COMMIT=$COMMIT
+sc=${SCENE:-push_t}
 if [ -n "${WHEELS:-}" ]; then
   site=$(mktemp -d)
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -127,19 +134,30 @@ for s in "$@"; do
   case $s in
     bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
              --oracle-repeats 1 --out "$OUT/bench_planner.json" ;;
-    data) [ -f data/push_t_play/meta.json ] || step data 300 python3 -m wpjax.data.generate \
-            --scene push_t --hours 4 --resolution 64 --seed 0 --out data/push_t_play ;;
+    data) [ -f "data/${sc}_play/meta.json" ] || step data 300 python3 -m wpjax.data.generate \
+            --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) m=${WM_MINUTES:-8}
         step wm $((m * 60 + 120)) python3 train/world_model.py --config \
-          configs/world_model_push_t.py --data data/push_t_play --out runs/wm_push_t \
+          configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
           train.max_minutes="$m" \
-        && step wmfid 240 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
-          --data data/push_t_play --out runs/wm_push_t/fidelity/world_model_fidelity.json
-        [ -d runs/wm_push_t/params ] && tar czf "$OUT/wm_push_t_run.tgz" -C runs \
-          --exclude=wm_push_t/checkpoints wm_push_t ;;
-    prior) step prior 330 python3 train/prior.py --config configs/prior_push_t.py \
-             --data data/push_t_play --out runs/prior_push_t \
-           && tar czf "$OUT/prior_run.tgz" --exclude=checkpoints -C runs prior_push_t ;;
+        && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
+          --run runs/wm_push_t --data data/push_t_play \
+          --out runs/wm_push_t/fidelity/world_model_fidelity.json; }
+        [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
+          --exclude="wm_$sc/checkpoints" "wm_$sc" ;;
+    prior) step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
+             --data "data/${sc}_play" --out "runs/prior_$sc" \
+           && tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs "prior_$sc" ;;
+    encoder) step encoder 330 python3 train/encoder.py --config configs/encoder_push_t.py \
+               --data "data/${sc}_play" --out "runs/encoder_$sc" \
+             && tar czf "$OUT/encoder_${sc}_run.tgz" --exclude=checkpoints -C runs \
+               "encoder_$sc" ;;
+    sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
+                 "push_cubes or push_chain"; exit 2 ;; esac
+               # EVAL_ARGS: more flags, e.g. "--tasks all" or "--lengths 8 16"
+               step sceneeval 590 python3 "eval/$sc.py" --data "data/${sc}_play" \
+                 --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
+                 --encoder "runs/encoder_$sc/params" ${EVAL_ARGS:-} --out "$OUT/$sc.json" ;;
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;
     demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \

@@ -162,3 +162,28 @@ def test_overrides_of_the_real_world_model_config():
     with pytest.raises(C.ConfigError, match=r"did you mean train.steps"):
         C.apply_overrides(cfg, ["train.step=3"])
     assert "model.denoiser.levels" in C.all_keys(cfg) and "train.seed" in C.all_keys(cfg)
+
+
+def test_every_shipped_config_file_loads_and_survives_json():
+    files = sorted(p for p in C.CONFIG_DIR.glob("*.py") if p.stem != "__init__")
+    assert len(files) >= 20
+    for path in files:
+        cfg = C.load_config(path)
+        assert C.from_dict(type(cfg), json.loads(json.dumps(C.to_dict(cfg)))) == cfg, path.stem
+
+
+@pytest.mark.parametrize("scene, objects", [
+    ("push_cubes", ["cube_red", "cube_green", "cube_yellow"]),
+    ("push_chain", ["chain"]),
+])  # fmt: skip
+def test_scene_priors_key_the_pusher_and_that_scenes_objects(scene, objects):
+    from wpjax.sim.scenes import OBJECT_COLOURS, PUSHER
+
+    push_t = C.load_config("prior_push_t")
+    cfg = C.load_config(f"prior_{scene}")
+    keys = [tuple(cfg.model.net.colour_keys[i:i + 3])
+            for i in range(0, len(cfg.model.net.colour_keys), 3)]  # fmt: skip
+    assert keys == [PUSHER] + [OBJECT_COLOURS[o] for o in objects]
+    # everything else is push-T's prior
+    net = dataclasses.replace(cfg.model.net, colour_keys=push_t.model.net.colour_keys)
+    assert dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, net=net)) == push_t
