@@ -4,6 +4,7 @@ the model and budget flags, their checks, loading the models and the dataset, th
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from wpjax.agent import tasks
@@ -22,6 +23,9 @@ def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
     p.add_argument("--tiny", action="store_true",
                    help="CPU-check sizes; every plan is executed (an untrained model's plans "
                    "rarely have a positive predicted return)")  # fmt: skip
+    p.add_argument("--merge", action="store_true",
+                   help="keep the rows of an existing --out that this run does not redo (made "
+                   "with the same settings): a long evaluation can run in parts")  # fmt: skip
     add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
 
@@ -61,3 +65,35 @@ def encoder(spec) -> tuple:
     from wpjax.rewards import load_encoder, pixel_encoder
 
     return pixel_encoder(16) if str(spec) == "pixel" else load_encoder(spec)
+
+
+def merge_earlier(args: argparse.Namespace, rows: list[dict], extra: dict, field: str,
+                  keys: tuple[str, ...] = ("per_problem",), ignore: tuple[str, ...] = ()):
+    """``(rows, extra)`` with ``--merge``: the rows and ``keys`` records of an existing
+    ``--out`` whose ``field`` (the task, the length) this run did not evaluate are kept in
+    front (:func:`wpjax.results.merge_methods`), its figures too; its earlier provenance goes
+    under ``merged``. Unchanged without ``--merge`` or without that file.
+
+    Raises:
+        SystemExit: the file is not a results document, or its ``config`` differs from
+            ``extra["config"]`` in a key other than those of ``ignore``.
+    """
+    from wpjax.results import merge_methods
+
+    if not args.merge or not args.out.is_file():
+        return rows, extra
+    try:
+        old = json.loads(args.out.read_text())
+        old_config = dict(old["config"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"--merge: {args.out} is not a results document of this script "
+                         f"({type(e).__name__}: {e})") from e
+    new_config = json.loads(json.dumps(extra["config"]))  # compared as stored
+    differ = sorted(k for k in set(old_config) | set(new_config)
+                    if k not in ignore and old_config.get(k) != new_config.get(k))
+    if differ:
+        raise SystemExit(f"--merge: {args.out} was made with other settings ({', '.join(differ)} "
+                         f"differ); run without --merge or with another --out")
+    rows, extra = merge_methods(old, rows, extra, keys, field)
+    extra["figures"] = sorted(set(old.get("figures", [])) | set(extra.get("figures", [])))
+    return rows, extra

@@ -22,6 +22,11 @@ planner key; the report gives the mean distance between the two runs' pusher pat
 IoU between their final chains (1 and 0 cm: the same strategy). Every run, the repeats
 included, is one row of a single batch (one compilation; ``wall_s_batch`` is its run time).
 
+A long evaluation can run in parts: ``--lengths 32 64 --merge`` keeps the rows of the other
+lengths already in ``--out`` (made with the same settings), and its multi-modality runs if this
+part has none; the IoU figure is redrawn over all lengths, and each part's cases figure is
+``<out stem>_cases_L<lengths>.png``. Each part is its own batch, with its own planner keys.
+
 Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
 ``per_problem`` records, ``multimodality``, ``figures/<out stem>_iou.png`` (IoU and
 coverage against length, medians) and ``figures/<out stem>_cases.png`` (the best and the worst
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -232,13 +238,6 @@ def main(argv=None) -> int:
         multi = dict(length=args.multimodal_length, problems=len(mm),
                      pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
                      final_chain_iou_between_runs=iou12.tolist())  # fmt: skip
-    lengths = np.array(args.lengths)
-    fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
-    med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
-    plot_errors(fig, lengths, [("chain IoU with the goal", med("iou"), med("start_iou")),
-                               ("coverage of the goal chain", med("coverage"),
-                                med("start_coverage"))],
-                xlabel="problem length (steps)", labels=("after the episode", "at the start"))
     cases = []
     for r in rows:
         sel = np.flatnonzero(length_of == r["length"])
@@ -246,16 +245,31 @@ def main(argv=None) -> int:
             b = sel[r[f"{which}_problem"]]
             cases.append((f"L={r['length']} {which}: IoU {iou[b]:.2f}",
                           overlay(goal_m[b], final_m[b], start_m[b])))  # fmt: skip
-    cases_fig = args.out.parent / "figures" / f"{args.out.stem}_cases.png"
+    # a run in parts (--merge) keeps each part's cases under its own name
+    part = "_L" + "-".join(map(str, args.lengths)) if args.merge else ""
+    cases_fig = args.out.parent / "figures" / f"{args.out.stem}_cases{part}.png"
     cases_figure(cases_fig, cases)
-    write_results(args.out, rows, extra=dict(
-        per_problem=records, multimodality=multi,
-        figures=[str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)
-                 for f in (fig, cases_fig)],
-        config=dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
-                    plan_seed=args.plan_seed, encoder=str(args.encoder),
-                    metric_resolution=args.metric_resolution,
-                    budgets=dataclasses.asdict(args.budgets))))  # fmt: skip
+    fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
+    rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
+    extra = dict(per_problem=records, multimodality=multi, figures=[rel(fig), rel(cases_fig)],
+                 config=dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
+                             plan_seed=args.plan_seed, encoder=str(args.encoder),
+                             metric_resolution=args.metric_resolution,
+                             budgets=dataclasses.asdict(args.budgets)))  # fmt: skip
+    old_multi = None
+    if args.merge and args.out.is_file():  # (merge_earlier checks the file)
+        old_multi = json.loads(args.out.read_text()).get("multimodality")
+    rows, extra = agent_common.merge_earlier(args, rows, extra, "length", ignore=("lengths",))
+    rows.sort(key=lambda r: r["length"])
+    extra["config"]["lengths"] = [r["length"] for r in rows]
+    if multi is None and old_multi and old_multi["length"] in extra["config"]["lengths"]:
+        extra["multimodality"] = old_multi  # made by an earlier part
+    med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
+    plot_errors(fig, np.array([r["length"] for r in rows]),
+                [("chain IoU with the goal", med("iou"), med("start_iou")),
+                 ("coverage of the goal chain", med("coverage"), med("start_coverage"))],
+                xlabel="problem length (steps)", labels=("after the episode", "at the start"))
+    write_results(args.out, rows, extra=extra)
     return 0
 
 

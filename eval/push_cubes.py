@@ -34,7 +34,10 @@ cube-cube contacts: the fraction of steps in which a cube of interest moved by m
 happened at all; ``wall_s`` is the task's share (by problems) of the batch's run time.
 Output (``--out``, default ``eval/results/push_cubes.json``): ``rows`` one summary per task,
 ``per_problem`` records, and a figure per task (``figures/<out stem>_<task>.png``: the first
-plan's world-model frames over the simulator's open-loop replay).
+plan's world-model frames over the simulator's open-loop replay). The tasks run as one batch;
+``--tasks one --merge`` runs a task alone and keeps the other task's rows already in
+``--out`` (same settings), for a machine whose time limit one batch of both would exceed
+(each task's planner keys then differ from those of the joint batch).
 """
 
 from __future__ import annotations
@@ -223,12 +226,14 @@ def main(argv=None) -> int:
             figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
         records += task_records
         rows.append(summary(task, task_records, wall * n / len(made)))
-    write_results(args.out, rows, extra=dict(
-        per_problem=records, figures=figures,
-        config=dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
-                    plan_seed=args.plan_seed, encoder=str(args.encoder),
-                    budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M,
-                    move_m=MOVE_M, min_goal_shift_m=MIN_GOAL_SHIFT_M)))  # fmt: skip
+    extra = dict(per_problem=records, figures=figures,
+                 config=dict(num_problems=n, start_seed=args.start_seed,
+                             goal_seed=args.goal_seed, plan_seed=args.plan_seed,
+                             encoder=str(args.encoder), budgets=dataclasses.asdict(args.budgets),
+                             success_m=SUCCESS_M, move_m=MOVE_M,
+                             min_goal_shift_m=MIN_GOAL_SHIFT_M))  # fmt: skip
+    rows, extra = agent_common.merge_earlier(args, rows, extra, "task")
+    write_results(args.out, rows, extra=extra)
     return 0
 
 

@@ -50,8 +50,11 @@
 #                 as OUT/prior_<scene>_run.tgz
 #   encoder   6,8 train/encoder.py configs/encoder_push_t.py (any scene) into
 #                 runs/encoder_<scene>, returned likewise
-#   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs,
-#                 EVAL_ARGS appended -> OUT/<scene>.json and its figures
+#   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs and
+#                 --merge, EVAL_ARGS appended: one part of the evaluation per call if all of
+#                 it exceeds a call's limit (push-cubes: "--tasks all", then "--tasks one";
+#                 push-chain: "--lengths 8 16 --multimodal-length 0", then "--lengths 32 64"),
+#                 merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/
 #   priorev   5   eval/prior_play.py on the push-T prior run
 #   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
 #                 checkpoints/push_t_demos_seed200.work; every round's states and actions
@@ -154,10 +157,16 @@ for s in "$@"; do
                "encoder_$sc" ;;
     sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
                  "push_cubes or push_chain"; exit 2 ;; esac
-               # EVAL_ARGS: more flags, e.g. "--tasks all" or "--lengths 8 16"
+               # a run in parts (EVAL_ARGS) merges into runs/<scene>_eval/<scene>.json, which
+               # a fresh machine starts from the committed eval/results/<scene>.json
+               mkdir -p "runs/${sc}_eval"
+               [ -f "runs/${sc}_eval/$sc.json" ] || [ ! -f "eval/results/$sc.json" ] \
+                 || cp "eval/results/$sc.json" "runs/${sc}_eval/"
                step sceneeval 590 python3 "eval/$sc.py" --data "data/${sc}_play" \
                  --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
-                 --encoder "runs/encoder_$sc/params" ${EVAL_ARGS:-} --out "$OUT/$sc.json" ;;
+                 --encoder "runs/encoder_$sc/params" --merge ${EVAL_ARGS:-} \
+                 --out "runs/${sc}_eval/$sc.json"
+               cp -r "runs/${sc}_eval/." "$OUT/" ;;
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;
     demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
