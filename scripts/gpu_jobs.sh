@@ -42,7 +42,8 @@
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
-#                 the same machine resumes it for another WM_MINUTES. For push-T then
+#                 the same machine resumes it for another WM_MINUTES (one call of 590 s holds
+#                 6 minutes after the data step, 7 with the fidelity step). For push-T then
 #                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/); the
 #                 run's params, config, metrics, samples (and fidelity files) as
 #                 OUT/wm_<scene>_run.tgz (the Orbax training checkpoints stay behind)
@@ -140,7 +141,8 @@ for s in "$@"; do
     data) [ -f "data/${sc}_play/meta.json" ] || step data 300 python3 -m wpjax.data.generate \
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) m=${WM_MINUTES:-8}
-        step wm $((m * 60 + 120)) python3 train/world_model.py --config \
+        # train.max_minutes counts from the trainer's start, compilation included
+        step wm $((m * 60 + 60)) python3 train/world_model.py --config \
           configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
           train.max_minutes="$m" \
         && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
