@@ -39,6 +39,11 @@
 #                 partial table), copied with its .md and figures to OUT
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
+#   tune      7   the table's protocol on another start set, for settings not tuned on the
+#                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
+#                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
+#                 budget has 4, and every table episode used all 5 plans) ->
+#                 OUT/tune_<method>_seed<seed>_r<replans>.json (resumable like table)
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
@@ -240,6 +245,13 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
              [ -f "$f" ] && cp "$f" "$OUT/"; done
            for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;
+    tune) r=${REPLANS:-9}; name=tune_${METHODS:-mcts_geometric}_seed${TUNE_SEED:-8}_r$r
+          mkdir -p runs/tune
+          step tune 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
+            --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \
+            --num-starts "${TUNE_STARTS:-20}" --batch "${TUNE_BATCH:-10}" --max-replans "$r" \
+            --figures 0 --no-step-progress --out "runs/tune/$name.json"
+          [ -f "runs/tune/$name.json" ] && cp "runs/tune/$name.json" "$OUT/" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
