@@ -67,33 +67,41 @@ def encoder(spec) -> tuple:
     return pixel_encoder(16) if str(spec) == "pixel" else load_encoder(spec)
 
 
-def merge_earlier(args: argparse.Namespace, rows: list[dict], extra: dict, field: str,
-                  keys: tuple[str, ...] = ("per_problem",), ignore: tuple[str, ...] = ()):
-    """``(rows, extra)`` with ``--merge``: the rows and ``keys`` records of an existing
-    ``--out`` whose ``field`` (the task, the length) this run did not evaluate are kept in
-    front (:func:`wpjax.results.merge_methods`), its figures too; its earlier provenance goes
-    under ``merged``. Unchanged without ``--merge`` or without that file.
+def merge_base(args: argparse.Namespace, config: dict, ignore: tuple[str, ...] = ()):
+    """The results document already at ``--out`` that this run merges into (``--merge``),
+    checked before any work is done; None without ``--merge`` or without that file.
 
     Raises:
         SystemExit: the file is not a results document, or its ``config`` differs from
-            ``extra["config"]`` in a key other than those of ``ignore``.
+            ``config`` (this run's) in a key other than those of ``ignore``.
     """
-    from wpjax.results import merge_methods
-
     if not args.merge or not args.out.is_file():
-        return rows, extra
+        return None
     try:
         old = json.loads(args.out.read_text())
         old_config = dict(old["config"])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"--merge: {args.out} is not a results document of this script "
                          f"({type(e).__name__}: {e})") from e
-    new_config = json.loads(json.dumps(extra["config"]))  # compared as stored
+    new_config = json.loads(json.dumps(config))  # compared as stored
     differ = sorted(k for k in set(old_config) | set(new_config)
                     if k not in ignore and old_config.get(k) != new_config.get(k))
     if differ:
         raise SystemExit(f"--merge: {args.out} was made with other settings ({', '.join(differ)} "
                          f"differ); run without --merge or with another --out")
+    return old
+
+
+def merge_earlier(old: dict | None, rows: list[dict], extra: dict, field: str,
+                  keys: tuple[str, ...] = ("per_problem",)):
+    """``(rows, extra)`` with the rows and ``keys`` records of ``old`` (from
+    :func:`merge_base`) whose ``field`` (the task, the length) this run did not evaluate kept
+    in front (:func:`wpjax.results.merge_methods`), its figures too; its provenance goes under
+    ``merged``. Unchanged when ``old`` is None."""
+    from wpjax.results import merge_methods
+
+    if old is None:
+        return rows, extra
     rows, extra = merge_methods(old, rows, extra, keys, field)
     extra["figures"] = sorted(set(old.get("figures", [])) | set(extra.get("figures", [])))
     return rows, extra

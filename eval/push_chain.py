@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -168,6 +167,11 @@ def main(argv=None) -> int:
     from world_model_fidelity import plot_errors  # the PIL line plot of the fidelity eval
 
     args = parse_args(argv)
+    config = dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
+                  plan_seed=args.plan_seed, encoder=str(args.encoder),
+                  metric_resolution=args.metric_resolution,
+                  budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+    old = agent_common.merge_base(args, config, ignore=("lengths",))  # before any work
     ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
     scene = make_scene("push_chain", resolution=int(ds["frames"].shape[1]))
     metric = make_scene("push_chain", resolution=args.metric_resolution)
@@ -252,16 +256,11 @@ def main(argv=None) -> int:
     fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
     rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
     extra = dict(per_problem=records, multimodality=multi, figures=[rel(fig), rel(cases_fig)],
-                 config=dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
-                             plan_seed=args.plan_seed, encoder=str(args.encoder),
-                             metric_resolution=args.metric_resolution,
-                             budgets=dataclasses.asdict(args.budgets)))  # fmt: skip
-    old_multi = None
-    if args.merge and args.out.is_file():  # (merge_earlier checks the file)
-        old_multi = json.loads(args.out.read_text()).get("multimodality")
-    rows, extra = agent_common.merge_earlier(args, rows, extra, "length", ignore=("lengths",))
+                 config=config)
+    rows, extra = agent_common.merge_earlier(old, rows, extra, "length")
     rows.sort(key=lambda r: r["length"])
-    extra["config"]["lengths"] = [r["length"] for r in rows]
+    extra["config"] = dict(config, lengths=[r["length"] for r in rows])
+    old_multi = (old or {}).get("multimodality")
     if multi is None and old_multi and old_multi["length"] in extra["config"]["lengths"]:
         extra["multimodality"] = old_multi  # made by an earlier part
     med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731

@@ -200,9 +200,14 @@ def main(argv=None) -> int:
     from push_t_table import plan_figure  # the same figure as the push-T table's
 
     args = parse_args(argv)
+    n = args.num_problems
+    config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
+                  plan_seed=args.plan_seed, encoder=str(args.encoder),
+                  budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
+                  min_goal_shift_m=MIN_GOAL_SHIFT_M)  # fmt: skip
+    old = agent_common.merge_base(args, config)  # before any work
     ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
     scene = make_scene("push_cubes", resolution=int(ds["frames"].shape[1]))
-    n = args.num_problems
     starts = tasks.held_out_starts(ds, n, args.start_seed, wm.history)
     poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
     rows, records, figures = [], [], []
@@ -226,13 +231,8 @@ def main(argv=None) -> int:
             figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
         records += task_records
         rows.append(summary(task, task_records, wall * n / len(made)))
-    extra = dict(per_problem=records, figures=figures,
-                 config=dict(num_problems=n, start_seed=args.start_seed,
-                             goal_seed=args.goal_seed, plan_seed=args.plan_seed,
-                             encoder=str(args.encoder), budgets=dataclasses.asdict(args.budgets),
-                             success_m=SUCCESS_M, move_m=MOVE_M,
-                             min_goal_shift_m=MIN_GOAL_SHIFT_M))  # fmt: skip
-    rows, extra = agent_common.merge_earlier(args, rows, extra, "task")
+    extra = dict(per_problem=records, figures=figures, config=config)
+    rows, extra = agent_common.merge_earlier(old, rows, extra, "task")
     write_results(args.out, rows, extra=extra)
     return 0
 

@@ -29,21 +29,23 @@ def test_merge_keeps_the_other_tasks_rows_records_and_figures(tmp_path):
     new_rows = [dict(task="one", problems=2, success_final=0.0)]
     extra = dict(per_problem=[dict(task="one", problem=0)], figures=["f_one.png"],
                  config=dict(CONFIG))  # the tuple compares equal to the stored list
-    rows, merged = common.merge_earlier(args, new_rows, extra, "task")
+    old = common.merge_base(args, extra["config"])
+    rows, merged = common.merge_earlier(old, new_rows, extra, "task")
     assert [r["task"] for r in rows] == ["all", "one"]
     assert [r["task"] for r in merged["per_problem"]] == ["all", "all", "one"]
     assert merged["figures"] == ["f_all.png", "f_one.png"]
     assert merged["merged"][0]["methods"] == ["all"]
     assert "git_commit" in merged["merged"][0]["provenance"]
     # a task run again replaces its rows
-    again, m2 = common.merge_earlier(args, [dict(task="all", problems=2)],
+    again, m2 = common.merge_earlier(old, [dict(task="all", problems=2)],
                                      dict(per_problem=[], figures=[], config=dict(CONFIG)),
                                      "task")  # fmt: skip
     assert again == [dict(task="all", problems=2)] and m2["per_problem"] == []
-    # without --merge, or with no file yet, nothing changes
+    # without --merge, or with no file yet, there is nothing to merge and nothing changes
     for a in (argparse.Namespace(merge=False, out=out),
               argparse.Namespace(merge=True, out=tmp_path / "none.json")):
-        assert common.merge_earlier(a, new_rows, extra, "task") == (new_rows, extra)
+        assert common.merge_base(a, extra["config"]) is None
+    assert common.merge_earlier(None, new_rows, extra, "task") == (new_rows, extra)
 
 
 def test_merge_refuses_other_settings_and_foreign_files(tmp_path):
@@ -52,13 +54,14 @@ def test_merge_refuses_other_settings_and_foreign_files(tmp_path):
     args = argparse.Namespace(merge=True, out=out)
     extra = dict(per_problem=[], figures=[], config=dict(CONFIG, lengths=[16], plan_seed=2))
     with pytest.raises(SystemExit, match=r"other settings \(plan_seed differ\)"):
-        common.merge_earlier(args, [dict(task=16)], extra, "task", ignore=("lengths",))
+        common.merge_base(args, extra["config"], ignore=("lengths",))
     extra["config"]["plan_seed"] = 1  # only the ignored key differs now
-    rows, _ = common.merge_earlier(args, [dict(task=16)], extra, "task", ignore=("lengths",))
+    old = common.merge_base(args, extra["config"], ignore=("lengths",))
+    rows, _ = common.merge_earlier(old, [dict(task=16)], extra, "task")
     assert [r["task"] for r in rows] == [8, 16]
     out.write_text("{not json")
     with pytest.raises(SystemExit, match="not a results document"):
-        common.merge_earlier(args, [], extra, "task")
+        common.merge_base(args, extra["config"])
     out.write_text(json.dumps({"rows": []}))  # no config
     with pytest.raises(SystemExit, match="not a results document"):
-        common.merge_earlier(args, [], extra, "task")
+        common.merge_base(args, extra["config"])
