@@ -63,7 +63,11 @@
 #                 merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/
 #   priorev   5   eval/prior_play.py on the push-T prior run
 #   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
-#                 checkpoints/push_t_demos_seed200.work; every round's states and actions
+#                 checkpoints/push_t_demos_seed200.work, new rounds of DEMO_ROUND starts
+#                 (64) with up to DEMO_REPLANS re-plans (9; a round lasts as long as its
+#                 slowest episode: round 2 at 9 ran past a 554 s limit on an H200, its last
+#                 segments searching for a few episodes; DEMO_REPLANS=6 drops only those
+#                 that need more plans); every round's states and actions
 #                 (not the frames, which exceed what comes back; the command rewrites them
 #                 from the rounds in seconds) as OUT/push_t_demos_work.tgz
 #   progdemos 6   the progress reward on the demonstrations (configs/progress_push_t_demos.py):
@@ -136,7 +140,8 @@ demoset() {
   [ -f data/push_t_demos/meta.json ] && return 0
   seed_rounds
   step demoset 590 python3 -m wpjax.baselines.demos --num "${DEMOS:-100}" --max-starts 400 \
-    --seed 200 --out data/push_t_demos --keep-work
+    --seed 200 --round-size "${DEMO_ROUND:-64}" --max-replans "${DEMO_REPLANS:-9}" \
+    --out data/push_t_demos --keep-work
 }
 
 for s in "$@"; do
@@ -177,6 +182,7 @@ for s in "$@"; do
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;
     demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \
+             --round-size "${DEMO_ROUND:-64}" --max-replans "${DEMO_REPLANS:-9}" \
              --out data/push_t_demos --keep-work
            tar czf "$OUT/push_t_demos_work.tgz" -C data push_t_demos.work ;;
     progdemos) demoset && step progdemos 200 python3 train/progress.py --data data/push_t_demos \

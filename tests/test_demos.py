@@ -5,6 +5,7 @@ simulation program, also used to replay the written dataset) instead of the orac
 the oracle itself runs in the ``slow`` end-to-end test.
 """
 
+import dataclasses
 import types
 
 import jax
@@ -167,6 +168,47 @@ def test_interrupted_runs_resume_and_settings_are_checked(dataset, tmp_path):
     with pytest.raises(ValueError, match="no episode met the criterion in 6 starts"):
         make(tmp_path / "none", runner=never)
     assert not (tmp_path / "none").exists()
+
+
+def test_later_rounds_may_change_round_size_and_replans(tmp_path):
+    """A work directory's later rounds may batch more starts and allow fewer re-plans; each
+    round keeps the starts it covered, and the other settings are still checked."""
+    out, work = tmp_path / "demos", tmp_path / "demos.work"
+    sizes, fail = [], [True]
+
+    def recording(scene, starts, key):
+        sizes.append(int(starts.qpos.shape[0]))
+        if len(sizes) == 2 and fail[0]:
+            raise RuntimeError("interrupted")
+        return scripted_runner(scene, starts, key)
+
+    recording.__qualname__ = "scripted_runner"
+    with pytest.raises(RuntimeError, match="interrupted"):
+        make(out, num=3, runner=recording)  # round 0 (starts 0-1) is kept
+    fewer = dataclasses.replace(demos.DEFAULT_BUDGETS, max_replans=5)
+    with pytest.raises(ValueError, match="different settings.*budgets"):
+        make(out, num=3, budgets=dataclasses.replace(fewer, children=3))
+    sizes[:], fail[0] = [], False
+    ds = load_dataset(make(out, num=3, round_size=3, budgets=fewer, keep_work=True,
+                           runner=recording))  # fmt: skip
+    assert sizes == [3]  # only round 1 ran, with 3 starts
+    rounds = [{k: r[k] for k in ("first", "round_size", "max_replans", "tried", "kept")}
+              for r in ds.metadata["rounds"]]  # fmt: skip
+    assert rounds == [dict(first=0, round_size=2, max_replans=9, tried=2, kept=1),
+                      dict(first=2, round_size=3, max_replans=5, tried=3, kept=3)]
+    # starts 1, 2 and 3 succeed (start 0 fails): the lowest three
+    assert [e["start_index"] for e in ds.metadata["episodes"]] == [1, 2, 3]
+    # a round file from before rounds recorded their layout takes the first settings' one
+    with np.load(work / "round_0000.npz") as z:
+        old = {k: z[k] for k in z.files if k not in ("first", "round_size", "max_replans")}
+    np.savez(work / "round_0000.npz", **old)
+    again = load_dataset(make(tmp_path / "again", num=3, round_size=3, budgets=fewer,
+                              work_dir=work, keep_work=True))  # fmt: skip
+    assert again.metadata["rounds"][0]["round_size"] == 2
+    np.testing.assert_array_equal(again["actions"], ds["actions"])
+    (work / "round_0001.npz").write_bytes(b"not a round")
+    with pytest.raises(ValueError, match="round_0001.npz: not a readable demonstration round"):
+        make(tmp_path / "bad", num=3, work_dir=work)
 
 
 @pytest.mark.parametrize("argv, message", [

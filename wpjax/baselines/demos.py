@@ -39,10 +39,15 @@ of the lowest start indices.
 Resuming: each finished round is kept under ``--work-dir`` (default ``<out>.work``; states and
 actions only, frames are rendered at the end) with the settings it was made with; a re-run
 with the same settings skips finished rounds (the 10-minute slots of a GPU box), a different
-setting is an error. The work directory is removed once the dataset is written, unless
-``--keep-work``: it is small (states and actions, ~1 MB a round), so it can travel between
-machines where the rendered dataset cannot, and a run with it finished renders and writes the
-dataset in a minute.
+setting is an error, except ``--round-size`` and ``--max-replans``, which later rounds may
+change (:data:`PER_ROUND`: each round file records its own, and the dataset's ``rounds``
+metadata lists them). Round ``r`` takes the starts after those of the rounds before it. A
+round runs until its slowest episode ends, one full-batch search per segment, so a few
+episodes that keep re-planning set its length: a lower ``--max-replans`` shortens it and drops
+only the episodes that would have needed more plans. The work directory is removed once the
+dataset is written, unless ``--keep-work``: it is small (states and actions, ~1 MB a round),
+so it can travel between machines where the rendered dataset cannot, and a run with it
+finished renders and writes the dataset in a minute.
 
 Cost (the oracle budgets of ``eval/oracle_push_t.py``; every budget is a flag; an estimate for
 one H100, not a measurement): MJX is latency-bound there (~20 ms a control step at batch 512,
@@ -60,7 +65,6 @@ import argparse
 import dataclasses
 import datetime
 import json
-import math
 import shutil
 import sys
 import time
@@ -222,8 +226,18 @@ def kept_episodes(finished: dict, hold_steps: int, first_index: int) -> list[dic
 # --------------------------------------------------------------------------- rounds on disk
 
 
-def _save_round(path: Path, eps: list[dict], tried: int, wall_s: float) -> None:
-    arrays = {"tried": np.int64(tried), "wall_s": np.float64(wall_s),
+# Settings that may change between the rounds of one work directory: how many starts a round
+# batches and how many re-plans an episode may use. Neither changes an episode that succeeds
+# within the plans it got (segment ``j`` plans with ``fold_in(key, j)``, whatever the cap, and
+# the ``vmap``-ped episodes do not interact), so a round run with fewer re-plans only drops
+# the episodes that needed more; each round file records its own values.
+PER_ROUND = ("round_size", "max_replans")
+
+
+def _save_round(path: Path, eps: list[dict], tried: int, wall_s: float, first: int,
+                round_size: int, max_replans: int) -> None:
+    arrays = {"tried": np.int64(tried), "wall_s": np.float64(wall_s), "first": np.int64(first),
+              "round_size": np.int64(round_size), "max_replans": np.int64(max_replans),
               "lengths": np.asarray([len(e["actions"]) for e in eps], np.int64)}  # fmt: skip
     for k in ("start_index", "success_step", "held_success"):
         arrays[k] = np.asarray([e[k] for e in eps])
@@ -233,31 +247,53 @@ def _save_round(path: Path, eps: list[dict], tried: int, wall_s: float) -> None:
         np.savez(f, **arrays)
 
 
-def _load_round(path: Path) -> tuple[list[dict], int, float]:
-    with np.load(path) as z:
-        bounds = np.concatenate([[0], np.cumsum(z["lengths"])])
-        eps = [dict(start_index=int(z["start_index"][i]), success_step=int(z["success_step"][i]),
-                    held_success=bool(z["held_success"][i]),
-                    **{k: z[k][bounds[i] : bounds[i + 1]] for k in ("qpos", "qvel", "actions")})
-               for i in range(len(z["lengths"]))]  # fmt: skip
-        return eps, int(z["tried"]), float(z["wall_s"])
+def _load_round(path: Path, legacy: dict) -> tuple[list[dict], dict]:
+    """The episodes of a round file and its record (``first`` start, ``tried``, ``wall_s``,
+    ``round_size``, ``max_replans``); files written before rounds recorded their own layout
+    take it from ``legacy`` (the work directory's first settings and the round's index)."""
+    try:
+        with np.load(path) as z:
+            bounds = np.concatenate([[0], np.cumsum(z["lengths"])])
+            eps = [dict(start_index=int(z["start_index"][i]),
+                        success_step=int(z["success_step"][i]),
+                        held_success=bool(z["held_success"][i]),
+                        **{k: z[k][bounds[i] : bounds[i + 1]] for k in ("qpos", "qvel", "actions")})
+                   for i in range(len(z["lengths"]))]  # fmt: skip
+            rec = {k: (int(z[k]) if k in z else legacy[k])
+                   for k in ("first", "round_size", "max_replans")}  # fmt: skip
+            rec.update(tried=int(z["tried"]), wall_s=float(z["wall_s"]))
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable demonstration round ({e}); remove it to "
+                         "plan that round again") from e  # fmt: skip
+    return eps, rec
 
 
-def _check_work_dir(work: Path, settings: dict) -> None:
+def _stable(settings: dict) -> dict:
+    """``settings`` without the :data:`PER_ROUND` ones (the work directory's identity)."""
+    out = {k: v for k, v in settings.items() if k not in PER_ROUND}
+    if "budgets" in out:
+        out["budgets"] = {k: v for k, v in out["budgets"].items() if k not in PER_ROUND}
+    return out
+
+
+def _check_work_dir(work: Path, settings: dict) -> dict:
+    """Checks (or writes) ``work/settings.json``; returns the settings it was first made with
+    (their :data:`PER_ROUND` values describe round files that predate per-round records)."""
     file = work / "settings.json"
     if file.is_file():
         old = json.loads(file.read_text())
-        if old != settings:
-            changed = sorted(k for k in old.keys() | settings.keys()
-                             if old.get(k) != settings.get(k))  # fmt: skip
+        a, b = _stable(old), _stable(settings)
+        if a != b:
+            changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
             raise ValueError(
                 f"{work}: holds rounds made with different settings ({', '.join(changed)}); "
                 "remove it or pass another --work-dir"
             )
-        return
+        return old
     work.mkdir(parents=True, exist_ok=True)
     with atomic_path(file) as tmp:
         tmp.write_text(json.dumps(settings, indent=2) + "\n")
+    return settings
 
 
 # --------------------------------------------------------------------------- the dataset
@@ -385,44 +421,55 @@ def make_demos(
     settings = dict(seed=seed, max_starts=max_starts, round_size=round_size, plan_seed=plan_seed,
                     budgets=dataclasses.asdict(budgets), criterion=dataclasses.asdict(criterion),
                     runner=runner_name)
-    _check_work_dir(work, settings)
+    first_settings = _check_work_dir(work, settings)
+    legacy = dict(round_size=first_settings.get("round_size", round_size),
+                  max_replans=first_settings.get("budgets", {}).get("max_replans",
+                                                                    budgets.max_replans))
 
     keys = jax.random.split(jax.random.PRNGKey(seed), max_starts)
     reset = jax.jit(jax.vmap(reset_fn))
-    rounds = math.ceil(max_starts / round_size)
     log(f"demos: {num} wanted from up to {max_starts} starts (seed {seed}) in rounds of "
-        f"{round_size}, {jax.devices()[0].platform}; success = T within "
-        f"{criterion.pos_m * 100:g} cm and {criterion.yaw_rad:g} rad, hold {criterion.hold_steps}"
-        f" steps", flush=True)  # fmt: skip
-    kept, tried, t_start = [], 0, time.perf_counter()
-    for r in range(rounds):
-        if len(kept) >= num:
-            break
-        first = r * round_size
-        idx = np.arange(first, first + round_size) % max_starts  # the last round is padded
-        n_new = min(round_size, max_starts - first)
+        f"{round_size} (up to {budgets.max_replans} re-plans), {jax.devices()[0].platform}; "
+        f"success = T within {criterion.pos_m * 100:g} cm and {criterion.yaw_rad:g} rad, hold "
+        f"{criterion.hold_steps} steps", flush=True)  # fmt: skip
+    kept, tried, rounds, t_start = [], 0, [], time.perf_counter()
+    first, r = 0, 0
+    while first < max_starts and len(kept) < num:
         file = work / f"round_{r:04d}.npz"
-        if file.is_file():
-            eps, n_tried, wall = _load_round(file)
-            log(f"  round {r + 1}/{rounds}: loaded from {file}", flush=True)
+        if file.is_file():  # a finished round: its own size and re-plan cap
+            legacy["first"] = r * legacy["round_size"]  # (only files without a layout use it)
+            eps, rec = _load_round(file, legacy)
+            if rec["first"] != first:
+                raise ValueError(f"{file}: starts at start {rec['first']}, but the rounds "
+                                 f"before it end at {first}; the work directory is "
+                                 "inconsistent")  # fmt: skip
+            n_tried = rec["tried"]
+            how = f"loaded from {file}"
         else:
             t0 = time.perf_counter()
+            n_new = min(round_size, max_starts - first)
+            idx = np.arange(first, first + round_size) % max_starts  # the last round is padded
             starts = reset(keys[idx])
             ep = runner(scene, starts, jax.random.fold_in(jax.random.PRNGKey(plan_seed), r))
             ep = jax.block_until_ready(ep)
             fin = finish_round(scene, criterion, starts, ep)
             eps = [e for e in kept_episodes(fin, criterion.hold_steps, first)
                    if e["start_index"] < first + n_new]  # fmt: skip
-            n_tried, wall = n_new, time.perf_counter() - t0
-            _save_round(file, eps, n_tried, wall)
+            rec = dict(first=first, round_size=round_size, max_replans=budgets.max_replans,
+                       tried=n_new, wall_s=time.perf_counter() - t0)  # fmt: skip
+            _save_round(file, eps, n_new, rec["wall_s"], first, round_size, budgets.max_replans)
+            n_tried, how = n_new, "planned"
+        rounds.append(dict(rec, kept=len(eps)))
         tried += n_tried
         kept += eps
         elapsed = time.perf_counter() - t_start
         eta = elapsed / len(kept) * (num - len(kept)) if kept and len(kept) < num else 0.0
-        log(f"  round {r + 1}/{rounds}: starts {first}-{first + n_new - 1}: {len(eps)}/{n_tried} "
+        log(f"  round {r + 1} ({how}; {rec['round_size']} a batch, up to {rec['max_replans']} "
+            f"re-plans): starts {first}-{first + n_tried - 1}: {len(eps)}/{n_tried} "
             f"successful; {min(len(kept), num)}/{num} demos, {tried} starts tried "
-            f"({100 * len(kept) / max(tried, 1):.0f}% success), round {wall:.0f} s, "
+            f"({100 * len(kept) / max(tried, 1):.0f}% success), round {rec['wall_s']:.0f} s, "
             f"ETA ~{eta:.0f} s", flush=True)  # fmt: skip
+        first, r = first + n_tried, r + 1
     if not kept:
         raise ValueError(f"no episode met the criterion in {tried} starts; nothing written "
                          f"(rounds kept in {work})")  # fmt: skip
@@ -460,6 +507,7 @@ def make_demos(
         "success_rate": success_rate,
         "budgets": dataclasses.asdict(budgets),
         "oracle": json.loads(json.dumps(dataclasses.asdict(oracle), default=str)),
+        "rounds": rounds,
         "episodes": records,
         "frame_convention": "frame t is rendered from (qpos_t, qvel_t), before action t",
         "generator": "wpjax.baselines.demos",
