@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -56,6 +55,7 @@ from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, load_dataset, valid_window_starts
 from wpjax.diffusion import num_network_calls
 from wpjax.results import format_table, write_results
+from wpjax.runs import read_split
 from wpjax.sim import make_scene
 from wpjax.world_model import WorldModelState
 
@@ -163,8 +163,8 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    split = json.loads((args.run / "split.json").read_text())
-    data = args.data or Path(split["dataset"])
+    split, split_data = read_split(args.run / "split.json")
+    data = args.data or split_data
     ds = load_dataset(data, verify=False)
     if split["episode_lengths"] != ds.episode_lengths.tolist():
         raise SystemExit(f"{args.run / 'split.json'}: its episode lengths do not match {data}")

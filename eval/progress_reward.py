@@ -42,7 +42,6 @@ the first ``--plot-runs`` chunks (thin) and their mean (bold), as in the paper's
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -57,6 +56,7 @@ from wpjax.results import write_results
 from wpjax.rewards import progress as progress_lib
 from wpjax.rewards.encoders import ObjectiveConfig, scene_info, state_distance, yaw_periods
 from wpjax.rewards.latent import spearman
+from wpjax.runs import read_split
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "progress_reward.json"
 REFERENCES = ("object", "state", "object_two_sided", "state_two_sided")
@@ -157,8 +157,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     params_dir = args.run / "params" if args.run else args.params
     split_path = args.split or (args.run / "split.json" if args.run else None)
-    split = json.loads(split_path.read_text()) if split_path else None
-    data = args.data or (Path(split["dataset"]) if split else None)
+    split, split_data = read_split(split_path) if split_path else (None, None)
+    data = args.data or split_data
     if data is None:
         raise SystemExit("--data is required with --params (and no --split)")
     try:

@@ -36,7 +36,6 @@ for ``--gif-episodes`` windows, the context frames first).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -50,6 +49,7 @@ import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax.checkpoint import portable_path
 from wpjax.data import choose_window_starts, gather_windows, load_dataset
 from wpjax.results import write_results
+from wpjax.runs import read_split
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
 from wpjax.world_model import load as load_world_model
@@ -183,8 +183,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     params_dir = args.run / "params" if args.run else args.params
     split_path = args.split or (args.run / "split.json" if args.run else None)
-    split = json.loads(split_path.read_text()) if split_path else None
-    data = args.data or (Path(split["dataset"]) if split else None)
+    split, split_data = read_split(split_path) if split_path else (None, None)
+    data = args.data or split_data
     if data is None:
         raise SystemExit("--data is required with --params (and no --split)")
     ds = load_dataset(data, verify=False)

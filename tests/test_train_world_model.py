@@ -16,6 +16,7 @@ from PIL import Image
 from wpjax import checkpoint as ck
 from wpjax import config as C
 from wpjax.data import DatasetError
+from wpjax.runs import read_split
 from wpjax.world_model import WorldModel
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,6 +51,14 @@ def final_params(out):
     return ck.load_params(out / "params", like)
 
 
+def test_read_split_names_what_is_wrong(tmp_path):
+    (tmp_path / "split.json").write_text('{"train_episodes": [0]}')
+    with pytest.raises(DatasetError, match="split.json: not a readable split.json.*dataset"):
+        read_split(tmp_path / "split.json")
+    (tmp_path / "split.json").write_text('{"dataset": "/elsewhere/play"}')  # older runs
+    assert read_split(tmp_path / "split.json")[1] == Path("/elsewhere/play")
+
+
 def test_trains_writes_everything_and_resumes_identically(data, tmp_path):
     a = tmp_path / "a"
     assert run(data, a) == 0
@@ -58,6 +67,9 @@ def test_trains_writes_everything_and_resumes_identically(data, tmp_path):
     split = json.loads((a / "split.json").read_text())
     assert len(split["train_episodes"]) == len(split["held_out_episodes"]) == 1
     assert set(split["train_episodes"]).isdisjoint(split["held_out_episodes"])
+    # the dataset is named relative to the run directory (no machine's absolute path)
+    assert not Path(split["dataset"]).is_absolute()
+    assert read_split(a / "split.json")[1].resolve() == Path(data).resolve()
     log = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     assert {"loss", "grad_norm", "lr", "steps_per_s", "elapsed_s"} <= set(log[0])

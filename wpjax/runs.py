@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Callable, Collection
 from pathlib import Path
@@ -75,7 +76,9 @@ def record_split(out: Path, ds: Dataset, cfg: Any, resume: bool) -> tuple[np.nda
         ds.num_episodes, cfg.data.held_out_fraction, cfg.data.split_seed
     )
     split = {
-        "dataset": str(Path(ds.path).absolute()),
+        # relative to the run directory, so a checkout moved with its data/ and runs/ still
+        # finds it (read back with read_split)
+        "dataset": os.path.relpath(Path(ds.path).absolute(), Path(out).absolute()),
         "episode_lengths": ds.episode_lengths.tolist(),
         "held_out_fraction": cfg.data.held_out_fraction,
         "split_seed": cfg.data.split_seed,
@@ -96,6 +99,17 @@ def record_split(out: Path, ds: Dataset, cfg: Any, resume: bool) -> tuple[np.nda
             )
     write_json(path, split)
     return train, held_out
+
+
+def read_split(path: Path) -> tuple[dict, Path]:
+    """A run's ``split.json`` and the dataset it names (a relative name is relative to the
+    file's directory; older runs recorded an absolute one)."""
+    try:
+        split = json.loads(Path(path).read_text())
+        name = Path(split["dataset"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DatasetError(f"{path}: not a readable split.json ({e})") from e
+    return split, name if name.is_absolute() else Path(path).parent / name
 
 
 def check_resumable(
