@@ -26,6 +26,12 @@ the world model's history. Rows:
 checkpoint's (3) in every row, a speed-for-fidelity trade (``wm_num_steps`` in each row; how
 well the model then predicts is measured by ``eval/world_model_fidelity.py --num-steps N``).
 
+``--profile DIR`` also runs one more one-problem MPC update under ``jax.profiler`` (a Perfetto
+trace under DIR) and adds ``profiles`` to the JSON: the device events (kernels) of the update
+and per sequential denoiser call, their summed and busy time against the update's span (the
+rest is the device waiting), and the kernels that took the most time
+(:func:`wpjax.bench.kernel_summary`). A CPU run records no device events.
+
 Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
 ahead-of-time compiled computation; the compile is timed apart (``compile_s``).
 Output: ``eval/results/bench_planning.json`` (DESIGN §5 shape) and a markdown table.
@@ -49,6 +55,8 @@ import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
 from wpjax.agent.plan import CKPT, warm_start  # noqa: E402
 from wpjax.agent.tasks import AGENT_BUDGETS, TINY_AGENT_BUDGETS, geometric_method  # noqa: E402
+from wpjax.bench import profile_run  # noqa: E402
+from wpjax.checkpoint import portable_path  # noqa: E402
 from wpjax.parallel import data_mesh, split_batch  # noqa: E402
 from wpjax.planning import CEMConfig, plan, track  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
@@ -81,6 +89,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="run only the MCTS rows (mcts, mcts_split) or only the MPC rows")
     p.add_argument("--wm-num-steps", type=int, default=None,
                    help="the world model's sampler steps (default: its checkpoint's)")
+    p.add_argument("--profile", type=Path, default=None,
+                   help="also profile one update of the one-problem MPC row into this folder "
+                        "(jax.profiler, Perfetto trace) and add where its device time went to "
+                        "the JSON (mpc_profile)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -172,9 +184,12 @@ def main(argv: list[str] | None = None) -> int:
         rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
     for r in rows:
         r["wm_num_steps"] = int(wm.config.edm.num_steps)
+    profiles = [dict(what=r["what"], batch=r["batch"], **r.pop("profile"))
+                for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=dict(
         budgets=dataclasses.asdict(args.budgets), only=args.only,
-        xla_flags=os.environ.get("XLA_FLAGS", "")))  # fmt: skip
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        **({"profiles": profiles} if profiles else {})))  # fmt: skip
     return 0
 
 
@@ -222,13 +237,31 @@ def mpc_rows(args, agent, params, roots, frames, pkeys, limit) -> list[dict]:
 
     for n in sorted({1, b}):
         sub = jax.tree.map(lambda x, n=n: x[:n], (roots, nominal, frame_spec, pkeys))
-        c, t = timed(jax.jit(jax.vmap(mpc)), *sub, repeats=max(args.repeats, 10))
+        fn = jax.jit(jax.vmap(mpc))
+        c, t = timed(fn, *sub, repeats=max(args.repeats, 10))
         rows.append(dict(what="mpc", batch=n, wall_s=t, ms_per_update=1000 * t,
                          compile_s=c, samples=cem.num_samples + cem.num_zero_mean,
                          iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
                          meets_target=bool(1000 * t <= 50.0) if n == 1 else None))  # fmt: skip
         print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)
+        if n == 1 and args.profile is not None:
+            rows[-1]["profile"] = mpc_profile(fn, sub, args.profile, cem, agent)
     return rows
+
+
+def mpc_profile(fn, args, trace_dir: Path, cem: CEMConfig, agent: ag.Agent) -> dict:
+    """One profiled MPC update (after a warm-up): :func:`wpjax.bench.profile_run`, with the
+    device events per sequential denoiser call (iterations × window × sampler steps)."""
+    jax.block_until_ready(fn(*args))
+    prof = profile_run(lambda: fn(*args), str(trace_dir))
+    calls = cem.num_iterations * cem.window * int(agent.world_model.config.edm.num_steps)
+    prof.update(denoiser_calls=calls, kernels_per_call=prof["kernels"] / calls,
+                trace=portable_path(prof["trace"]))  # fmt: skip
+    print(f"  mpc profile: {prof['kernels']} device events ({prof['kernels_per_call']:.0f} a "
+          f"denoiser call), busy {prof['busy_us'] / 1e3:.1f} of {prof['span_us'] / 1e3:.1f} ms; "
+          "top: " + ", ".join(f"{r['name'][:40]} {100 * r['frac']:.0f}%" for r in prof["top"][:5]),
+          flush=True)  # fmt: skip
+    return prof
 
 
 if __name__ == "__main__":

@@ -27,6 +27,11 @@ Rows (``what``):
   ``predictions_per_window`` = 2), its gradient, global-norm clipping and AdamW. The same batch is
   fed every step (no data loading). ``--train-steps`` steps per timed repeat.
 
+``--profile DIR`` runs one more rollout of every ``generate`` row under ``jax.profiler``
+(Perfetto traces under DIR) and adds ``profiles`` to the JSON, one per profiled row: device
+events (kernels) in all and per denoiser call, busy time against the span, and the kernels
+that took the most time (:func:`wpjax.bench.kernel_summary`).
+
 FLOPs (``gflop_*``, 1 GFLOP = 1e9):
 
 - ``gflop_per_call``: analytic, 2 FLOPs per multiply-add of every convolution, dense layer and
@@ -72,7 +77,8 @@ import optax  # noqa: E402
 
 import wpjax  # noqa: E402, F401  (XLA flags, set before JAX initialises a backend)
 from wpjax import diffusion  # noqa: E402
-from wpjax.bench import best_time, compile_timed, matmul_peak, xla_flops  # noqa: E402
+from wpjax.bench import best_time, compile_timed, matmul_peak, profile_run, xla_flops  # noqa: E402
+from wpjax.checkpoint import portable_path  # noqa: E402
 from wpjax.nn import DenoiserConfig  # noqa: E402
 from wpjax.nn.flops import count_flops  # noqa: E402
 from wpjax.results import format_table, write_results  # noqa: E402
@@ -104,6 +110,7 @@ class Settings:
     train_steps: int  # optimiser steps per timed repeat
     repeats: int  # timed repeats, best taken
     compiler_options: dict | None = None  # XLA options (fast compile for CPU checks)
+    profile: str | None = None  # profile one rollout of each generate row into this folder
 
 
 def make_config(args: argparse.Namespace, dtype: str) -> WorldModelConfig:
@@ -226,7 +233,14 @@ def bench_generate(wm: WorldModel, params: Any, batch: int, key: jax.Array, s: S
     best = best_time(lambda r: compiled(params, states, actions, keys[r]), s.repeats)
     n = batch * s.frames
     calls = diffusion.num_network_calls(wm.config.edm)
+    extra = {}
+    if s.profile:  # where one rollout's device time goes (kernel counts per denoiser call)
+        where = f"{s.profile}/generate_{wm.config.denoiser.dtype}_{batch}"
+        prof = profile_run(lambda: compiled(params, states, actions, keys[0]), where)
+        extra["profile"] = dict(prof, trace=portable_path(prof["trace"]),
+                                kernels_per_call=prof["kernels"] / (s.frames * calls))  # fmt: skip
     return {
+        **extra,
         "frames_per_s": n / best,
         "calls_per_s": n * calls / best,
         "ms_per_frame_batch": best / s.frames * 1e3,
@@ -353,6 +367,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "checks only (default: on with --tiny on a CPU)",
     )
     add("--seed", type=int, default=0)
+    add("--profile", default=None, help="profile one rollout of every generate row into this "
+        "folder (jax.profiler, Perfetto traces); the rows get where the device time went")
     add("--out", default="eval/results/bench_world_model.json")
     args = p.parse_args(argv)
     what = {w.strip() for w in args.what.split(",") if w.strip()}
@@ -388,6 +404,7 @@ def main(argv: list[str] | None = None) -> None:
         train_steps=args.train_steps,
         repeats=args.repeats,
         compiler_options=FAST_COMPILE if args.fast_compile else None,
+        profile=args.profile,
     )
     log(f"{jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     peak = matmul_peak(args.matmul_size, args.matmul_iters, args.matmul_repeats)
@@ -503,6 +520,9 @@ def main(argv: list[str] | None = None) -> None:
             "best of --repeats after one warm-up run.",
         ],
     }
+    # the profiles (nested) go beside the rows, keyed by the row they profiled
+    extra["profiles"] = [dict(what=r["what"], batch=r["batch"], dtype=r["dtype"],
+                              **r.pop("profile")) for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=extra)
     print()
     print(format_table(rows, [c for c in SUMMARY_COLUMNS if any(c in r for r in rows)]))

@@ -29,6 +29,11 @@
 #                 (euler1) and with a 2-step window (window2)
 #                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz: is the
 #                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
+#   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
+#                 mpc --batch 1 --profile) and world-model rollouts at batch 16 and 1024 in
+#                 bf16 (eval/bench_world_model.py --what generate --profile), each profiled
+#                 with jax.profiler -> OUT/profile.tgz (both JSONs with their kernel
+#                 summaries, and the Perfetto traces)
 #   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
 #                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
@@ -239,6 +244,13 @@ for s in "$@"; do
 for f in sorted(glob.glob('runs/mpcsweep/*.json')):
     print(f, [round(r['ms_per_update'], 1) for r in json.load(open(f))['rows']], 'ms')"
               tar czf "$OUT/mpcsweep.tgz" -C runs mpcsweep ;;
+    profile) mkdir -p runs/profile
+             step profmpc 200 python3 eval/bench_planning.py --only mpc --batch 1 --repeats 10 \
+               --profile runs/profile/mpc --out runs/profile/bench_mpc_profile.json
+             step profwm 300 python3 eval/bench_world_model.py --what generate --batches 16,1024 \
+               --dtypes bfloat16 --repeats 2 --profile runs/profile/wm \
+               --out runs/profile/bench_wm_profile.json
+             tar czf "$OUT/profile.tgz" -C runs profile ;;
     planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
                  --out "$OUT/bench_planning.json" ;;
     table) mkdir -p runs/table

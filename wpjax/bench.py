@@ -98,3 +98,72 @@ def matmul_peak(size: int, iters: int = 10, repeats: int = 5, dtype: Any = jnp.b
         "matmul_size": size,
         "matmul_iters": iters,
     }
+
+
+def _device_events(trace: dict | list) -> list[dict]:
+    """The complete (``"ph": "X"``) events of a Perfetto trace that ran on a device (their
+    process is named ``/device:...``, e.g. ``/device:GPU:0``; a CPU run has none)."""
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    procs = {e.get("pid"): e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}  # fmt: skip
+    return [e for e in events if e.get("ph") == "X" and "dur" in e
+            and str(procs.get(e.get("pid"), "")).startswith("/device:")]  # fmt: skip
+
+
+def kernel_summary(trace: dict | list, top: int = 25) -> dict:
+    """Where the device time of a profiled run went, from its Perfetto trace (the JSON that
+    ``jax.profiler.trace(..., create_perfetto_trace=True)`` writes).
+
+    Returns:
+        ``{"kernels", "kernel_us", "busy_us", "span_us", "busy_frac", "top"}``: the number of
+        device events, the sum of their durations, the time at least one was running (the
+        union of their intervals), the span from the first start to the last end, busy / span
+        (what is left is the device waiting: launches, host work, synchronisation), and the
+        ``top`` names by total time, each ``{"name", "count", "total_us", "mean_us", "frac"}``.
+        ``kernels == 0`` (and zeros) when the trace holds no device events (a CPU run).
+    """
+    ev = _device_events(trace)
+    if not ev:
+        return dict(kernels=0, kernel_us=0.0, busy_us=0.0, span_us=0.0, busy_frac=None, top=[])
+    spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in ev)
+    busy, end = 0.0, -float("inf")
+    for a, b in spans:
+        if b > end:
+            busy += b - max(a, end)
+            end = b
+    span = max(b for _, b in spans) - spans[0][0]
+    by: dict[str, list[float]] = {}
+    for e in ev:
+        by.setdefault(str(e.get("name", "?")), []).append(float(e["dur"]))
+    total = sum(sum(v) for v in by.values())
+    rows = sorted(by.items(), key=lambda kv: -sum(kv[1]))[:top]
+    return dict(
+        kernels=len(ev), kernel_us=total, busy_us=busy, span_us=span,
+        busy_frac=busy / span if span > 0 else None,
+        top=[dict(name=k, count=len(v), total_us=sum(v), mean_us=sum(v) / len(v),
+                  frac=sum(v) / total) for k, v in rows],
+    )  # fmt: skip
+
+
+def profile_run(run: Callable[[], Any], trace_dir: str, top: int = 25) -> dict:
+    """Runs ``run()`` once under ``jax.profiler.trace`` into ``trace_dir`` and returns the
+    :func:`kernel_summary` of it (plus ``"trace"``, the Perfetto file, and ``"wall_us"``).
+    Warm ``run`` up first: a first call would profile its compilation."""
+    import glob
+    import gzip
+    import json
+    import os
+
+    before = set(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"),
+                           recursive=True))  # fmt: skip
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run())
+        wall = time.perf_counter() - t0
+    new = sorted(set(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"),
+                               recursive=True)) - before, key=os.path.getmtime)  # fmt: skip
+    if not new:
+        raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {trace_dir}")
+    with gzip.open(new[-1], "rt") as f:
+        summary = kernel_summary(json.load(f), top)
+    return dict(summary, trace=new[-1], wall_us=1e6 * wall)
