@@ -574,7 +574,11 @@ def main(argv: list[str] | None = None) -> int:
                 per_start += out["per_start"]
                 timing.append(out["timing"])
                 figures += out["figures"]
-        longest = max((t["steps_max"] for t in timing if t.get("steps_max") is not None),
+        # the longest MCTS episode of the table: the methods run now and those kept from
+        # --out (a BC row added to a finished table runs as long as its MCTS rows did)
+        kept = [t for t in (old or {}).get("timing", []) if t.get("method") in MCTS_METHODS
+                and t.get("method") not in args.methods]  # fmt: skip
+        longest = max((t["steps_max"] for t in timing + kept if t.get("steps_max") is not None),
                       default=args.budgets.max_steps)  # fmt: skip
         bc_steps = args.bc_steps or longest
         sims = SimState(qpos=jnp.asarray(starts.sim.qpos), qvel=jnp.asarray(starts.sim.qvel))

@@ -44,6 +44,10 @@
 #                 partial table), copied with its .md and figures to OUT
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
+#   tablebc   7   the BC rows of the table: eval/push_t_table.py --merge with the runs of
+#                 the dp and act steps (those that exist; --policy diffusion_policy, act,
+#                 act_ensemble) on the table's starts, 5 runs each for as many steps as the
+#                 table's longest MCTS episode; the table (and .md) copied to OUT as for table
 #   tune      7   the table's protocol on another start set, for settings not tuned on the
 #                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
@@ -263,6 +267,20 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
              [ -f "$f" ] && cp "$f" "$OUT/"; done
            for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;
+    tablebc) mkdir -p runs/table
+             [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
+               || cp eval/results/push_t_table.json runs/table/
+             pols=()
+             [ -d runs/dp_push_t/params ] && pols+=(--policy diffusion_policy=runs/dp_push_t)
+             [ -d runs/act_push_t/params ] && pols+=(--policy act=runs/act_push_t \
+                                                     --policy act_ensemble=runs/act_push_t)
+             if [ ${#pols[@]} -eq 0 ]; then echo "tablebc: no runs/dp_push_t or runs/act_push_t"\
+               "(run the dp or act step first)"; else
+               step tablebc 590 python3 eval/push_t_table.py --data data/push_t_play --prior none \
+                 "${pols[@]}" --merge --figures 0 --out runs/table/push_t_table.json
+               for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
+                 [ -f "$f" ] && cp "$f" "$OUT/"; done
+             fi ;;
     tune) r=${REPLANS:-9}; name=tune_${METHODS:-mcts_geometric}_seed${TUNE_SEED:-8}_r$r
           mkdir -p runs/tune
           step tune 590 python3 eval/push_t_table.py --data data/push_t_play --resume \

@@ -180,3 +180,11 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     again = json.loads(out.read_text())
     assert again["per_start"] == doc["per_start"] and again["rows"] == doc["rows"]
     assert again["timing"][0]["slice_wall_s"] == t["slice_wall_s"]  # nothing ran again
+    # a BC row added later runs as long as the table's longest MCTS episode
+    bc = ["--tiny", "--data", str(data), "--prior", "none", "--policy", "zero", "--merge",
+          "--out", str(out)]  # fmt: skip
+    assert table.main(bc) == 0
+    both = json.loads(out.read_text())
+    zero = [x for x in both["timing"] if x["method"] == "zero"]
+    assert [x["steps"] for x in zero] == [t["steps_max"]] and both["rows"][: len(doc["rows"])]
+    assert {r["source"] for r in both["rows"]} == {"mcts_progress", "zero"}
