@@ -92,7 +92,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--profile", type=Path, default=None,
                    help="also profile one update of the one-problem MPC row into this folder "
                         "(jax.profiler, Perfetto trace) and add where its device time went to "
-                        "the JSON (mpc_profile)")
+                        "the JSON (profiles)")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)

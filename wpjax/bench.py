@@ -8,6 +8,10 @@ denominator of model FLOP utilisation.
 
 from __future__ import annotations
 
+import glob
+import gzip
+import json
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -149,19 +153,16 @@ def profile_run(run: Callable[[], Any], trace_dir: str, top: int = 25) -> dict:
     """Runs ``run()`` once under ``jax.profiler.trace`` into ``trace_dir`` and returns the
     :func:`kernel_summary` of it (plus ``"trace"``, the Perfetto file, and ``"wall_us"``).
     Warm ``run`` up first: a first call would profile its compilation."""
-    import glob
-    import gzip
-    import json
-    import os
+    def traces() -> set[str]:
+        return set(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"),
+                             recursive=True))  # fmt: skip
 
-    before = set(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"),
-                           recursive=True))  # fmt: skip
+    before = traces()
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()
         jax.block_until_ready(run())
         wall = time.perf_counter() - t0
-    new = sorted(set(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"),
-                               recursive=True)) - before, key=os.path.getmtime)  # fmt: skip
+    new = sorted(traces() - before, key=os.path.getmtime)
     if not new:
         raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {trace_dir}")
     with gzip.open(new[-1], "rt") as f:
