@@ -186,5 +186,6 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert table.main(bc) == 0
     both = json.loads(out.read_text())
     zero = [x for x in both["timing"] if x["method"] == "zero"]
-    assert [x["steps"] for x in zero] == [t["steps_max"]] and both["rows"][: len(doc["rows"])]
+    assert [x["steps"] for x in zero] == [t["steps_max"]]
+    assert [r for r in both["rows"] if r["source"] == "mcts_progress"] == doc["rows"]  # kept
     assert {r["source"] for r in both["rows"]} == {"mcts_progress", "zero"}
