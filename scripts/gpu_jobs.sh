@@ -76,13 +76,15 @@
 #                 (64) with up to DEMO_REPLANS re-plans (9; a round lasts as long as its
 #                 slowest episode: round 2 at 9 ran past a 554 s limit on an H200, its last
 #                 segments searching for a few episodes; DEMO_REPLANS=6 drops only those
-#                 that need more plans); every round's states and actions
+#                 that need more plans; it then ran in 358 s at 6 on an H100, so the two
+#                 shipped rounds hold all 100 and this step only renders them); every
+#                 round's states and actions
 #                 (not the frames, which exceed what comes back; the command rewrites them
 #                 from the rounds in seconds) as OUT/push_t_demos_work.tgz
 #   progdemos 6   the progress reward on the demonstrations (configs/progress_push_t_demos.py):
-#                 data/push_t_demos (when missing, written from the kept rounds: DEMOS=64
-#                 takes the 64 of the first round without planning, DEMOS=100 plans a
-#                 second round), training,
+#                 data/push_t_demos (when missing, written from the kept rounds without
+#                 planning: DEMOS=100, the default, takes both shipped rounds, DEMOS=64
+#                 the first), training,
 #                 eval/progress_reward.py at 0.25, 0.5, 0.75 and 1x; the run (without its checkpoints)
 #                 as OUT/progress_demos_run.tgz
 #   progturns 7   the progress reward with turned goals (configs/progress_push_t_demos_turns.py)

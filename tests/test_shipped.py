@@ -174,11 +174,12 @@ def test_shipped_turned_goals_reward_has_no_second_yaw_optimum_where_the_first_o
 def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
     tmp_path,
 ):
-    """``checkpoints/push_t_demos_seed200.work``: the first round (64 starts) of the README's
-    demonstrator command, made on a GPU. Its settings are the defaults of ``--num 100 --seed
-    200``, so it resumes that command (no planning here: the round is loaded). Each episode
-    starts at ``scene.reset`` of its documented key and meets the success criterion at its
-    success step on the recorded poses."""
+    """``checkpoints/push_t_demos_seed200.work``: the two rounds (64 starts each, the second
+    with up to 6 re-plans) of the README's demonstrator command, made on a GPU. Their settings
+    are those of ``--num 100 --seed 200``, so that command finds its 100 demonstrations there
+    (no planning here: the rounds are loaded). Each episode starts at ``scene.reset`` of its
+    documented key and meets the success criterion at its success step on the recorded
+    poses."""
     import shutil
 
     import numpy as np
@@ -190,10 +191,12 @@ def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documen
 
     work = tmp_path / "work"
     shutil.copytree(ROOT / "push_t_demos_seed200.work", work)
-    out = make_demos(tmp_path / "demos", 3, 200, max_starts=400, work_dir=work, verbose=False)
+    out = make_demos(tmp_path / "demos", 100, 200, max_starts=400, work_dir=work, verbose=False)
     ds = load_dataset(out)
     meta = ds.meta["metadata"]
-    assert meta["seed"] == 200 and meta["starts_tried"] == 64 and meta["success_rate"] == 1.0
+    assert ds.num_episodes == 100 and int(ds.episode_lengths.sum()) == 7283
+    assert meta["seed"] == 200 and meta["starts_tried"] == 128 and meta["success_rate"] == 1.0
+    assert [(r["first"], r["max_replans"]) for r in meta["rounds"]] == [(0, 9), (64, 6)]
     scene = make_scene("push_t")
     keys = jax.random.split(jax.random.PRNGKey(200), 400)
     crit, goal = DemoCriterion(), scene.goal[0]
