@@ -93,7 +93,11 @@
 #                 first) -> OUT/reward_yaw_profile_turns.json; its params as
 #                 OUT/progress_turns_params.tgz
 #   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py; train.max_minutes from DP_MINUTES /
-#                 ACT_MINUTES, whole minutes, default 4) on data/push_t_demos (written first when missing, as
+#                 ACT_MINUTES, whole minutes, default 4; train.steps, the cosine schedule's
+#                 length, from DP_STEPS / ACT_STEPS when set: the configs' 20,000 / 10,000
+#                 are far more than a 4-minute run makes, about 2,000 on an H100, so its
+#                 rate hardly decays; a run in the same out directory resumes) on
+#                 data/push_t_demos (written first when missing, as
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
 #   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
 #                 into (a copy of) eval/results/baselines_push_t.json
@@ -213,12 +217,12 @@ for s in "$@"; do
                  config.json metrics.jsonl split.json ;;
     dp) m=${DP_MINUTES:-4}; demoset && step dp $((m * 60 + 90)) python3 train/diffusion_policy.py \
           --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
-          train.max_minutes="$m" \
+          train.max_minutes="$m" ${DP_STEPS:+train.steps=$DP_STEPS} \
         && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' \
              --exclude=best_params -C runs dp_push_t ;;
     act) m=${ACT_MINUTES:-4}; demoset && step act $((m * 60 + 90)) python3 train/act.py \
            --config configs/act_push_t.py --data data/push_t_demos --out runs/act_push_t \
-           train.max_minutes="$m" \
+           train.max_minutes="$m" ${ACT_STEPS:+train.steps=$ACT_STEPS} \
          && tar czf "$OUT/act_run.tgz" --exclude=checkpoints --exclude='params*' \
               --exclude=best_params -C runs act_push_t ;;
     bceval) args=()
