@@ -46,7 +46,10 @@ results of an earlier run on the same starts, so the table can be filled one met
 ``per_start`` per method, protocol and start (everything the rows are computed from);
 ``timing`` compile and wall time per method (per problem: the batch's time divided by its
 size), the wall time of each slice and a ``settings_digest``; ``reference`` the published
-numbers (REFERENCE.md).
+numbers (REFERENCE.md); ``starts`` the starts' held-out episode, step and simulator state
+(``qpos``, ``qvel``, float32 values exactly), so that ``--prior none --policy ... --merge``
+can add BC rows without ``--data`` (on a machine without the play dataset); a later run with
+``--data`` whose starts differ from the recorded ones is refused.
 
 Long runs: the MCTS methods run ``--batch`` problems per jitted call (a slice; the planner key
 of a slice is that of its first start, so a result depends on ``--batch``). The file is
@@ -126,7 +129,9 @@ DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder"
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/push_t_table.py",
                                 description=__doc__.split("\n\n")[0])  # fmt: skip
-    p.add_argument("--data", type=Path, required=True, help="push-T play dataset")
+    p.add_argument("--data", type=Path, default=None,
+                   help="push-T play dataset (the starts are drawn from it); a run of --policy "
+                   "rows only, with --merge, may leave it out if --out records its starts")
     p.add_argument("--world-model", type=Path, default=ROOT / "checkpoints/world_model_push_t")
     p.add_argument("--prior", type=Path, default=ROOT / "checkpoints/prior_push_t",
                    help="action prior (train/prior.py); 'none' runs no MCTS method")
@@ -206,6 +211,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.specs = specs
     if not args.methods and not specs:
         p.error("nothing to evaluate: give --prior with a reward checkpoint, or --policy")
+    if args.data is None and (args.methods or not args.merge):
+        p.error("--data is needed: " + ("the MCTS methods start from its frames" if args.methods
+                else "without --merge there is no --out whose recorded starts could be used"))
     for name in ("data", "world_model", "prior", "tracker", "progress", "progress_turns",
                  "progress_turns_any", "encoder"):  # fmt: skip
         path = getattr(args, name)
@@ -500,6 +508,50 @@ def plan_figure(path: Path, scene, ep, chunk: int, count: int) -> None:
     print(f"wrote {path}")
 
 
+def starts_record(starts: tasks.StartSet, resolution: int) -> dict:
+    """The start states as the output records them (``starts``): enough to run the BC rows
+    again without the dataset (float32 values, which JSON keeps exactly)."""
+    return dict(resolution=resolution, seed=int(starts.seed),
+                episode=[int(e) for e in starts.episode], step=[int(t) for t in starts.step],
+                qpos=np.asarray(starts.sim.qpos, np.float32).tolist(),
+                qvel=np.asarray(starts.sim.qvel, np.float32).tolist())  # fmt: skip
+
+
+def starts_from_record(rec: dict, out: Path) -> tuple[tasks.StartSet, int]:
+    """``(starts, resolution)`` from a :func:`starts_record` (no camera histories: enough for
+    the BC rows). Raises ValueError when the record is malformed."""
+    try:
+        episode = np.asarray(rec["episode"], np.int64)
+        step = np.asarray(rec["step"], np.int64)
+        qpos = np.asarray(rec["qpos"], np.float32)
+        qvel = np.asarray(rec["qvel"], np.float32)
+        res, seed = int(rec["resolution"]), int(rec["seed"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{out}: its 'starts' record is malformed ({e!r})") from e
+    n = len(episode)
+    shapes_ok = step.shape == (n,) and qpos.ndim == qvel.ndim == 2 and len(qpos) == len(qvel) == n
+    if not shapes_ok or not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+        raise ValueError(f"{out}: its 'starts' record is malformed (episode {episode.shape}, "
+                         f"step {step.shape}, qpos {qpos.shape}, qvel {qvel.shape}, or "
+                         f"non-finite states)")  # fmt: skip
+    sim = SimState(qpos=qpos, qvel=qvel)
+    empty = np.zeros((n, 0, res, res, 3), np.uint8)
+    return tasks.StartSet(sim=sim, frames=empty, actions=np.zeros((n, 0, 2), np.float32),
+                          episode=episode, step=step, seed=seed), res  # fmt: skip
+
+
+def check_recorded_starts(rec: dict, starts: tasks.StartSet, out: Path) -> None:
+    """Raise ValueError unless the starts drawn now are those ``out`` recorded (same episode,
+    step and simulator state): a dataset regenerated differently (another machine's physics)
+    would otherwise mix two start sets in one table."""
+    now = starts_record(starts, 0)
+    for key in ("episode", "step", "qpos", "qvel"):
+        if not np.array_equal(np.asarray(rec.get(key)), np.asarray(now[key])):
+            raise ValueError(f"--merge/--resume: the starts drawn from --data differ from those "
+                             f"recorded in {out} ({key}); use the dataset the table was made "
+                             f"with, or leave out --data for the BC rows")  # fmt: skip
+
+
 def read_old(args, num_starts: int) -> dict | None:
     """The existing ``--out`` document for ``--merge``/``--resume`` (None without either, or
     when there is none); it must hold the same starts."""
@@ -521,11 +573,30 @@ def read_old(args, num_starts: int) -> dict | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        ds = load_dataset(args.data, verify=False)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
-    res = int(ds["frames"].shape[1])
+    old = read_old(args, args.num_starts)
+    recorded = (old or {}).get("starts")
+    if args.data is None:  # BC rows only, on the starts recorded in --out
+        if recorded is None:
+            raise SystemExit(f"--data is needed: {args.out} records no starts (a table written "
+                             f"before they were recorded, or none); run once with --data")
+        cfg = old.get("config", {})
+        for key in ("held_out_fraction", "split_seed"):
+            if cfg.get(key) != getattr(args, key):
+                raise SystemExit(f"--{key.replace('_', '-')} {getattr(args, key)} differs from "
+                                 f"the {cfg.get(key)} of the starts recorded in {args.out}")
+        try:
+            starts, res = starts_from_record(recorded, args.out)
+        except ValueError as e:
+            raise SystemExit(str(e)) from e
+        if len(starts) != args.num_starts or starts.seed != args.start_seed:
+            raise SystemExit(f"{args.out} records {len(starts)} starts of seed {starts.seed}, "
+                             f"not {args.num_starts} of seed {args.start_seed}")
+    else:
+        try:
+            ds = load_dataset(args.data, verify=False)
+        except DatasetError as e:
+            raise SystemExit(f"--data: {e}") from e
+        res = int(ds["frames"].shape[1])
     scene = make_scene("push_t", resolution=res)
     rows, per_start, timing, figures = [], [], [], []
     history = 4
@@ -537,9 +608,14 @@ def main(argv: list[str] | None = None) -> int:
         except (CheckpointError, ConfigError, ValueError) as e:
             raise SystemExit(f"--world-model: {e}") from e
         history = wm.history
-    starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, history,
-                                   args.held_out_fraction, args.split_seed)  # fmt: skip
-    old = read_old(args, len(starts))
+    if args.data is not None:
+        starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, history,
+                                       args.held_out_fraction, args.split_seed)  # fmt: skip
+        if recorded is not None:
+            try:
+                check_recorded_starts(recorded, starts, args.out)
+            except ValueError as e:
+                raise SystemExit(str(e)) from e
     config = dict(
         num_starts=len(starts), start_seed=args.start_seed,
         held_out_fraction=args.held_out_fraction, split_seed=args.split_seed,
@@ -552,7 +628,8 @@ def main(argv: list[str] | None = None) -> int:
         """Everything so far (finished methods and the one in progress) to ``--out``."""
         all_rows = rows + new_rows
         extra = dict(per_start=per_start + new_per_start, timing=timing + new_timing,
-                     figures=figures + new_figures, config=config, reference=REFERENCE)  # fmt: skip
+                     figures=figures + new_figures, config=config, reference=REFERENCE,
+                     starts=starts_record(starts, res))  # fmt: skip
         if old is not None:
             all_rows, extra = merge_methods(old, all_rows, extra, ("per_start", "timing"),
                                             field="source")  # fmt: skip

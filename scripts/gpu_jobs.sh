@@ -47,7 +47,9 @@
 #   tablebc   7   the BC rows of the table: eval/push_t_table.py --merge with the runs of
 #                 the dp and act steps (those that exist; --policy diffusion_policy, act,
 #                 act_ensemble) on the table's starts, 5 runs each for as many steps as the
-#                 table's longest MCTS episode; the table (and .md) copied to OUT as for table
+#                 table's longest MCTS episode; the table (and .md) copied to OUT as for table.
+#                 Without data/push_t_play it starts from the starts the table records; the
+#                 committed table predates that record, so run step data first once
 #   tune      7   the table's protocol on another start set, for settings not tuned on the
 #                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
@@ -282,7 +284,10 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
                                                      --policy act_ensemble=runs/act_push_t)
              if [ ${#pols[@]} -eq 0 ]; then echo "tablebc: no runs/dp_push_t or runs/act_push_t"\
                "(run the dp or act step first)"; else
-               step tablebc 590 python3 eval/push_t_table.py --data data/push_t_play --prior none \
+               # without the play data, the starts the table records (a table written
+               # before it recorded them needs the data step first)
+               data=(); [ -f data/push_t_play/meta.json ] && data=(--data data/push_t_play)
+               step tablebc 590 python3 eval/push_t_table.py ${data[@]+"${data[@]}"} --prior none \
                  "${pols[@]}" --merge --figures 0 --out runs/table/push_t_table.json
                for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
                  [ -f "$f" ] && cp "$f" "$OUT/"; done

@@ -150,6 +150,47 @@ def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_pa
     assert args.methods == [] and args.specs == [("zero", None)]
 
 
+def test_recorded_starts_round_trip_and_guard_the_table(tmp_path):
+    """The table records its starts' simulator states exactly, so BC rows can run again
+    without the dataset; starts drawn differently later are refused, as are malformed records
+    and a --data-less run that has nothing recorded to start from."""
+    import json
+
+    from wpjax.sim import SimState
+
+    rng = np.random.default_rng(0)
+    qpos, qvel = rng.normal(size=(3, 5)).astype(np.float32), rng.normal(size=(3, 5))
+    starts = dataclasses.replace(_starts(3), sim=SimState(qpos=qpos, qvel=qvel.astype(np.float32)))
+    rec = json.loads(json.dumps(table.starts_record(starts, 64)))  # through JSON, as on disk
+    back, res = table.starts_from_record(rec, tmp_path)
+    assert res == 64 and back.seed == 7 and len(back) == 3
+    np.testing.assert_array_equal(back.sim.qpos, qpos)  # float32 exactly
+    np.testing.assert_array_equal(back.episode, starts.episode)
+    table.check_recorded_starts(rec, starts, tmp_path)  # the same starts: fine
+    moved = dataclasses.replace(starts, sim=SimState(qpos=qpos + 1e-6, qvel=starts.sim.qvel))
+    with pytest.raises(ValueError, match=r"differ from those recorded .*\(qpos\)"):
+        table.check_recorded_starts(rec, moved, tmp_path)
+    with pytest.raises(ValueError, match="malformed"):
+        table.starts_from_record({**rec, "qvel": rec["qvel"][:2]}, tmp_path)
+    with pytest.raises(ValueError, match="malformed"):
+        table.starts_from_record({k: v for k, v in rec.items() if k != "qpos"}, tmp_path)
+
+    with pytest.raises(SystemExit):  # the MCTS methods need the frames
+        table.parse_args(["--methods", "mcts_progress"])
+    with pytest.raises(SystemExit):  # no --merge: no recorded starts to use
+        table.parse_args(["--prior", "none", "--policy", "zero"])
+    out = tmp_path / "t.json"
+    out.write_text(json.dumps({"config": {"start_seed": 7, "num_starts": 100}, "rows": []}))
+    bc = ["--prior", "none", "--policy", "zero", "--merge", "--out", str(out)]
+    with pytest.raises(SystemExit, match="records no starts"):
+        table.main(bc)
+    out.write_text(json.dumps({"config": {"start_seed": 7, "num_starts": 3,
+                                          "held_out_fraction": 0.1, "split_seed": 0},
+                               "starts": rec, "rows": []}))  # fmt: skip
+    with pytest.raises(SystemExit, match="differs"):
+        table.main([*bc, "--num-starts", "3", "--split-seed", "1"])
+
+
 @pytest.mark.slow
 def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     """The whole script on the shipped checkpoints (``--tiny``: 2 starts, tiny budgets, CPU
@@ -189,3 +230,10 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert [x["steps"] for x in zero] == [t["steps_max"]]
     assert [r for r in both["rows"] if r["source"] == "mcts_progress"] == doc["rows"]  # kept
     assert {r["source"] for r in both["rows"]} == {"mcts_progress", "zero"}
+    # the BC rows again without the dataset: from the starts the table recorded
+    assert both["starts"]["episode"] == [r["episode"] for r in sorted(
+        (r for r in doc["per_start"] if r["protocol"] == "closed_loop"), key=lambda r: r["start"])]
+    no_data = [a for a in bc if a not in ("--data", str(data))]
+    assert table.main(no_data) == 0
+    again = json.loads(out.read_text())
+    assert again["rows"] == both["rows"] and again["starts"] == both["starts"]
