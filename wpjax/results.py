@@ -98,7 +98,11 @@ def write_results(path: str | os.PathLike, rows: list[dict[str, Any]],
         f.write("\n")
     if echo:
         print(format_table(rows))
-        print(f"wrote {path}")
+        try:  # the path as the user would type it from here, not the machine's absolute one
+            shown = path.resolve().relative_to(Path.cwd().resolve())
+        except ValueError:
+            shown = path
+        print(f"wrote {shown}")
     return path
 
 
