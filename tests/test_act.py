@@ -153,6 +153,50 @@ def test_temporal_ensembling_matches_an_explicit_buffer(model):
         ens.act_ensemble(params, random_state(0, n=3), jax.random.key(0))
 
 
+def test_pusher_observation_is_a_token_and_ensembling_uses_each_windows_own(model):
+    """``pusher_obs``: the pusher centres enter as a memory token; temporal ensembling decodes
+    every past window with that window's pusher (the explicit buffer of ACT's loop, on
+    PolicyObs observations); a world-model state without a pusher is refused."""
+    net = dataclasses.replace(CFG.net, pusher_obs=True)
+    cfg = dataclasses.replace(CFG, net=net, ensemble_decay=0.5)
+    act, params = actl.ACT.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
+    rng = np.random.default_rng(3)
+    params = jax.tree.map(lambda p: p + 0.05 * rng.standard_normal(p.shape, np.float32), params)
+    act_fn, ens_fn = jax.jit(act.act), jax.jit(act.act_ensemble)
+    state = random_state(0, n=1)
+    obs = ro.PolicyObs(frames=state.frames, actions=state.actions,
+                       pusher=jnp.asarray([[0.1, -0.05]]))  # fmt: skip
+    a = np.asarray(act_fn(params, obs, jax.random.key(0)))
+    moved = dataclasses.replace(obs, pusher=obs.pusher + 0.05)
+    assert not np.allclose(a, act_fn(params, moved, jax.random.key(0)))
+    with pytest.raises(ValueError, match="no pusher position"):
+        act.act(params, state, jax.random.key(0))
+    with pytest.raises(ValueError, match="needs 'pusher'"):
+        act.loss(params, {"frames": np.zeros((2, 1, H, H, 3), np.uint8),
+                          "actions": np.zeros((2, K, 2), np.float32)}, jax.random.key(0))
+    hist, m, steps = act.ensemble_history, cfg.ensemble_window, 6
+    frames = rng.integers(0, 256, (steps, H, H, 3), dtype=np.uint8)
+    pusher = rng.uniform(-0.2, 0.2, (steps, 2)).astype(np.float32)
+    first = ro.initial_observation(jnp.asarray(frames[0]), hist, 2, jnp.asarray(pusher[0]))
+    obs, chunks = first, []
+    for t in range(steps):
+        one = ro.PolicyObs(frames=jnp.asarray(frames[t : t + 1]), actions=jnp.zeros((1, 2)),
+                           pusher=jnp.asarray(pusher[t : t + 1]))  # fmt: skip
+        chunks.append(np.asarray(act_fn(params, one, jax.random.key(0))))
+        # (the ensemble averages unclipped chunks: compare where no chunk reaches the limit)
+        assert np.abs(chunks[-1]).max() < LIMIT
+        mine = [chunks[s][t - s] for s in range(max(0, t - m + 1), t + 1)]  # oldest first
+        w = np.exp(-0.5 * np.arange(len(mine)))
+        want = np.clip(np.sum(w[:, None] * np.array(mine), 0) / w.sum(), -LIMIT, LIMIT)
+        got = np.asarray(ens_fn(params, obs, jax.random.key(t)))[0]
+        np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"step {t}")
+        n = min(t + 1, steps - 1)
+        obs = ro.PolicyObs(frames=jnp.concatenate([obs.frames[1:], jnp.asarray(frames[n])[None]]),
+                           actions=jnp.concatenate([obs.actions[1:], jnp.asarray(got)[None]]),
+                           pusher=jnp.concatenate([obs.pusher[1:],
+                                                   jnp.asarray(pusher[n])[None]]))  # fmt: skip
+
+
 def test_a_few_train_steps_reduce_the_loss(prog):
     """Synthetic demos: the chunk repeats one velocity whose sign is drawn in the frame."""
     cfg = C.load_config(TINY)
@@ -235,6 +279,28 @@ def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
     train.keep_best=val_failure the best step is exported (bc_validation.py)."""
     check_closed_loop_validation(lambda out, *o: run(data, out, *o), script, actl.load, TINY, CFG,
                                  tmp_path / "run", tmp_path / "v")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_cli_trains_with_the_pusher_observation(data, tmp_path):
+    """``model.net.pusher_obs=true``: the pusher from the dataset's simulator states; a dataset
+    without them is refused by name."""
+    from wpjax.data import load_dataset
+
+    with pytest.raises(DatasetError, match="pusher_obs needs the simulator states"):
+        run(data, tmp_path / "x", "model.net.pusher_obs=true")
+    src, rng = load_dataset(data), np.random.default_rng(1)
+    eps = [{**src.episode(i), "qpos": rng.uniform(-0.2, 0.2, (int(n), 5)).astype(np.float32)}
+           for i, n in enumerate(src.episode_lengths)]  # fmt: skip
+    with_q = tmp_path / "demos_q"
+    write_dataset(with_q, eps, {"kind": "demos", "action_limit": LIMIT, "resolution": H,
+                                "scene": "push_t"})  # fmt: skip
+    out = tmp_path / "run"
+    assert run(str(with_q), out, "model.net.pusher_obs=true") == 0
+    policy = actl.load_policy(out)
+    obs = ro.PolicyObs(frames=random_state(0, n=1).frames, actions=jnp.zeros((1, 2)),
+                       pusher=jnp.zeros((1, 2)))  # fmt: skip
+    assert jax.eval_shape(policy.act, policy.params, obs, jax.random.key(0)).shape == (K, 2)
 
 
 def test_bad_inputs_are_clear_errors(model, data, tmp_path):

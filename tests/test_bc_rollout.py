@@ -27,12 +27,14 @@ SCENE = make_scene("push_t", resolution=H)
 
 
 def scripted_act(params, obs, key):
-    """x: a ramp continuing the last executed action; y: a function of the two newest frames."""
+    """x: a ramp continuing the last executed action; y: a function of the two newest frames
+    and (with ``p``) of the pusher position the observation carries."""
     del key
     i = jnp.arange(1, EXEC + 1, dtype=jnp.float32)
     ax = obs.actions[-1, 0] + params["d"] * i
     f = obs.frames.astype(jnp.float32).mean((1, 2, 3)) / 255.0  # [history]
-    ay = params["k"] * (f[-1] + 0.5 * f[-2]) * jnp.ones_like(i)
+    ay = (params["k"] * (f[-1] + 0.5 * f[-2]) + params.get("p", 0.0) * obs.pusher[-1, 0]
+          + params.get("p", 0.0) * 0.5 * obs.pusher[-2, 1]) * jnp.ones_like(i)
     return jnp.stack([ax, ay], -1)  # [EXEC, 2]
 
 
@@ -101,8 +103,9 @@ def test_closed_loop_validation_scores_known_outcomes():
 
 
 def test_the_runner_executes_chunks_and_feeds_back_observations():
-    """Re-query every EXEC steps on the newest two frames and the last executed action."""
-    params = {"d": jnp.float32(0.002), "k": jnp.float32(0.01)}
+    """Re-query every EXEC steps on the newest two frames, the pusher positions at them and
+    the last executed action."""
+    params = {"d": jnp.float32(0.002), "k": jnp.float32(0.01), "p": jnp.float32(0.05)}
     pol = ro.Policy("scripted", scripted_act, params, history=2, exec_steps=EXEC, resolution=H)
     starts = jax.tree.map(lambda x: jnp.concatenate([x, x]), known_starts())  # the rest batch
     keys = jax.random.split(jax.random.PRNGKey(0), 8)  # raw keys, as evaluate_policy's
@@ -120,7 +123,8 @@ def test_the_runner_executes_chunks_and_feeds_back_observations():
         means = np.asarray(render(poses, pusher)).astype(np.float32).mean((1, 2, 3)) / 255
         for q, t in enumerate(range(0, STEPS, EXEC)):
             prev = means[max(t - 1, 0)]  # at the start the first frame is repeated
-            want = 0.01 * (means[t] + 0.5 * prev)
+            want = (0.01 * (means[t] + 0.5 * prev) + 0.05 * pusher[t, 0]
+                    + 0.05 * 0.5 * pusher[max(t - 1, 0), 1])  # the pusher of those frames
             np.testing.assert_allclose(a[b, t : t + EXEC, 1], want, atol=2e-5, err_msg=f"q{q}")
         # the pusher moved as commanded (no contact: it is far from the T)
         assert float(np.linalg.norm(out.pusher[b, -1] - pusher[0])) > 1e-3

@@ -164,11 +164,53 @@ def test_padded_windows_clamp_at_both_ends():
                                                                                 0, 11))
         np.testing.assert_array_equal(out["actions"][0, :, 0], 10 + np.clip(t + np.arange(16),
                                                                             0, 11))
+    # with the pusher positions: those of the frames, clamped alike
+    pusher = np.stack([np.arange(22), 100 + np.arange(22)], -1).astype(np.float32)
+    for row in table:
+        out = dpl.sample_padded_windows(arrays, row[None], np.random.default_rng(0), 2, 2, 16,
+                                        pusher)  # fmt: skip
+        assert out["pusher"].shape == (2, 2, 2)
+        np.testing.assert_array_equal(out["pusher"][0, :, 0], out["frames"][0, :, 0, 0, 0])
     # all four sampled windows of a batch come from the table
     many = dpl.sample_padded_windows(arrays, table, np.random.default_rng(1), 64, 2, 16)
     assert many["actions"][:, :, 0].min() == 10 and many["actions"][:, :, 0].max() == 21
     with pytest.raises(ValueError, match="shorter than 8 steps"):
         dpl.padded_window_index(np.array([7]), np.array([0]), 2, 16, 8)
+
+
+def test_pusher_observation_conditions_the_policy_and_refuses_world_model_states():
+    """``pusher_obs``: the pusher centres at the observed frames enter the condition; the
+    runner's PolicyObs carries them, a world-model state does not (no prior then)."""
+    import dataclasses
+
+    from wpjax.baselines.rollout import PolicyObs
+
+    net = dataclasses.replace(CFG.net, pusher_obs=True)
+    dp, params = dpl.DiffusionPolicy.create(dataclasses.replace(CFG, net=net),
+                                            jax.random.key(0, impl="unsafe_rbg"))  # fmt: skip
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda p: p + 0.3 * rng.standard_normal(p.shape, np.float32), params)
+    state = random_state(0)
+    obs = PolicyObs(frames=state.frames, actions=state.actions,
+                    pusher=jnp.asarray([[0.1, -0.05], [0.12, -0.04]]))  # fmt: skip
+    predict = jax.jit(dp.predict, static_argnums=3)
+    a = predict(params, obs, jax.random.key(1), 3)
+    assert a.shape == (3, 16, 2)
+    for i in range(2):  # both positions are seen
+        moved = dataclasses.replace(obs, pusher=obs.pusher.at[i, 0].add(0.05))
+        assert not np.allclose(a, predict(params, moved, jax.random.key(1), 3))
+    with pytest.raises(ValueError, match="no pusher position"):
+        dp.sample(params, state, jax.random.key(0), 2)
+    batch = {"frames": np.zeros((2, 2, H, H, 3), np.uint8),
+             "actions": np.zeros((2, 16, 2), np.float32)}  # fmt: skip
+    with pytest.raises(ValueError, match="needs 'pusher'"):
+        dp.loss(params, batch, jax.random.key(0))
+    with pytest.raises(ValueError, match=r"batch\['pusher'\] must be \[2, 2, 2\]"):
+        dp.loss(params, {**batch, "pusher": np.zeros((2, 1, 2))}, jax.random.key(0))
+    loss = dp.loss(params, {**batch, "pusher": np.zeros((2, 2, 2))}, jax.random.key(0))
+    assert np.isfinite(float(loss))
+    with pytest.raises(ValueError, match="pusher_scale"):
+        dpl.DPNetConfig(pusher_scale=0.0)
 
 
 # ------------------------------------------------------------------ the training script
@@ -232,6 +274,35 @@ def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
     train.keep_best=val_failure the best step is exported (bc_validation.py)."""
     check_closed_loop_validation(lambda out, *o: run(data, out, *o), script, dpl.load, TINY, CFG,
                                  tmp_path / "run", tmp_path / "v")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_cli_trains_with_the_pusher_observation(data, tmp_path):
+    """``model.net.pusher_obs=true`` reads the pusher from the dataset's simulator states (its
+    scene's pusher coordinates of ``qpos``); a dataset without them is refused by name."""
+    from wpjax.baselines.rollout import PolicyObs
+    from wpjax.data import load_dataset
+
+    with pytest.raises(DatasetError, match="pusher_obs needs the simulator states"):
+        run(data, tmp_path / "x", "model.net.pusher_obs=true")
+    src = load_dataset(data)
+    rng = np.random.default_rng(1)
+    eps = []
+    for i in range(src.num_episodes):
+        ep = src.episode(i)
+        n = len(ep["actions"])
+        eps.append({**ep, "qpos": rng.uniform(-0.2, 0.2, (n, 5)).astype(np.float32)})
+    with_q = tmp_path / "demos_q"
+    write_dataset(with_q, eps, {"kind": "demos", "action_limit": LIMIT, "resolution": H,
+                                "scene": "push_t"})  # fmt: skip
+    np.testing.assert_array_equal(dpl.dataset_pusher(load_dataset(with_q)),
+                                  np.concatenate([e["qpos"][:, :2] for e in eps]))  # push-T's
+    out = tmp_path / "run"
+    assert run(str(with_q), out, "model.net.pusher_obs=true") == 0
+    policy = dpl.load_policy(out)
+    state = random_state(0)
+    obs = PolicyObs(frames=state.frames, actions=state.actions, pusher=jnp.zeros((2, 2)))
+    assert jax.eval_shape(policy.act, policy.params, obs, jax.random.key(0)).shape == (8, 2)
 
 
 def test_cli_rejects_data_that_does_not_fit(data, tmp_path):

@@ -43,11 +43,16 @@ if __package__ in (None, ""):  # run as a file: make the checkout's `train` pack
 
 import wpjax  # noqa: F401,I001  (sets XLA flags before JAX starts)
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 
-from train.diffusion_policy import check_dataset, exported_params, validation_note
+from train.diffusion_policy import (
+    check_dataset,
+    eval_observations,
+    exported_params,
+    training_pusher,
+    validation_note,
+)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
 from wpjax.runs import (
@@ -72,7 +77,6 @@ from wpjax.baselines.diffusion_policy import (
 from wpjax.baselines.rollout import with_validation
 from wpjax.checkpoint import portable_path
 from wpjax.data import Dataset, load_dataset
-from wpjax.world_model import WorldModelState
 
 
 def window_table(ds: Dataset, episodes: np.ndarray, cfg: ACTTrainConfig) -> np.ndarray:
@@ -83,11 +87,15 @@ def window_table(ds: Dataset, episodes: np.ndarray, cfg: ACTTrainConfig) -> np.n
 
 
 def sample_windows(ds: Any, table: np.ndarray, rng: np.random.Generator, batch: int,
-                   cfg: ACTTrainConfig) -> dict[str, np.ndarray]:  # fmt: skip
-    """``{"frames": uint8 [B, T_o, H, W, C], "actions": [B, k, A]}`` drawn from ``table``."""
+                   cfg: ACTTrainConfig, pusher: np.ndarray | None = None
+                   ) -> dict[str, np.ndarray]:  # fmt: skip
+    """``{"frames": uint8 [B, T_o, H, W, C], "actions": [B, k, A]}`` drawn from ``table`` (and
+    ``"pusher": [B, T_o, 2]`` from ``pusher``, the dataset's, when given)."""
     n = cfg.model.net
-    out = sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.obs_horizon - 1 + n.chunk)
-    return {"frames": out["frames"], "actions": out["actions"][:, n.obs_horizon - 1 :]}
+    out = sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.obs_horizon - 1 + n.chunk,
+                                pusher)  # fmt: skip
+    out["actions"] = out["actions"][:, n.obs_horizon - 1 :]
+    return out
 
 
 class Programs(NamedTuple):
@@ -118,16 +126,18 @@ def build(model: ACTConfig, optim: tl.OptimConfig, ema_decay: float, steps: int,
     return Programs(act, params, optimizer, mesh, train_step, eval_terms, chunk)
 
 
-def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: ACTTrainConfig):
+def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: ACTTrainConfig,
+                   pusher: np.ndarray | None = None):  # fmt: skip
     """``evaluate(params)``: held-out loss terms on fixed batches and noise, and the error of
     the executed part of the ``z = 0`` chunk of every window of the first batch."""
     rng = np.random.default_rng([cfg.train.seed, 1])
     batch = cfg.train.batch_size // jax.process_count()
-    raw = [sample_windows(ds, table, rng, batch, cfg) for _ in range(cfg.train.eval_batches)]
+    raw = [sample_windows(ds, table, rng, batch, cfg, pusher)
+           for _ in range(cfg.train.eval_batches)]  # fmt: skip
     batches = [tl.shard_batch(b, prog.mesh) for b in raw]
     keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
-    frames, e, a_dim = raw[0]["frames"], cfg.model.exec_horizon, cfg.model.net.action_dim
-    obs = WorldModelState(frames=jnp.asarray(frames), actions=jnp.zeros((*frames.shape[:2], a_dim)))
+    frames, e = raw[0]["frames"], cfg.model.exec_horizon
+    obs = eval_observations(raw[0], cfg.model.net.action_dim)
     want = raw[0]["actions"][:, :e]  # [B, T_a, A]
     act_keys = jax.random.split(jax.random.key(cfg.train.seed + 2), len(frames))  # z = 0: unused
 
@@ -162,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
     train_table = window_table(ds, train_eps, cfg)
+    pusher = training_pusher(ds, cfg.model.net.pusher_obs)
     c = cfg.train
     check_batch_size(c.batch_size)
     prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps(cfg), c.seed,
@@ -171,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
 
     evaluate = None
     if held_out_eps.size:
-        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg), cfg)
+        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg), cfg, pusher)
     evaluate = with_validation(evaluate, as_policy(prog.model, None, cfg.data.resolution),
                                cfg.val)  # fmt: skip
     info = {"act": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
@@ -184,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
           f"device(s)", flush=True)  # fmt: skip
 
     def next_batch(rng):
-        return tl.shard_batch(sample_windows(ds, train_table, rng, local_batch, cfg), prog.mesh)
+        batch = sample_windows(ds, train_table, rng, local_batch, cfg, pusher)
+        return tl.shard_batch(batch, prog.mesh)
 
     state, reason = tl.fit(
         c, state, prog.train_step, next_batch, checkpointer, log,

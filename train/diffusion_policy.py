@@ -64,11 +64,12 @@ from wpjax.baselines.diffusion_policy import (
     DPConfig,
     DPTrainConfig,
     as_policy,
+    dataset_pusher,
     ema_tracker,
     padded_window_index,
     sample_padded_windows,
 )
-from wpjax.baselines.rollout import with_validation
+from wpjax.baselines.rollout import PolicyObs, with_validation
 from wpjax.checkpoint import portable_path
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.world_model import WorldModelState
@@ -79,6 +80,27 @@ def check_dataset(ds: Dataset, cfg: DPTrainConfig) -> None:
     net = cfg.model.net
     check_action_dataset(ds, cfg.data.resolution, net.frame_channels, net.action_dim,
                          cfg.model.action_limit)
+
+
+def training_pusher(ds: Dataset, pusher_obs: bool) -> np.ndarray | None:
+    """The pusher centre at every dataset step for a policy with ``pusher_obs`` (None
+    without); a DatasetError when the dataset lacks the simulator states."""
+    if not pusher_obs:
+        return None
+    try:
+        return dataset_pusher(ds)
+    except ValueError as e:
+        raise DatasetError(str(e)) from e
+
+
+def eval_observations(raw: dict, action_dim: int) -> WorldModelState:
+    """The observations of a sampled batch ``raw`` for the held-out action error: its frames
+    with zero past actions, and its ``pusher`` (a PolicyObs) when the batch has one."""
+    frames = jnp.asarray(raw["frames"])
+    actions = jnp.zeros((*frames.shape[:2], action_dim))
+    if "pusher" not in raw:
+        return WorldModelState(frames=frames, actions=actions)
+    return PolicyObs(frames=frames, actions=actions, pusher=jnp.asarray(raw["pusher"]))
 
 
 def window_table(ds: Dataset, episodes: np.ndarray, cfg: DPTrainConfig, what: str) -> np.ndarray:
@@ -132,19 +154,19 @@ def validation_note(log: tl.MetricsLog) -> str:
             f"(val_failure {v['val_failure']:.3f})" if v else "")  # fmt: skip
 
 
-def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: DPTrainConfig):
+def make_evaluator(prog: Programs, ds: Dataset, table: np.ndarray, cfg: DPTrainConfig,
+                   pusher: np.ndarray | None = None):  # fmt: skip
     """``evaluate(params)``: held-out loss on fixed batches and noise, and the error of one
     sampled executed chunk per window of the first batch against the recorded one."""
     rng = np.random.default_rng([cfg.train.seed, 1])
     n = cfg.model.net
     batch = cfg.train.batch_size // jax.process_count()
-    raw = [sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.pred_horizon)
+    raw = [sample_padded_windows(ds, table, rng, batch, n.obs_horizon, n.pred_horizon, pusher)
            for _ in range(cfg.train.eval_batches)]  # fmt: skip
     batches = [tl.shard_batch(b, prog.mesh) for b in raw]
     keys = [jax.random.key(cfg.train.seed + 1 + i) for i in range(len(batches))]
     frames, actions = raw[0]["frames"], raw[0]["actions"]  # [B, T_o, ...], [B, T_p, A]
-    states = WorldModelState(frames=jnp.asarray(frames),
-                             actions=jnp.zeros((*frames.shape[:2], n.action_dim)))  # fmt: skip
+    states = eval_observations(raw[0], n.action_dim)
     s = n.obs_horizon - 1
     want = actions[:, s : s + n.action_horizon]  # [B, T_a, A]
     sample_keys = jax.random.split(jax.random.key(cfg.train.seed + 2), len(frames))
@@ -180,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
     train_table = window_table(ds, train_eps, cfg, "training")
     c, n = cfg.train, cfg.model.net
+    pusher = training_pusher(ds, n.pusher_obs)
     check_batch_size(c.batch_size)
     prog = build(cfg.model, cfg.optim, cfg.ema_decay, schedule_steps(cfg), c.seed,
                  tuple(jax.local_devices()))  # fmt: skip
@@ -188,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
 
     evaluate = None
     if held_out_eps.size:
-        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg, "held-out"), cfg)
+        evaluate = make_evaluator(prog, ds, window_table(ds, held_out_eps, cfg, "held-out"), cfg,
+                                  pusher)  # fmt: skip
     evaluate = with_validation(evaluate, as_policy(prog.dp, None, cfg.data.resolution), cfg.val)
     info = {"diffusion_policy": config_lib.to_dict(cfg.model), "resolution": cfg.data.resolution,
             "ema": cfg.ema_decay > 0, "run": portable_path(out)}  # fmt: skip
@@ -199,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def next_batch(rng):
         batch = sample_padded_windows(ds, train_table, rng, local_batch, n.obs_horizon,
-                                      n.pred_horizon)  # fmt: skip
+                                      n.pred_horizon, pusher)  # fmt: skip
         return tl.shard_batch(batch, prog.mesh)
 
     state, reason = tl.fit(

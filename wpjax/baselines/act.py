@@ -1,13 +1,15 @@
 """ACT (Action Chunking with Transformers): a CVAE transformer behaviour-cloning baseline.
 
-Zhao et al.'s ACT on image-only push-T (policies see frames, no proprioception):
+Zhao et al.'s ACT on push-T (policies see frames; with ``pusher_obs`` also the pusher):
 
 - **Chunks**: a query predicts ``k = chunk`` actions from the newest frame on. ACT's 100 would
   be 18 s of a 54-s push-T episode at dt 0.18 s; push-T uses 16 (2.9 s, Diffusion Policy's
   prediction horizon), executing ``exec_horizon`` = 8 a query, or temporal ensembling.
 - **Observation**: the newest ``obs_horizon`` frames (push-T 1, ACT's single image; with a
-  velocity-controlled pusher and a quasi-static T one frame shows the state). No past actions
-  (ACT's joint positions have no counterpart here; the pusher is in the image).
+  velocity-controlled pusher and a quasi-static T one frame shows the state). No past actions.
+  With ``pusher_obs`` the pusher centres at those frames (in units of ``pusher_scale``) enter
+  as one more memory token, as ACT's joint positions do; off by default (the pusher is in the
+  image), and a policy with it cannot serve as a prior on world-model states.
 - **Backbone**: Diffusion Policy's ResNet-18-layout trunk with group norm, from scratch
   (:class:`~wpjax.baselines.diffusion_policy.ImageEncoder` without its keypoint head); each
   cell of its last map (4×4 at 64 px) is a token, projected to ``width``, with fixed 2-D sine
@@ -66,6 +68,9 @@ from wpjax.baselines.diffusion_policy import (
     DPDataConfig,
     DPNetConfig,
     ImageEncoder,
+    batch_pusher,
+    obs_pusher,
+    scaled_pusher,
 )
 from wpjax.checkpoint import PARAMS_DIR, load_params, portable_path, read_params_config
 from wpjax.nn import StaticModel, random_shift
@@ -97,6 +102,9 @@ class ACTNetConfig:
         decoder_layers: decoder layers (cross-attention + self-attention + MLP).
         cvae_layers: layers of the CVAE encoder over the action chunk.
         latent_dim: size of the latent z.
+        pusher_obs: a memory token of the pusher centres at the observed frames
+            (proprioception).
+        pusher_scale: metres per unit of that input (about the board's half-width).
         dtype: compute dtype, ``"float32"`` or ``"bfloat16"`` (parameters stay float32).
     """
 
@@ -114,13 +122,17 @@ class ACTNetConfig:
     decoder_layers: int = 1
     cvae_layers: int = 4
     latent_dim: int = 32
+    pusher_obs: bool = False
+    pusher_scale: float = 0.25
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "encoder_widths", tuple(self.encoder_widths))
+        if not self.pusher_scale > 0:
+            raise ValueError(f"ACTNetConfig.pusher_scale must be > 0, got {self.pusher_scale}")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, int) and v < 1:
+            if isinstance(v, int) and not isinstance(v, bool) and v < 1:
                 raise ValueError(f"ACTNetConfig.{f.name} must be >= 1, got {v}")
         if not self.encoder_widths or min(self.encoder_widths) < 1:
             raise ValueError(f"ACTNetConfig.encoder_widths must be non-empty positive: "
@@ -253,6 +265,8 @@ class ACTNet(nnx.Module):
         self.proj = nnx.Linear(c.encoder_widths[-1], d, **kw)
         self.frame_embed = nnx.Param(_EMBED(rngs.params(), (c.obs_horizon, d)))
         self.latent_in = nnx.Linear(c.latent_dim, d, **kw)
+        self.pusher_in = (nnx.data(nnx.Linear(2 * c.obs_horizon, d, **kw)) if c.pusher_obs
+                          else None)  # fmt: skip
         self.encoder = Transformer(d, c.encoder_layers, c.heads, c.mlp_ratio, dtype=dt, rngs=rngs)
         self.queries = nnx.Param(_TOKEN(rngs.params(), (c.chunk, d)))
         self.decoder = nnx.List([_DecoderLayer(c, **kw) for _ in range(c.decoder_layers)])
@@ -272,12 +286,19 @@ class ACTNet(nnx.Module):
         pos = sine_positions(h, w, self.config.width).astype(x.dtype)
         return self.proj(x).reshape(b, h * w, -1) + pos
 
-    def decode(self, tokens: jax.Array, z: jax.Array) -> jax.Array:
+    def decode(self, tokens: jax.Array, z: jax.Array, pusher: jax.Array | None = None
+               ) -> jax.Array:  # fmt: skip
         """Chunks ``[B, k, A]`` (units of the limit, float32) from the frames' tokens ``[B, T_o,
-        n, D]`` and latents ``z`` ``[B, L]``."""
+        n, D]``, latents ``z`` ``[B, L]`` and, with ``pusher_obs``, the pusher centres ``[B,
+        T_o, 2]`` (m) at the frames."""
         b, t, n, d = tokens.shape
+        c = self.config
         mem = (tokens + self.frame_embed[None, :, None].astype(tokens.dtype)).reshape(b, t * n, d)
-        mem = self.encoder(jnp.concatenate([self.latent_in(z)[:, None], mem], axis=1))
+        first = [self.latent_in(z)[:, None]]
+        if c.pusher_obs:
+            p = scaled_pusher(pusher, b, t, c.pusher_scale).astype(mem.dtype)
+            first.append(self.pusher_in(p)[:, None])
+        mem = self.encoder(jnp.concatenate([*first, mem], axis=1))
         q = jnp.broadcast_to(self.queries[None].astype(mem.dtype), (b, *self.queries.shape))
         for layer in self.decoder:
             q = layer(q, mem)
@@ -324,15 +345,24 @@ class ACT(StaticModel):
             raise ValueError(f"{what} must be uint8 [>= {need}, H, W, {c.frame_channels}] (vmap "
                              f"for batches), got {frames.dtype} {frames.shape}")  # fmt: skip
 
-    def chunks(self, params: nnx.State, frames: jax.Array, z: jax.Array) -> jax.Array:
+    def _obs_pusher(self, obs: WorldModelState) -> jax.Array | None:
+        """``obs.pusher`` with ``pusher_obs`` (None without; :func:`obs_pusher`)."""
+        return obs_pusher(obs, "ACT") if self.config.net.pusher_obs else None
+
+    def chunks(self, params: nnx.State, frames: jax.Array, z: jax.Array,
+               pusher: jax.Array | None = None) -> jax.Array:  # fmt: skip
         """Chunks ``[num, k, A]`` (m/s, within the limit) of the newest ``obs_horizon`` of
-        ``frames`` (uint8 ``[>= T_o, H, W, C]``), one per latent of ``z`` ``[num, L]``."""
+        ``frames`` (uint8 ``[>= T_o, H, W, C]``) and, with ``pusher_obs``, of ``pusher``
+        (``[>= T_o, 2]``, the same frames'), one per latent of ``z`` ``[num, L]``."""
         c = self.config
-        self._check_frames(frames, c.net.obs_horizon, "frames")
+        t_o = c.net.obs_horizon
+        self._check_frames(frames, t_o, "frames")
         net = self.network(params)
-        tokens = net.frame_tokens(frames_to_float(frames[-c.net.obs_horizon :]))  # once
+        tokens = net.frame_tokens(frames_to_float(frames[-t_o:]))  # once
         tokens = jnp.broadcast_to(tokens[None], (z.shape[0], *tokens.shape))
-        out = net.decode(tokens, z)
+        if pusher is not None:
+            pusher = jnp.broadcast_to(pusher[-t_o:][None], (z.shape[0], t_o, 2))
+        out = net.decode(tokens, z, pusher)
         return jnp.clip(out * c.action_limit, -c.action_limit, c.action_limit)
 
     def sample(self, params: nnx.State, state: WorldModelState, key: jax.Array, num: int, *,
@@ -348,13 +378,15 @@ class ACT(StaticModel):
             temperature: scale of the latents; 0 gives ``num`` copies of the ``z = 0`` chunk.
         """
         self._check_frames(state.frames, self.config.net.obs_horizon, "state.frames")
+        pusher = self._obs_pusher(state)
         z = temperature * jax.random.normal(key, (num, self.config.net.latent_dim))
-        return self.chunks(params, state.frames, z)
+        return self.chunks(params, state.frames, z, pusher)
 
     def act(self, params: nnx.State, obs: WorldModelState, key: jax.Array) -> jax.Array:
         """Chunked execution (:mod:`wpjax.baselines.rollout`): the ``z = 0`` chunk ``[k, A]``."""
         del key
-        return self.chunks(params, obs.frames, jnp.zeros((1, self.config.net.latent_dim)))[0]
+        z = jnp.zeros((1, self.config.net.latent_dim))
+        return self.chunks(params, obs.frames, z, self._obs_pusher(obs))[0]
 
     def act_ensemble(self, params: nnx.State, obs: WorldModelState, key: jax.Array) -> jax.Array:
         """Temporal ensembling (module docstring): the action for now, ``[1, A]``, from an
@@ -368,7 +400,10 @@ class ACT(StaticModel):
         tokens = net.frame_tokens(frames_to_float(frames))  # [hist, n, D], each frame once
         ages = jnp.arange(m)
         windows = tokens[(hist - t_o - ages)[:, None] + jnp.arange(t_o)]  # [m, T_o, n, D]
-        own = net.decode(windows, jnp.zeros((m, c.net.latent_dim)))[ages, ages]  # [m, A]
+        index = (hist - t_o - ages)[:, None] + jnp.arange(t_o)  # [m, T_o]
+        pusher = self._obs_pusher(obs)
+        pusher = None if pusher is None else pusher[-hist:][index]  # [m, T_o, 2]
+        own = net.decode(windows, jnp.zeros((m, c.net.latent_dim)), pusher)[ages, ages]  # [m, A]
         # slot i (< hist - 1) is padding if frame i == frame i + 1 and action i + 1 == 0
         same = jnp.all(frames[:-1] == frames[1:], axis=(1, 2, 3))
         pad = (same & jnp.all(actions[1:] == 0, axis=-1))[::-1][: m - 1]  # ages 1 … m - 1
@@ -378,22 +413,25 @@ class ACT(StaticModel):
         return jnp.clip(a, -c.action_limit, c.action_limit)[None]
 
     def example_terms(self, params: nnx.State, frames: jax.Array, actions: jax.Array,
-                      key: jax.Array) -> tuple[jax.Array, jax.Array]:  # fmt: skip
+                      key: jax.Array, pusher: jax.Array | None = None
+                      ) -> tuple[jax.Array, jax.Array]:  # fmt: skip
         """``(L1, KL)`` of one window: frames uint8 ``[T_o, H, W, C]``, the chunk ``[k, A]``
-        (m/s) from the newest frame on; z drawn from the posterior."""
+        (m/s) from the newest frame on (and with ``pusher_obs`` the pusher centres ``[T_o,
+        2]``); z drawn from the posterior."""
         net, c = self.network(params), self.config
         k_shift, k_z = jax.random.split(key)
         x = random_shift(k_shift, frames_to_float(frames), c.shift_pixels)
         a = jnp.asarray(actions, jnp.float32)[None] / c.action_limit  # [1, k, A]
         mu, logvar = net.posterior(a)
         z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)
-        pred = net.decode(net.frame_tokens(x)[None], z)
+        pred = net.decode(net.frame_tokens(x)[None], z, None if pusher is None else pusher[None])
         return jnp.mean(jnp.abs(pred - a)), kl_divergence(mu, logvar)[0]
 
     def loss_terms(self, params: nnx.State, batch: Mapping[str, jax.Array],
                    key: jax.Array) -> dict[str, jax.Array]:  # fmt: skip
         """``{"loss", "l1", "kl"}``, batch means, of ``{"frames": uint8 [B, T_o, H, W, C],
-        "actions": [B, k, A]}``; ``loss = l1 + kl_weight · kl``."""
+        "actions": [B, k, A]}`` (and ``"pusher": [B, T_o, 2]`` with ``pusher_obs``); ``loss =
+        l1 + kl_weight · kl``."""
         frames = jnp.asarray(batch["frames"])
         actions = jnp.asarray(batch["actions"], jnp.float32)
         c = self.config.net
@@ -405,8 +443,9 @@ class ACT(StaticModel):
             raise ValueError(f"batch['actions'] must be [{frames.shape[0]}, {c.chunk}, "
                              f"{c.action_dim}], got {actions.shape}")  # fmt: skip
         keys = jax.random.split(key, frames.shape[0])
-        l1, kl = jax.vmap(self.example_terms, in_axes=(None, 0, 0, 0))(params, frames, actions,
-                                                                        keys)  # fmt: skip
+        pusher = batch_pusher(batch, frames.shape[0], c.obs_horizon) if c.pusher_obs else None
+        l1, kl = jax.vmap(self.example_terms, in_axes=(None, 0, 0, 0, 0))(
+            params, frames, actions, keys, pusher)
         l1, kl = jnp.mean(l1), jnp.mean(kl)
         return {"loss": l1 + self.config.kl_weight * kl, "l1": l1, "kl": kl}
 

@@ -12,7 +12,9 @@ Chi et al.'s CNN Diffusion Policy, with :mod:`wpjax.diffusion` in place of DDPM:
   stage is 4×4; ResNet's 7×7 stem and pool would leave 2×2), and spatial-softmax keypoints
   (32) instead of global average pooling, as Diffusion Policy / robomimic do. Training
   augments by a random shift of up to ``shift_pixels`` (4 px of 64, the same for both frames)
-  in place of 84-of-96 random crops. Policies see images only (no proprioception).
+  in place of 84-of-96 random crops. With ``pusher_obs`` the observation vector also holds
+  the pusher centre at the ``T_o`` frames (Diffusion Policy's push-T ``agent_pos``; in units
+  of ``pusher_scale``); off by default, so the policy sees images only.
 - **Denoiser** (:class:`DPNet`): a 1-D temporal U-Net over the ``T_p × A`` action sequence
   (levels of stride-2 down-sampling, two res blocks per level, skip concatenation on the way
   up, kernel 5), each res block conditioned by FiLM — adaptive group norm
@@ -89,6 +91,10 @@ class DPNetConfig:
         unet_widths: channels of the temporal U-Net levels.
         kernel: temporal kernel size.
         cond_dim: width of the condition vector (even).
+        pusher_obs: also condition on the pusher centre ``[T_o, 2]`` at the observed frames
+            (proprioception; the policy then needs a :class:`~wpjax.baselines.rollout.PolicyObs`
+            and cannot serve as a prior on world-model states).
+        pusher_scale: metres per unit of the pusher input (about the board's half-width).
         fourier_seed: seed of the fixed Fourier-feature frequencies.
         dtype: compute dtype, ``"float32"`` or ``"bfloat16"`` (parameters stay float32).
     """
@@ -106,12 +112,16 @@ class DPNetConfig:
     unet_widths: tuple[int, ...] = (128, 256, 512)
     kernel: int = 5
     cond_dim: int = 256
+    pusher_obs: bool = False
+    pusher_scale: float = 0.25
     fourier_seed: int = 0
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
         for name in ("encoder_widths", "unet_widths"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        if not self.pusher_scale > 0:
+            raise ValueError(f"DPNetConfig.pusher_scale must be > 0, got {self.pusher_scale}")
         for name in ("frame_channels", "action_dim", "obs_horizon", "pred_horizon",
                      "action_horizon", "encoder_blocks", "stem_stride", "keypoints",
                      "feature_dim", "kernel", "cond_dim"):  # fmt: skip
@@ -268,6 +278,15 @@ class ImageEncoder(nnx.Module):
         return self.out(kp.reshape(b, -1).astype(self.dtype))
 
 
+def scaled_pusher(pusher: jax.Array | None, b: int, t: int, scale: float) -> jax.Array:
+    """The network input of ``pusher_obs``: pusher centres ``[b, t, 2]`` (m) over ``scale``,
+    flattened to float32 ``[b, 2t]``; a ValueError when they are missing or mis-shaped."""
+    if pusher is None or pusher.shape != (b, t, 2):
+        got = None if pusher is None else pusher.shape
+        raise ValueError(f"pusher_obs: the pusher centres must be [{b}, {t}, 2], got {got}")
+    return (jnp.asarray(pusher, jnp.float32) / scale).reshape(b, 2 * t)
+
+
 class _TemporalResBlock(nnx.Module):
     """1-D res block with FiLM: ``AdaGN → SiLU → conv → AdaGN → SiLU → conv (zero-init)`` plus
     the input (through a 1-wide conv when the width changes), on ``[B, T, C]``."""
@@ -295,7 +314,8 @@ class DPNet(nnx.Module):
         dt = jnp.dtype(c.dtype)
         kw = {"dtype": dt, "rngs": rngs}
         self.encoder = ImageEncoder(c, rngs=rngs)
-        self.obs_out = nnx.Linear(c.obs_horizon * c.feature_dim, c.cond_dim, **kw)
+        obs_dim = c.obs_horizon * (c.feature_dim + (2 if c.pusher_obs else 0))
+        self.obs_out = nnx.Linear(obs_dim, c.cond_dim, **kw)
         self.noise_embed = FourierFeatures(c.cond_dim, seed=c.fourier_seed)
         self.cond_mlp1 = nnx.Linear(c.cond_dim, c.cond_dim, **kw)
         self.cond_mlp2 = nnx.Linear(c.cond_dim, c.cond_dim, **kw)
@@ -319,14 +339,18 @@ class DPNet(nnx.Module):
         self.norm_out = GroupNorm(ws[0], **kw)
         self.conv_out = nnx.Conv(ws[0], c.action_dim, (1,), kernel_init=_ZERO, **kw)
 
-    def encode(self, frames: jax.Array) -> jax.Array:
-        """Observation vector ``[B, D]`` of frames in [−1, 1] ``[B, T_o, H, W, C]``."""
+    def encode(self, frames: jax.Array, pusher: jax.Array | None = None) -> jax.Array:
+        """Observation vector ``[B, D]`` of frames in [−1, 1] ``[B, T_o, H, W, C]`` (and, with
+        ``pusher_obs``, the pusher centres ``[B, T_o, 2]`` in metres)."""
         c = self.config
         b, n, h, w, ch = frames.shape
         if (n, ch) != (c.obs_horizon, c.frame_channels):
             raise ValueError(f"frames must be [B, {c.obs_horizon}, H, W, {c.frame_channels}], "
                              f"got {frames.shape}")  # fmt: skip
         feats = self.encoder(frames.reshape(b * n, h, w, ch)).reshape(b, n * c.feature_dim)
+        if c.pusher_obs:
+            p = scaled_pusher(pusher, b, n, c.pusher_scale).astype(feats.dtype)
+            feats = jnp.concatenate([feats, p], axis=-1)
         return self.obs_out(feats)
 
     def __call__(self, x: jax.Array, c_noise: jax.Array, obs: jax.Array) -> jax.Array:
@@ -359,6 +383,31 @@ class DPNet(nnx.Module):
 
 
 # --------------------------------------------------------------------------- the policy
+
+
+def obs_pusher(state: WorldModelState, who: str) -> jax.Array:
+    """``state.pusher`` (a :class:`~wpjax.baselines.rollout.PolicyObs`'s) for a policy ``who``
+    with ``pusher_obs``; a ValueError saying why when the state has none (a world-model state:
+    such a policy cannot serve as a prior)."""
+    pusher = getattr(state, "pusher", None)
+    if pusher is None:
+        raise ValueError(f"this {who} observes the pusher (pusher_obs) but the state has no "
+                         f"pusher position: it needs the runner's PolicyObs "
+                         f"(wpjax.baselines.rollout) and cannot sample from world-model states "
+                         f"as a prior")  # fmt: skip
+    return pusher
+
+
+def batch_pusher(batch: Mapping[str, jax.Array], b: int, obs_horizon: int) -> jax.Array:
+    """``batch["pusher"]`` as float32 ``[b, T_o, 2]`` for a policy with ``pusher_obs``; a
+    ValueError naming the key or the shape otherwise."""
+    if "pusher" not in batch:
+        raise ValueError("pusher_obs: the batch needs 'pusher' [B, T_o, 2] (pusher centres at "
+                         "the frames)")  # fmt: skip
+    pusher = jnp.asarray(batch["pusher"], jnp.float32)
+    if pusher.shape != (b, obs_horizon, 2):
+        raise ValueError(f"batch['pusher'] must be [{b}, {obs_horizon}, 2], got {pusher.shape}")
+    return pusher
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -400,6 +449,12 @@ class DiffusionPolicy(StaticModel):
                 f"(vmap for batches), got {f.dtype} {f.shape}"
             )
 
+    def _state_pusher(self, state: WorldModelState) -> jax.Array | None:
+        """The last ``T_o`` pusher centres of ``state`` with ``pusher_obs`` (None without)."""
+        c = self.config.net
+        pusher = obs_pusher(state, "Diffusion Policy") if c.pusher_obs else None
+        return None if pusher is None else pusher[-c.obs_horizon :]
+
     def predict(self, params: nnx.State, state: WorldModelState, key: jax.Array,
                 num: int) -> jax.Array:  # fmt: skip
         """``num`` whole predicted sequences ``[num, T_p, A]`` (m/s, within the limit); entry
@@ -407,7 +462,8 @@ class DiffusionPolicy(StaticModel):
         self._check_state(state)
         net, c = self.network(params), self.config
         frames = frames_to_float(state.frames[-c.net.obs_horizon :])
-        obs = net.encode(frames[None])  # [1, D], once for all samples
+        pusher = self._state_pusher(state)
+        obs = net.encode(frames[None], None if pusher is None else pusher[None])  # [1, D], once
 
         def net_fn(x_in, c_noise, obs):  # x_in [num, T_p, A], one σ for all
             return net(x_in, c_noise[None], obs)
@@ -435,13 +491,14 @@ class DiffusionPolicy(StaticModel):
         return self.sample(params, obs, key, 1)[0]
 
     def example_loss(self, params: nnx.State, frames: jax.Array, actions: jax.Array,
-                     key: jax.Array) -> jax.Array:  # fmt: skip
+                     key: jax.Array, pusher: jax.Array | None = None) -> jax.Array:  # fmt: skip
         """EDM loss of one window: frames uint8 ``[T_o, H, W, C]``, actions ``[T_p, A]`` (the
-        sequence starting at the first frame's step)."""
+        sequence starting at the first frame's step) and, with ``pusher_obs``, the pusher
+        centres ``[T_o, 2]`` at the frames."""
         net, c = self.network(params), self.config
         k_shift, k_loss = jax.random.split(key)
         x = random_shift(k_shift, frames_to_float(frames), c.shift_pixels)
-        obs = net.encode(x[None])
+        obs = net.encode(x[None], None if pusher is None else pusher[None])
         x0 = jnp.asarray(actions, jnp.float32) / c.action_limit  # [T_p, A]
 
         def net_fn(x_in, c_noise, obs):
@@ -450,7 +507,8 @@ class DiffusionPolicy(StaticModel):
         return diffusion.loss(net_fn, k_loss, x0, obs, c.edm)
 
     def loss(self, params: nnx.State, batch: Mapping[str, jax.Array], key: jax.Array) -> jax.Array:
-        """Mean EDM loss of ``{"frames": uint8 [B, T_o, H, W, C], "actions": [B, T_p, A]}``."""
+        """Mean EDM loss of ``{"frames": uint8 [B, T_o, H, W, C], "actions": [B, T_p, A]}``
+        (and ``"pusher": [B, T_o, 2]`` with ``pusher_obs``)."""
         frames = jnp.asarray(batch["frames"])
         actions = jnp.asarray(batch["actions"], jnp.float32)
         c = self.config.net
@@ -462,8 +520,9 @@ class DiffusionPolicy(StaticModel):
             raise ValueError(f"batch['actions'] must be [{frames.shape[0]}, {c.pred_horizon}, "
                              f"{c.action_dim}], got {actions.shape}")  # fmt: skip
         keys = jax.random.split(key, frames.shape[0])
-        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, actions,
-                                                                       keys)  # fmt: skip
+        pusher = batch_pusher(batch, frames.shape[0], c.obs_horizon) if c.pusher_obs else None
+        losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0, 0))(
+            params, frames, actions, keys, pusher)
         return jnp.mean(losses)
 
 
@@ -529,10 +588,12 @@ def padded_window_index(lengths: np.ndarray, episodes: np.ndarray, obs_horizon: 
 
 def sample_padded_windows(
     ds: Any, table: np.ndarray, rng: np.random.Generator, batch: int, obs_horizon: int,
-    pred_horizon: int,
+    pred_horizon: int, pusher: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Gather ``batch`` windows drawn uniformly from ``table`` (:func:`padded_window_index`):
-    ``{"frames": uint8 [B, T_o, H, W, C], "actions": float32 [B, T_p, A]}``."""
+    ``{"frames": uint8 [B, T_o, H, W, C], "actions": float32 [B, T_p, A]}``, and with
+    ``pusher`` (``[N, 2]`` per dataset step, :func:`dataset_pusher`) ``"pusher": float32
+    [B, T_o, 2]`` at the frames (clamped alike)."""
     rows = table[rng.integers(0, len(table), size=batch)]  # [B, 3]
     first, length, t = rows[:, :1], rows[:, 1:2], rows[:, 2:]
 
@@ -541,8 +602,31 @@ def sample_padded_windows(
         unique, inverse = np.unique(index, return_inverse=True)
         return np.take(ds[name], unique, axis=0)[inverse.reshape(index.shape)]
 
-    return {"frames": gather("frames", obs_horizon),
-            "actions": gather("actions", pred_horizon).astype(np.float32)}  # fmt: skip
+    out = {"frames": gather("frames", obs_horizon),
+           "actions": gather("actions", pred_horizon).astype(np.float32)}  # fmt: skip
+    if pusher is not None:
+        out["pusher"] = pusher[first + np.clip(t + np.arange(obs_horizon), 0, length - 1)]
+    return out
+
+
+def dataset_pusher(ds: Any) -> np.ndarray:
+    """The pusher centre ``[N, 2]`` (float32, m) at every step of a dataset with ``qpos``,
+    through its scene's :meth:`~wpjax.sim.Scene.pusher` (frame ``t`` is rendered from
+    ``qpos_t``, so entry ``t`` is the pusher in frame ``t``).
+
+    Raises:
+        ValueError: the dataset has no ``qpos`` field or names no known scene.
+    """
+    from wpjax.sim import SimState, make_scene
+
+    meta = ds.meta.get("metadata", {})
+    if not ds.has("qpos") or "scene" not in meta:
+        raise ValueError(f"{ds.path}: pusher_obs needs the simulator states (field 'qpos' and "
+                         f"the metadata's 'scene'), which this dataset lacks")  # fmt: skip
+    scene = make_scene(meta["scene"])
+    qpos = jnp.asarray(ds["qpos"])
+    pusher = jax.jit(jax.vmap(scene.pusher))(SimState(qpos=qpos, qvel=jnp.zeros_like(qpos)))
+    return np.asarray(pusher, np.float32)
 
 
 # --------------------------------------------------------------------------- loading
@@ -594,9 +678,13 @@ __all__ = [
     "EmaState",
     "ImageEncoder",
     "as_policy",
+    "batch_pusher",
+    "dataset_pusher",
     "ema_tracker",
     "load",
     "load_policy",
+    "obs_pusher",
     "padded_window_index",
     "sample_padded_windows",
+    "scaled_pusher",
 ]

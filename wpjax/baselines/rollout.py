@@ -16,12 +16,14 @@ ACT's temporal ensembling, within this contract):
   frames (uint8 ``[history, H, W, C]``, oldest first, the newest one rendered from the current
   state) and the actions that led to them (``[history, A]``, m/s; ``obs.actions[-1]`` is the
   last executed action) — the same state type the planners' action prior samples from, so a
-  policy that also exposes ``sample(params, state, key, num)`` serves as a prior. Policies see
-  images and past actions only (the pusher is visible in the image; there is no
-  proprioceptive input). At the start of an episode the first frame is repeated ``history``
-  times and the actions are zeros. The returned actions are pusher velocities in m/s; the
-  runner executes the first ``exec_steps`` of them (clipped to the scene's action limit), then
-  queries again.
+  policy that also exposes ``sample(params, state, key, num)`` serves as a prior. The runner
+  passes a :class:`PolicyObs`, a world-model state that also carries the pusher centre at each
+  frame (``pusher [history, 2]``, m): proprioception, which a policy may use (Diffusion
+  Policy with ``pusher_obs``) or ignore; a policy that uses it cannot serve as a prior, since
+  the world model's states have no pusher position. At the start of an episode the first
+  frame (and pusher position) is repeated ``history`` times and the actions are zeros. The
+  returned actions are pusher velocities in m/s; the runner executes the first
+  ``exec_steps`` of them (clipped to the scene's action limit), then queries again.
 - ``Policy.resolution`` is the frame size the policy was trained on (the scene renders at it);
   ``Policy.params`` are passed to ``act`` as a traced argument; ``Policy.info`` is a JSON-able
   dict the evaluation records (config, checkpoint step).
@@ -162,10 +164,25 @@ class Rollout:
     frames: jax.Array
 
 
-def initial_observation(frame: jax.Array, history: int, action_dim: int) -> WorldModelState:
-    """The first observation: ``frame`` repeated ``history`` times, zero actions."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PolicyObs(WorldModelState):
+    """A policy's observation: the world-model state (``frames``, ``actions``) and the pusher
+    centre at each of its frames, ``pusher`` float32 ``[h, 2]`` (m, oldest first)."""
+
+    pusher: jax.Array  # [h, 2] float32
+
+
+def initial_observation(frame: jax.Array, history: int, action_dim: int,
+                        pusher: jax.Array | None = None) -> WorldModelState:  # fmt: skip
+    """The first observation: ``frame`` repeated ``history`` times, zero actions; with the
+    start's ``pusher`` centre ``[2]`` a :class:`PolicyObs` (that position repeated too)."""
     frames = jnp.broadcast_to(frame[None], (history, *frame.shape))
-    return WorldModelState(frames=frames, actions=jnp.zeros((history, action_dim), jnp.float32))
+    actions = jnp.zeros((history, action_dim), jnp.float32)
+    if pusher is None:
+        return WorldModelState(frames=frames, actions=actions)
+    pusher = jnp.broadcast_to(jnp.asarray(pusher, jnp.float32)[None], (history, 2))
+    return PolicyObs(frames=frames, actions=actions, pusher=pusher)
 
 
 def rollout_episode(
@@ -189,7 +206,7 @@ def rollout_episode(
     limit = scene.action_limit
     queries = math.ceil(max_steps / exec_steps)
     frame0 = scene.render(start)
-    obs0 = initial_observation(frame0, history, scene.action_dim)
+    obs0 = initial_observation(frame0, history, scene.action_dim, scene.pusher(start))
 
     def query(carry, q):
         sim, obs = carry
@@ -203,9 +220,11 @@ def rollout_episode(
             sim, obs = c
             sim = scene.step(sim, a)
             frame = scene.render(sim)
-            obs = WorldModelState(frames=jnp.concatenate([obs.frames[1:], frame[None]]),
-                                  actions=jnp.concatenate([obs.actions[1:], a[None]]))  # fmt: skip
-            rec = (a, scene.poses(sim), scene.pusher(sim), frame if record_frames else None)
+            pusher = jnp.asarray(scene.pusher(sim), jnp.float32)
+            obs = PolicyObs(frames=jnp.concatenate([obs.frames[1:], frame[None]]),
+                            actions=jnp.concatenate([obs.actions[1:], a[None]]),
+                            pusher=jnp.concatenate([obs.pusher[1:], pusher[None]]))  # fmt: skip
+            rec = (a, scene.poses(sim), pusher, frame if record_frames else None)
             return (sim, obs), rec
 
         return jax.lax.scan(step, (sim, obs), chunk)
@@ -414,6 +433,7 @@ __all__ = [
     "NUM_STARTS",
     "ActFn",
     "Policy",
+    "PolicyObs",
     "Rollout",
     "closed_loop_validator",
     "episode_metrics",
