@@ -98,7 +98,10 @@
 #                 ACT_MINUTES, whole minutes, default 4; train.steps, the cosine schedule's
 #                 length, from DP_STEPS / ACT_STEPS when set: the configs' 20,000 / 10,000
 #                 are far more than a 4-minute run makes, about 2,000 on an H100, so its
-#                 rate hardly decays; a run in the same out directory resumes) on
+#                 rate hardly decays; a run in the same out directory resumes;
+#                 DP_VARIANT / ACT_VARIANT=pusher: model.net.pusher_obs=true into
+#                 runs/*_push_t_pusher, which bceval and tablebc evaluate as
+#                 diffusion_policy_pusher, act_pusher, act_ensemble_pusher) on
 #                 data/push_t_demos (written first when missing, as
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
 #   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
@@ -160,6 +163,25 @@ demoset() {
     --seed 200 --round-size "${DEMO_ROUND:-64}" --max-replans "${DEMO_REPLANS:-9}" \
     --out data/push_t_demos --keep-work
 }
+# DP_VARIANT / ACT_VARIANT: "" (the shipped config) or "pusher" (model.net.pusher_obs=true,
+# into runs/<dp|act>_push_t_pusher, evaluated under the policies' "_pusher" names)
+variant() {
+  case $1 in
+    "") sfx="" over=() ;;
+    pusher) sfx=_pusher over=(model.net.pusher_obs=true) ;;
+    *) echo "DP_VARIANT/ACT_VARIANT: unknown variant '$1' (known: pusher)"; exit 2 ;;
+  esac
+}
+# pols: the --policy arguments of the BC runs there are, each variant under its own names
+bc_policies() {
+  pols=()
+  for v in "" _pusher; do
+    [ -d "runs/dp_push_t$v/params" ] && pols+=(--policy "diffusion_policy$v=runs/dp_push_t$v")
+    [ -d "runs/act_push_t$v/params" ] && pols+=(--policy "act$v=runs/act_push_t$v" \
+                                                --policy "act_ensemble$v=runs/act_push_t$v")
+  done
+  return 0
+}
 
 for s in "$@"; do
   case $s in
@@ -217,20 +239,19 @@ for s in "$@"; do
                [ -d runs/progress_push_t_demos_turns/params ] && tar czf \
                  "$OUT/progress_turns_params.tgz" -C runs/progress_push_t_demos_turns params \
                  config.json metrics.jsonl split.json ;;
-    dp) m=${DP_MINUTES:-4}; demoset && step dp $((m * 60 + 90)) python3 train/diffusion_policy.py \
-          --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out runs/dp_push_t \
-          train.max_minutes="$m" ${DP_STEPS:+train.steps=$DP_STEPS} \
-        && tar czf "$OUT/dp_run.tgz" --exclude=checkpoints --exclude='params*' \
-             --exclude=best_params -C runs dp_push_t ;;
-    act) m=${ACT_MINUTES:-4}; demoset && step act $((m * 60 + 90)) python3 train/act.py \
-           --config configs/act_push_t.py --data data/push_t_demos --out runs/act_push_t \
-           train.max_minutes="$m" ${ACT_STEPS:+train.steps=$ACT_STEPS} \
-         && tar czf "$OUT/act_run.tgz" --exclude=checkpoints --exclude='params*' \
-              --exclude=best_params -C runs act_push_t ;;
-    bceval) args=()
-            [ -d runs/dp_push_t/params ] && args+=(--policy diffusion_policy=runs/dp_push_t)
-            [ -d runs/act_push_t/params ] && args+=(--policy act=runs/act_push_t \
-                                                    --policy act_ensemble=runs/act_push_t)
+    dp) m=${DP_MINUTES:-4}; variant "${DP_VARIANT:-}"; r=dp_push_t$sfx
+        demoset && step "dp$sfx" $((m * 60 + 90)) python3 train/diffusion_policy.py \
+          --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out "runs/$r" \
+          train.max_minutes="$m" ${DP_STEPS:+train.steps=$DP_STEPS} ${over[@]+"${over[@]}"} \
+        && tar czf "$OUT/dp${sfx}_run.tgz" --exclude=checkpoints --exclude='params*' \
+             --exclude=best_params -C runs "$r" ;;
+    act) m=${ACT_MINUTES:-4}; variant "${ACT_VARIANT:-}"; r=act_push_t$sfx
+         demoset && step "act$sfx" $((m * 60 + 90)) python3 train/act.py \
+           --config configs/act_push_t.py --data data/push_t_demos --out "runs/$r" \
+           train.max_minutes="$m" ${ACT_STEPS:+train.steps=$ACT_STEPS} ${over[@]+"${over[@]}"} \
+         && tar czf "$OUT/act${sfx}_run.tgz" --exclude=checkpoints --exclude='params*' \
+              --exclude=best_params -C runs "$r" ;;
+    bceval) bc_policies; args=(${pols[@]+"${pols[@]}"})
             # merged into the committed table: the methods evaluated now replace their rows
             [ -f eval/results/baselines_push_t.json ] \
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
@@ -278,10 +299,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
     tablebc) mkdir -p runs/table
              [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
                || cp eval/results/push_t_table.json runs/table/
-             pols=()
-             [ -d runs/dp_push_t/params ] && pols+=(--policy diffusion_policy=runs/dp_push_t)
-             [ -d runs/act_push_t/params ] && pols+=(--policy act=runs/act_push_t \
-                                                     --policy act_ensemble=runs/act_push_t)
+             bc_policies
              if [ ${#pols[@]} -eq 0 ]; then echo "tablebc: no runs/dp_push_t or runs/act_push_t"\
                "(run the dp or act step first)"; else
                # without the play data, the starts the table records (a table written

@@ -4,6 +4,7 @@ MJX compiles slowly on the CPU: the runner checks share one scripted policy whos
 switch it between "rest" (known outcomes) and a ramp that reads its observation.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -161,6 +162,18 @@ def test_registry_loads_by_name():
     assert ro.load_policy("zero", None).name == "zero"
     with pytest.raises(ValueError, match="needs a checkpoint"):
         ro.load_policy("diffusion_policy", None)
+    # a "_pusher" name takes only a policy that observes the pusher, and only it takes one
+    ro.register_policy("scripted_pusher", lambda path: POLICY)
+    with pytest.raises(ValueError, match="trained without the pusher .* as 'scripted'"):
+        ro.load_policy("scripted_pusher", "x")
+    seeing = dataclasses.replace(POLICY, info={"pusher_obs": True})
+    ro.register_policy("scripted", lambda path: seeing)
+    with pytest.raises(ValueError, match="trained with the pusher .* as 'scripted_pusher'"):
+        ro.load_policy("scripted", "x")
+    ro.register_policy("scripted_pusher", lambda path: seeing)
+    assert ro.load_policy("scripted_pusher", "x").name == "scripted_pusher"
+    ro.register_policy("scripted", lambda path: POLICY)
+    assert {"diffusion_policy_pusher", "act_pusher", "act_ensemble_pusher"} <= set(ro.LOADERS)
 
 
 # ------------------------------------------------------------------ the evaluation script

@@ -280,6 +280,7 @@ def test_cli_validates_in_closed_loop_and_exports_the_best_step(data, tmp_path):
 def test_cli_trains_with_the_pusher_observation(data, tmp_path):
     """``model.net.pusher_obs=true`` reads the pusher from the dataset's simulator states (its
     scene's pusher coordinates of ``qpos``); a dataset without them is refused by name."""
+    from wpjax.baselines import rollout as ro
     from wpjax.baselines.rollout import PolicyObs
     from wpjax.data import load_dataset
 
@@ -300,6 +301,9 @@ def test_cli_trains_with_the_pusher_observation(data, tmp_path):
     out = tmp_path / "run"
     assert run(str(with_q), out, "model.net.pusher_obs=true") == 0
     policy = dpl.load_policy(out)
+    assert policy.info["pusher_obs"]
+    with pytest.raises(ValueError, match="evaluate it as 'diffusion_policy_pusher'"):
+        ro.load_policy("diffusion_policy", out)
     state = random_state(0)
     obs = PolicyObs(frames=state.frames, actions=state.actions, pusher=jnp.zeros((2, 2)))
     assert jax.eval_shape(policy.act, policy.params, obs, jax.random.key(0)).shape == (8, 2)

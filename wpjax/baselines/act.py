@@ -493,7 +493,7 @@ def as_policy(model: ACT, params, resolution: int, ensemble: bool = False,
     name = "act_ensemble" if ensemble else "act"
     c, res = model.config, resolution
     info = {**(info or {}), "chunk": c.net.chunk, "latent": "prior mean (z = 0)",
-            "temporal_ensemble": ensemble}  # fmt: skip
+            "temporal_ensemble": ensemble, "pusher_obs": c.net.pusher_obs}  # fmt: skip
     if ensemble:
         info.update(ensemble_window=c.ensemble_window, ensemble_decay=c.ensemble_decay)
         return Policy(name, model.act_ensemble, params, history=model.ensemble_history,

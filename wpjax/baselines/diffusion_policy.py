@@ -661,7 +661,8 @@ def as_policy(dp: DiffusionPolicy, params: Any, resolution: int, info: dict | No
     from wpjax.baselines.rollout import Policy
 
     c = dp.config.net
-    info = {**(info or {}), "denoiser_calls": diffusion.num_network_calls(dp.config.edm)}
+    info = {**(info or {}), "denoiser_calls": diffusion.num_network_calls(dp.config.edm),
+            "pusher_obs": c.pusher_obs}  # fmt: skip
     return Policy("diffusion_policy", dp.act, params, history=c.obs_horizon,
                   exec_steps=c.action_horizon, resolution=resolution, info=info)  # fmt: skip
 

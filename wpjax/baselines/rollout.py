@@ -113,7 +113,11 @@ LOADERS: dict[str, str | Callable[[str | None], Policy]] = {
     "act_ensemble": "wpjax.baselines.act:load_ensemble_policy",
     "zero": _zero_policy,
 }
-"""Method name → ``load_policy(path) -> Policy`` (a callable, or ``"module:function"``)."""
+"""Method name → ``load_policy(path) -> Policy`` (a callable, or ``"module:function"``). A
+name ending in ``_pusher`` is a policy that observes the pusher (``pusher_obs``), and only
+such a policy loads under it, so a results row says which kind it is."""
+for _name in ("diffusion_policy", "act", "act_ensemble"):  # the same, trained with pusher_obs
+    LOADERS[_name + "_pusher"] = LOADERS[_name]
 
 
 def register_policy(name: str, loader: str | Callable[[str | None], Policy]) -> None:
@@ -137,6 +141,12 @@ def load_policy(method: str, path: str | None) -> Policy:
         except (ImportError, AttributeError) as e:
             raise ValueError(f"policy {method!r}: cannot import {LOADERS[method]} ({e})") from e
     policy = loader(path)
+    uses = bool(policy.info.get("pusher_obs", False))
+    if uses != method.endswith("_pusher"):
+        other = method + "_pusher" if uses else method.removesuffix("_pusher")
+        raise ValueError(f"policy {method!r}: {path} was trained "
+                         f"{'with' if uses else 'without'} the pusher observation "
+                         f"(pusher_obs); evaluate it as {other!r}")  # fmt: skip
     return dataclasses.replace(policy, name=method)
 
 
