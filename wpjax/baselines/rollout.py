@@ -19,10 +19,10 @@ ACT's temporal ensembling, within this contract):
   policy that also exposes ``sample(params, state, key, num)`` serves as a prior. The runner
   passes a :class:`PolicyObs`, a world-model state that also carries the pusher centre at each
   frame (``pusher [history, 2]``, m): proprioception, which a policy may use (Diffusion
-  Policy with ``pusher_obs``) or ignore; a policy that uses it cannot serve as a prior, since
-  the world model's states have no pusher position. At the start of an episode the first
-  frame (and pusher position) is repeated ``history`` times and the actions are zeros. The
-  returned actions are pusher velocities in m/s; the runner executes the first
+  Policy and ACT with ``pusher_obs``) or ignore; a policy that uses it cannot serve as a
+  prior, since the world model's states have no pusher position. At the start of an episode
+  the first frame (and pusher position) is repeated ``history`` times and the actions are
+  zeros. The returned actions are pusher velocities in m/s; the runner executes the first
   ``exec_steps`` of them (clipped to the scene's action limit), then queries again.
 - ``Policy.resolution`` is the frame size the policy was trained on (the scene renders at it);
   ``Policy.params`` are passed to ``act`` as a traced argument; ``Policy.info`` is a JSON-able
