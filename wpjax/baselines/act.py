@@ -399,8 +399,8 @@ class ACT(StaticModel):
         net = self.network(params)
         tokens = net.frame_tokens(frames_to_float(frames))  # [hist, n, D], each frame once
         ages = jnp.arange(m)
-        windows = tokens[(hist - t_o - ages)[:, None] + jnp.arange(t_o)]  # [m, T_o, n, D]
-        index = (hist - t_o - ages)[:, None] + jnp.arange(t_o)  # [m, T_o]
+        index = (hist - t_o - ages)[:, None] + jnp.arange(t_o)  # [m, T_o]: each age's frames
+        windows = tokens[index]  # [m, T_o, n, D]
         pusher = self._obs_pusher(obs)
         pusher = None if pusher is None else pusher[-hist:][index]  # [m, T_o, 2]
         own = net.decode(windows, jnp.zeros((m, c.net.latent_dim)), pusher)[ages, ages]  # [m, A]
