@@ -2,20 +2,28 @@ r"""How the push-T table's rewards value the T at the goal position as its yaw t
 the goal's: a diagnostic of spurious optima (a reward that also peaks at a wrong yaw leads a
 short search to centre the T in the wrong orientation).
 
+    python eval/reward_yaw_profile.py --starts-from eval/results/push_t_table.json   # CPU
     python eval/reward_yaw_profile.py --data data/push_t_play      # CPU, about 2 minutes
     python eval/reward_yaw_profile.py --data runs/push_t_play --num-starts 2 --offsets 13 \
         --out runs/reward_yaw_profile.json                            # a quick check
 
 Starts: the table's (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed`` 7, the first
 ``--num-starts``, default all 100; with ``--held-out-fraction`` and ``--split-seed`` as in
-``eval/push_t_table.py``). For each start and each yaw offset δ of ``--offsets`` evenly spaced
-values in [−π, π], the frame is :func:`wpjax.agent.tasks.goal_image` of the goal pose turned
-by δ (so the T sits at the goal position and the pusher where the goal frame puts it), and
-each reward of ``--rewards`` (default: all three of the table, from the shipped checkpoints;
-also ``pixels_masked``, the masked latent distance on the raw frame with no encoder, which
-shows what plain image similarity makes of a turned T)
-scores it against that start's goal exactly as the table's MCTS does (``value_fn`` with the
-goal of ``goal_fn``; the progress reward's start frame is the start's camera frame).
+``eval/push_t_table.py``). ``--starts-from TABLE.json`` takes them from the ``starts`` record
+of a table instead of drawing them from ``--data``, each start's camera frame rendered from
+its recorded state: the table's very states. Drawing them from play data regenerated on
+another machine gives the same episodes and steps but, MJX being chaotic over a 1,250-step
+episode, other states (regenerated on a CPU, 84 of the committed table's 100 GPU starts move
+by more than 0.1 cm, median 17 cm).
+
+For each start and each yaw offset δ of ``--offsets`` evenly spaced values in [−π, π], the
+frame is :func:`wpjax.agent.tasks.goal_image` of the goal pose turned by δ (so the T sits at
+the goal position and the pusher where the goal frame puts it), and each reward of
+``--rewards`` (default: all three of the table, from the shipped checkpoints; also
+``pixels_masked``, the masked latent distance on the raw frame with no encoder, which shows
+what plain image similarity makes of a turned T) scores it against that start's goal exactly
+as the table's MCTS does (``value_fn`` with the goal of ``goal_fn``; the progress reward's
+start frame is the start's camera frame).
 
 Rows, per reward: ``argmax_offset_median`` (rad, wrap-aware absolute) and
 ``argmax_within_0.3rad`` (share of starts whose best yaw is within 0.3 rad of the goal's); a
@@ -80,7 +88,9 @@ DEFAULT_OUT = ROOT / "eval/results/reward_yaw_profile.json"
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/reward_yaw_profile.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--data", type=Path, required=True, help="push-T play dataset (the starts)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, help="push-T play dataset (the starts drawn from it)")
+    src.add_argument("--starts-from", type=Path, help="a push-T table JSON: its recorded starts")
     p.add_argument("--rewards", nargs="+", default=list(tasks.REWARDS),
                    choices=(*tasks.REWARDS, PIXELS))
     for name, path in CHECKPOINTS.items():
@@ -208,17 +218,60 @@ def plot(path: Path, offsets: np.ndarray, profiles: dict[str, np.ndarray]) -> No
     plot_errors(path, offsets, panels, xlabel="yaw offset (rad)", labels=("median", "max"))
 
 
+def recorded_starts(args) -> tuple:
+    """``(scene, starts)``: the first ``--num-starts`` of the starts ``--starts-from`` records
+    (:func:`push_t_table.starts_from_record`), with each start's frame rendered from its state
+    as the only frame of its history. Exits with a message naming what is wrong."""
+    import json
+
+    from push_t_table import starts_from_record
+
+    path = args.starts_from
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--starts-from: {path} is not a readable results file ({e})") from e
+    if not isinstance(doc, dict) or "starts" not in doc:
+        raise SystemExit(f"--starts-from: {path} records no starts")
+    cfg = doc.get("config", {})
+    for key in ("held_out_fraction", "split_seed"):
+        if key in cfg and cfg[key] != getattr(args, key):
+            raise SystemExit(f"--{key.replace('_', '-')} {getattr(args, key)} differs from the "
+                             f"{cfg[key]} of the starts recorded in {path}")  # fmt: skip
+    try:
+        starts, res = starts_from_record(doc["starts"], path)
+    except ValueError as e:
+        raise SystemExit(f"--starts-from: {e}") from e
+    if starts.seed != args.start_seed:
+        raise SystemExit(f"--starts-from: {path} records starts of seed {starts.seed}, not "
+                         f"--start-seed {args.start_seed}")  # fmt: skip
+    if len(starts) < args.num_starts:
+        raise SystemExit(f"--starts-from: {path} records {len(starts)} starts, fewer than "
+                         f"--num-starts {args.num_starts}")  # fmt: skip
+    starts = starts.take(np.arange(args.num_starts))
+    scene = make_scene("push_t", resolution=res)
+    frames = np.asarray(jax.jit(jax.vmap(scene.render))(
+        jax.tree.map(jnp.asarray, starts.sim)))  # fmt: skip
+    return scene, tasks.StartSet(sim=starts.sim, frames=frames[:, None],
+                                 actions=np.zeros((len(starts), 1, 2), np.float32),
+                                 episode=starts.episode, step=starts.step, seed=starts.seed)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        ds = load_dataset(args.data, verify=False)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
-    if ds.metadata.get("scene") != "push_t":
-        raise SystemExit(f"--data: a push_t dataset is needed, got {ds.metadata.get('scene')}")
-    scene = make_scene("push_t", **ds.metadata["scene_config"])
-    starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, 4,
-                                   args.held_out_fraction, args.split_seed)  # fmt: skip
+    if args.starts_from is not None:
+        scene, starts = recorded_starts(args)
+    else:
+        try:
+            ds = load_dataset(args.data, verify=False)
+        except DatasetError as e:
+            raise SystemExit(f"--data: {e}") from e
+        if ds.metadata.get("scene") != "push_t":
+            raise SystemExit(f"--data: a push_t dataset is needed, got "
+                             f"{ds.metadata.get('scene')}")  # fmt: skip
+        scene = make_scene("push_t", **ds.metadata["scene_config"])
+        starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, 4,
+                                       args.held_out_fraction, args.split_seed)  # fmt: skip
     offsets = np.linspace(-np.pi, np.pi, args.offsets)
     goal = jnp.asarray(scene.goal)
 
@@ -269,7 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     fig = args.out.parent / "figures" / f"{args.out.stem}.png"
     plot(fig, offsets, profiles)
     write_results(args.out, rows, extra=dict(
-        starts=dict(seed=args.start_seed, count=len(starts)),
+        starts=dict(seed=args.start_seed, count=len(starts),
+                    source=portable_path(args.starts_from or args.data),
+                    states="recorded" if args.starts_from else "drawn from the play data"),
         offsets=offsets.tolist(), margin=args.margin,
         at=args.at,
         shifts=dict(radii_cm=list(args.radii), directions=args.directions) if sweep else None,

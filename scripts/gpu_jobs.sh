@@ -48,8 +48,8 @@
 #                 the dp and act steps (those that exist; --policy diffusion_policy, act,
 #                 act_ensemble) on the table's starts, 5 runs each for as many steps as the
 #                 table's longest MCTS episode; the table (and .md) copied to OUT as for table.
-#                 Without data/push_t_play it starts from the starts the table records; the
-#                 committed table predates that record, so run step data first once
+#                 Without data/push_t_play it starts from the starts the table records (the
+#                 committed table has them); with it, the starts drawn must match them
 #   tune      7   the table's protocol on another start set, for settings not tuned on the
 #                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
@@ -97,8 +97,9 @@
 #   dp, act   5   Diffusion Policy / ACT (configs/*_push_t.py; train.max_minutes from DP_MINUTES /
 #                 ACT_MINUTES, whole minutes, default 4; train.steps, the cosine schedule's
 #                 length, from DP_STEPS / ACT_STEPS when set: the configs' 20,000 / 10,000
-#                 are far more than a 4-minute run makes, about 2,000 on an H100, so its
-#                 rate hardly decays; a run in the same out directory resumes;
+#                 are far more than a run makes (on an H100, validations included, 2,500
+#                 Diffusion Policy steps took 244 s and 4,500 ACT steps 331 s), so without
+#                 them the rate hardly decays; a run in the same out directory resumes;
 #                 DP_VARIANT / ACT_VARIANT=pusher: model.net.pusher_obs=true into
 #                 runs/*_push_t_pusher, which bceval and tablebc evaluate as
 #                 diffusion_policy_pusher, act_pusher, act_ensemble_pusher) on

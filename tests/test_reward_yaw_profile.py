@@ -104,6 +104,29 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     row, pixels = doc["rows"]
     assert row["argmax_offset_median"] <= 0.6 and not any("drop" in k for k in row)
     assert pixels["reward"] == "pixels_masked" and set(doc["checkpoints"]) == {"geometric"}
+    # the same start from a table's starts record: its frame rendered from the recorded state
+    # is the dataset's, so every number agrees with the run on the data
+    table = load_script("push_t_table", "eval/push_t_table.py")
+    from wpjax.agent import tasks
+    from wpjax.data import load_dataset
+
+    starts = tasks.held_out_starts(load_dataset(data), 1, 7, 4)
+    rec = tmp_path / "table.json"
+    rec.write_text(json.dumps(dict(config=dict(held_out_fraction=0.1, split_seed=0),
+                                   starts=table.starts_record(starts, 64))))  # fmt: skip
+    again = tmp_path / "res" / "again.json"
+    assert profile.main(["--starts-from", str(rec), "--rewards", "geometric", "pixels_masked",
+                         "--num-starts", "1", "--offsets", "13", "--at", "start",
+                         "--out", str(again)]) == 0
+    doc2 = json.loads(again.read_text())
+    assert doc2["rows"] == doc["rows"] and doc2["starts"]["states"] == "recorded"
+    assert [r["episode"] for r in doc2["per_start"]] == [r["episode"] for r in doc["per_start"]]
+    with pytest.raises(SystemExit, match="fewer than --num-starts 2"):
+        profile.main(["--starts-from", str(rec), "--num-starts", "2", "--out", str(again)])
+    with pytest.raises(SystemExit, match="seed 7, not --start-seed 8"):
+        profile.main(["--starts-from", str(rec), "--start-seed", "8", "--out", str(again)])
+    with pytest.raises(SystemExit):  # one source of starts, not both
+        profile.main(["--data", str(data), "--starts-from", str(rec), "--out", str(again)])
     with pytest.raises(SystemExit):
         profile.main(["--data", str(data), "--offsets", "3", "--out", str(out)])
     with pytest.raises(SystemExit):
