@@ -25,8 +25,15 @@ scene, re-planning on drift (budgets: the flags, defaults :data:`wpjax.agent.tas
 Starts: ``--num-starts`` (100) states of held-out play episodes
 (:func:`wpjax.agent.tasks.held_out_starts`: the world model's episode split,
 ``--held-out-fraction`` 0.1, ``--split-seed`` 0) drawn with ``--start-seed`` (7; fixed,
-documented, never tuned on; any other seed draws another set). Goal: the T at the board centre
-(``scene.goal``); the image rewards compare with :func:`wpjax.agent.tasks.goal_image`. The BC
+documented, never tuned on; any other seed draws another set). Play data regenerated on
+another machine holds other states at the same episodes and steps (MJX is chaotic over a
+1,250-step episode, and GPU reductions are not bit-reproducible), so a drawn set is fixed in a
+start file: ``--data D --save-starts FILE`` draws the starts and writes them
+(:func:`wpjax.agent.tasks.save_starts`: states, camera histories, the draw's settings and the
+SHA-256 of the dataset's fields), and ``--starts FILE`` runs every method from it instead of
+``--data``. The committed ``eval/starts/push_t_seed7.npz`` is the table's. Goal: the T at
+the board centre (``scene.goal``); the image rewards compare with
+:func:`wpjax.agent.tasks.goal_image`. The BC
 policies start from the same simulator states (their first observation is the start frame
 repeated, as in their own evaluation) and run ``--runs`` (5) times per start for as many steps
 as the longest MCTS episode (``--bc-steps`` overrides).
@@ -98,7 +105,7 @@ from wpjax.planning.oracle_settings import (  # noqa: E402
     budgets_from_args,
     planner_configs,
 )
-from wpjax.results import fingerprint, merge_methods, write_results  # noqa: E402
+from wpjax.results import fingerprint, merge_methods, provenance, write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
 
@@ -124,14 +131,20 @@ MCTS_METHODS = tuple(METHOD_REWARDS)
 # slices can still be resumed. A checkpoint added later is stamped only into the digest of the
 # method that uses it (``progress_turns``, ``progress_turns_any``).
 DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
+START_HISTORY = 4  # frames of history a start brings (the shipped world model's); see --starts
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python eval/push_t_table.py",
                                 description=__doc__.split("\n\n")[0])  # fmt: skip
-    p.add_argument("--data", type=Path, default=None,
-                   help="push-T play dataset (the starts are drawn from it); a run of --policy "
-                   "rows only, with --merge, may leave it out if --out records its starts")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--data", type=Path, default=None,
+                     help="push-T play dataset (the starts are drawn from it); a run of --policy "
+                     "rows only, with --merge, may leave it out if --out records its starts")
+    src.add_argument("--starts", type=Path, default=None,
+                     help="a start file (--save-starts): the first --num-starts of its starts")
+    p.add_argument("--save-starts", type=Path, default=None, metavar="FILE",
+                   help="draw the starts from --data, write them to FILE (.npz) and exit")
     p.add_argument("--world-model", type=Path, default=ROOT / "checkpoints/world_model_push_t")
     p.add_argument("--prior", type=Path, default=ROOT / "checkpoints/prior_push_t",
                    help="action prior (train/prior.py); 'none' runs no MCTS method")
@@ -191,6 +204,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
+    if args.save_starts is not None:
+        if args.data is None or args.save_starts.suffix != ".npz":
+            p.error("--save-starts FILE.npz draws the starts from --data")
+        return args
     have = {m: getattr(args, flag) for m, (_, flag) in METHOD_REWARDS.items()}
     if args.methods is None:
         args.methods = [m for m in MCTS_METHODS if have[m] is not None] if args.prior else []
@@ -211,10 +228,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.specs = specs
     if not args.methods and not specs:
         p.error("nothing to evaluate: give --prior with a reward checkpoint, or --policy")
-    if args.data is None and (args.methods or not args.merge):
-        p.error("--data is needed: " + ("the MCTS methods start from its frames" if args.methods
-                else "without --merge there is no --out whose recorded starts could be used"))
-    for name in ("data", "world_model", "prior", "tracker", "progress", "progress_turns",
+    if args.data is None and args.starts is None and (args.methods or not args.merge):
+        p.error("--data or --starts is needed: " + (
+            "the MCTS methods start from their frames" if args.methods
+            else "without --merge there is no --out whose recorded starts could be used"))
+    for name in ("data", "starts", "world_model", "prior", "tracker", "progress", "progress_turns",
                  "progress_turns_any", "encoder"):  # fmt: skip
         path = getattr(args, name)
         if path is not None and not path.exists():
@@ -331,6 +349,8 @@ def settings_digest(name: str, args, n: int, batch: int) -> str:
         p = getattr(args, k)
         if p is not None:
             stamp[k] = files_digest(Path(p), content=k != "data")
+    if getattr(args, "starts", None) is not None:
+        stamp["starts"] = files_digest(Path(args.starts), content=True)
     settings = dict(method=name, files=stamp, num_starts=n, batch=batch,
                     start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
                     split_seed=args.split_seed, plan_seed=args.plan_seed,
@@ -547,9 +567,9 @@ def check_recorded_starts(rec: dict, starts: tasks.StartSet, out: Path) -> None:
     now = starts_record(starts, 0)
     for key in ("episode", "step", "qpos", "qvel"):
         if not np.array_equal(np.asarray(rec.get(key)), np.asarray(now[key])):
-            raise ValueError(f"--merge/--resume: the starts drawn from --data differ from those "
-                             f"recorded in {out} ({key}); use the dataset the table was made "
-                             f"with, or leave out --data for the BC rows")  # fmt: skip
+            raise ValueError(f"--merge/--resume: the starts of --data/--starts differ from "
+                             f"those recorded in {out} ({key}); use the start file or dataset "
+                             f"the table was made with, or neither for the BC rows")  # fmt: skip
 
 
 def read_old(args, num_starts: int) -> dict | None:
@@ -571,11 +591,57 @@ def read_old(args, num_starts: int) -> dict | None:
     return old
 
 
+def save_starts(args) -> int:
+    """``--save-starts``: draw the table's starts from ``--data`` and write the start file."""
+    import json
+
+    from wpjax.checkpoint import portable_path
+
+    try:
+        ds = load_dataset(args.data, verify=True)
+        meta = json.loads((args.data / "meta.json").read_text())
+    except (DatasetError, OSError, ValueError) as e:
+        raise SystemExit(f"--data: {e}") from e
+    starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, START_HISTORY,
+                                   args.held_out_fraction, args.split_seed)  # fmt: skip
+    sha = {k: v.get("sha256") for k, v in meta["fields"].items()}
+    tasks.save_starts(args.save_starts, starts, held_out_fraction=args.held_out_fraction,
+                      split_seed=args.split_seed, resolution=int(ds["frames"].shape[1]),
+                      dataset=dict(path=portable_path(args.data), sha256=sha,
+                                   metadata=ds.metadata),
+                      provenance=provenance())  # fmt: skip
+    print(f"wrote {portable_path(args.save_starts)}: {len(starts)} starts of seed "
+          f"{args.start_seed} from {portable_path(args.data)}")
+    return 0
+
+
+def file_starts(args) -> tuple[tasks.StartSet, int]:
+    """``(starts, resolution)`` of ``--starts``: its first ``--num-starts``, drawn with the
+    flags' seed and split (anything else exits with a message)."""
+    try:
+        starts, meta = tasks.load_starts(args.starts)
+    except ValueError as e:
+        raise SystemExit(f"--starts: {e}") from e
+    for key in ("held_out_fraction", "split_seed"):
+        if meta.get(key) != getattr(args, key):
+            raise SystemExit(f"--{key.replace('_', '-')} {getattr(args, key)} differs from the "
+                             f"{meta.get(key)} of the start file {args.starts}")  # fmt: skip
+    if starts.seed != args.start_seed or len(starts) < args.num_starts:
+        raise SystemExit(f"--starts: {args.starts} holds {len(starts)} starts of seed "
+                         f"{starts.seed}, not {args.num_starts} of --start-seed "
+                         f"{args.start_seed}")  # fmt: skip
+    return starts.take(np.arange(args.num_starts)), int(starts.frames.shape[2])
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.save_starts is not None:
+        return save_starts(args)
     old = read_old(args, args.num_starts)
     recorded = (old or {}).get("starts")
-    if args.data is None:  # BC rows only, on the starts recorded in --out
+    if args.starts is not None:
+        starts, res = file_starts(args)
+    elif args.data is None:  # BC rows only, on the starts recorded in --out
         if recorded is None:
             raise SystemExit(f"--data is needed: {args.out} records no starts (a table written "
                              f"before they were recorded, or none); run once with --data")
@@ -599,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
         res = int(ds["frames"].shape[1])
     scene = make_scene("push_t", resolution=res)
     rows, per_start, timing, figures = [], [], [], []
-    history = 4
+    history = START_HISTORY
     if args.methods:
         from wpjax import world_model as wm_lib
 
@@ -608,14 +674,18 @@ def main(argv: list[str] | None = None) -> int:
         except (CheckpointError, ConfigError, ValueError) as e:
             raise SystemExit(f"--world-model: {e}") from e
         history = wm.history
+        if args.starts is not None and starts.frames.shape[1] != history:
+            raise SystemExit(f"--starts: {args.starts} holds histories of "
+                             f"{starts.frames.shape[1]} frames, the world model needs "
+                             f"{history} (the draw depends on it: save the starts again)")
     if args.data is not None:
         starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, history,
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
-        if recorded is not None:
-            try:
-                check_recorded_starts(recorded, starts, args.out)
-            except ValueError as e:
-                raise SystemExit(str(e)) from e
+    if recorded is not None and (args.data is not None or args.starts is not None):
+        try:
+            check_recorded_starts(recorded, starts, args.out)
+        except ValueError as e:
+            raise SystemExit(str(e)) from e
     config = dict(
         num_starts=len(starts), start_seed=args.start_seed,
         held_out_fraction=args.held_out_fraction, split_seed=args.split_seed,
@@ -623,6 +693,11 @@ def main(argv: list[str] | None = None) -> int:
         budgets=dataclasses.asdict(args.budgets),
         goal="scene.goal (T at the board centre)",
     )  # fmt: skip
+    if args.starts is not None:
+        from wpjax.checkpoint import portable_path
+
+        config["starts_file"] = dict(path=portable_path(args.starts),
+                                     digest=files_digest(args.starts, content=True))
 
     def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
         """Everything so far (finished methods and the one in progress) to ``--out``."""

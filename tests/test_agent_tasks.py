@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wpjax.agent.tasks import goal_image, held_out_starts
+from wpjax.agent.tasks import goal_image, held_out_starts, load_starts, save_starts
 from wpjax.data import load_dataset, train_test_split_episodes, write_dataset
 from wpjax.sim import make_scene
 
@@ -54,6 +54,49 @@ def test_starts_refuse_impossible_requests(ds):
         held_out_starts(ds, 500, seed=0, history=3, held_out_fraction=0.4)
     with pytest.raises(ValueError, match="num and history"):
         held_out_starts(ds, 0, seed=0, history=3)
+
+
+def test_start_files_keep_states_and_histories_exactly_and_refuse_bad_files(ds, tmp_path):
+    import json
+    import zipfile
+
+    s = held_out_starts(ds, 5, seed=5, history=3, held_out_fraction=0.4, split_seed=1)
+    path = save_starts(tmp_path / "starts.npz", s, held_out_fraction=0.4, split_seed=1,
+                       dataset={"sha256": {"qpos": "abc"}})  # fmt: skip
+    back, meta = load_starts(path)
+    assert back.seed == 5 and len(back) == 5 and meta["history"] == 3
+    assert meta["split_seed"] == 1 and meta["dataset"]["sha256"] == {"qpos": "abc"}
+    for a, b in ((back.frames, s.frames), (back.actions, s.actions), (back.sim.qpos, s.sim.qpos),
+                 (back.sim.qvel, s.sim.qvel), (back.episode, s.episode), (back.step, s.step)):
+        np.testing.assert_array_equal(a, b)
+    assert back.frames.dtype == np.uint8 and back.sim.qpos.dtype == np.float32
+    assert not list(tmp_path.glob(".starts.npz.*"))  # nothing half-written left behind
+    with pytest.raises(ValueError, match="must end in .npz"):
+        save_starts(tmp_path / "starts.bin", s)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_starts(tmp_path / "none.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        load_starts(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", frames=s.frames)  # an .npz, but not a start file
+    with pytest.raises(ValueError, match="not a wpjax start file"):
+        load_starts(tmp_path / "other.npz")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    bad = dict(arrays, qpos=arrays["qpos"][:3])
+    np.savez(tmp_path / "short.npz", **bad)
+    with pytest.raises(ValueError, match="qpos is float32 \\(3, 6\\)"):
+        load_starts(tmp_path / "short.npz")
+    nan = dict(arrays, qvel=np.full_like(arrays["qvel"], np.nan))
+    np.savez(tmp_path / "nan.npz", **nan)
+    with pytest.raises(ValueError, match="non-finite"):
+        load_starts(tmp_path / "nan.npz")
+    no_step = {k: v for k, v in arrays.items() if k != "step"}
+    np.savez(tmp_path / "nostep.npz", **no_step)
+    with pytest.raises(ValueError, match=r"lacks \['step'\]"):
+        load_starts(tmp_path / "nostep.npz")
+    assert json.loads(str(arrays["meta"]))["format"] == "wpjax-starts"
+    assert zipfile.is_zipfile(path)
 
 
 def test_goal_image_shows_the_t_at_the_goal_and_a_clear_pusher():

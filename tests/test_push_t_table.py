@@ -237,3 +237,46 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert table.main(no_data) == 0
     again = json.loads(out.read_text())
     assert again["rows"] == both["rows"] and again["starts"] == both["starts"]
+
+
+def test_start_file_fixes_the_starts_for_every_later_run(tmp_path, capsys):
+    """``--save-starts`` writes the starts drawn from --data; ``--starts`` runs from that file
+    alone (here a BC row), records the file, and a table made on other starts refuses it."""
+    import json
+
+    from wpjax.agent import tasks
+    from wpjax.data import load_dataset
+    from wpjax.data.generate import generate_play
+
+    data = generate_play("push_t", tmp_path / "play", hours=40 * 2 * 0.18 / 3600, seed=3,
+                         envs=2, chunk=40, progress=False)  # fmt: skip
+    f = tmp_path / "starts.npz"
+    assert table.main(["--data", str(data), "--save-starts", str(f), "--num-starts", "2"]) == 0
+    starts, meta = tasks.load_starts(f)
+    drawn = tasks.held_out_starts(load_dataset(data), 2, 7, 4)
+    np.testing.assert_array_equal(starts.frames, drawn.frames)
+    np.testing.assert_array_equal(starts.sim.qpos, drawn.sim.qpos)
+    sha = json.loads((data / "meta.json").read_text())["fields"]["qpos"]["sha256"]
+    assert meta["dataset"]["sha256"]["qpos"] == sha and meta["history"] == table.START_HISTORY
+    out = tmp_path / "t.json"
+    bc = ["--starts", str(f), "--num-starts", "2", "--prior", "none", "--policy", "zero",
+          "--runs", "1", "--bc-steps", "2", "--figures", "0", "--out", str(out)]  # fmt: skip
+    assert table.main(bc) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["starts_file"]["path"].endswith("starts.npz")
+    table.check_recorded_starts(doc["starts"], starts, out)  # the file's states, recorded
+    assert {r["method"] for r in doc["rows"]} == {"zero"}
+    # a table whose recorded starts are other states refuses the file
+    doc["starts"]["qpos"][0][0] += 0.01
+    out.write_text(json.dumps(doc))
+    with pytest.raises(SystemExit, match="differ from those recorded"):
+        table.main([*bc, "--merge"])
+    with pytest.raises(SystemExit, match="differs from the 0 of the start file"):
+        table.main([*bc, "--split-seed", "1"])
+    with pytest.raises(SystemExit, match="holds 2 starts of seed 7, not 3"):
+        table.main([*bc, "--num-starts", "3"])
+    with pytest.raises(SystemExit):  # one source of starts
+        table.parse_args(["--data", str(data), "--starts", str(f), "--policy", "zero"])
+    with pytest.raises(SystemExit):
+        table.parse_args(["--save-starts", str(f)])
+    assert "draws the starts from --data" in capsys.readouterr().err

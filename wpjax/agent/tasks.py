@@ -7,6 +7,12 @@ uniformly drawn steps ``t >= h`` (so a real history of ``h`` frames and actions 
 documented seed. Each start brings the simulator state ``(qpos_t, qvel_t)`` (restored exactly),
 the frames ``t − h + 1 … t`` and the actions that led to them.
 
+A start file (:func:`save_starts`, :func:`load_starts`) fixes a drawn set for good: MJX is
+chaotic over a 1,250-step play episode, so play data regenerated on another machine (or on a
+GPU at all, whose reductions are not bit-reproducible) holds other states at the same episodes
+and steps. The file keeps the states, histories and the draw's settings, with the SHA-256 of
+the dataset's fields they came from, in one compressed ``.npz``.
+
 Goal image (:func:`goal_image`): the T at the goal pose with the pusher where it is at the start
 when that is clear of the goal T (more than its radius + 1 cm from the goal T's outline), else
 at the board corner nearest the start's pusher that is clear. The image-conditioned rewards
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import jax
@@ -116,6 +123,76 @@ def held_out_starts(
     sim = SimState(qpos=np.asarray(ds["qpos"][g], np.float32),
                    qvel=np.asarray(ds["qvel"][g], np.float32))  # fmt: skip
     return StartSet(sim=sim, frames=frames, actions=actions, episode=episode, step=step, seed=seed)
+
+
+STARTS_FORMAT = "wpjax-starts"
+_START_FIELDS = {"frames": np.uint8, "actions": np.float32, "qpos": np.float32,
+                 "qvel": np.float32, "episode": np.int64, "step": np.int64}  # fmt: skip
+
+
+def save_starts(path, starts: StartSet, **meta: Any) -> Path:
+    """Write ``starts`` to the start file ``path`` (``.npz``, atomically) with ``meta`` (JSON
+    values: how they were drawn) next to the arrays; returns ``path``."""
+    import json
+
+    from wpjax.fileio import atomic_path
+
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"save_starts: {path} must end in .npz")
+    doc = dict(format=STARTS_FORMAT, version=1, seed=int(starts.seed), count=len(starts),
+               history=int(starts.frames.shape[1]), **meta)  # fmt: skip
+    arrays = dict(frames=starts.frames, actions=starts.actions, qpos=starts.sim.qpos,
+                  qvel=starts.sim.qvel, episode=starts.episode, step=starts.step)  # fmt: skip
+    arrays = {k: np.asarray(v, _START_FIELDS[k]) for k, v in arrays.items()}
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
+    return path
+
+
+def load_starts(path) -> tuple[StartSet, dict]:
+    """``(starts, meta)`` of a start file written by :func:`save_starts`.
+
+    Raises:
+        ValueError: naming the file and what is wrong (missing, not a start file, a field
+            missing or of the wrong shape or dtype, non-finite states).
+    """
+    import json
+    import zipfile
+
+    from wpjax.sim import SimState
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"start file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise ValueError(f"start file {path} is not a readable .npz ({e})") from e
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+        assert isinstance(meta, dict) and meta.get("format") == STARTS_FORMAT
+    except (KeyError, ValueError, AssertionError) as e:
+        raise ValueError(f"{path} is not a wpjax start file (no valid 'meta')") from e
+    missing = sorted(set(_START_FIELDS) - set(arrays))
+    if missing:
+        raise ValueError(f"start file {path} lacks {missing}")
+    n, h = len(arrays["episode"]), int(meta.get("history", -1))
+    want = dict(frames=(n, h), actions=(n, h), qpos=(n,), qvel=(n,), episode=(n,), step=(n,))
+    ndim = dict(frames=5, actions=3, qpos=2, qvel=2, episode=1, step=1)
+    for k, lead in want.items():
+        a = arrays[k]
+        if a.dtype != _START_FIELDS[k] or a.shape[: len(lead)] != lead or a.ndim != ndim[k]:
+            raise ValueError(f"start file {path}: {k} is {a.dtype} {a.shape}, expected "
+                             f"{np.dtype(_START_FIELDS[k])} with leading axes {lead}")  # fmt: skip
+    if n != meta.get("count") or not all(np.isfinite(arrays[k]).all()
+                                         for k in ("actions", "qpos", "qvel")):  # fmt: skip
+        raise ValueError(f"start file {path}: {n} starts against meta count "
+                         f"{meta.get('count')}, or non-finite actions or states")  # fmt: skip
+    sim = SimState(qpos=arrays["qpos"], qvel=arrays["qvel"])
+    return StartSet(sim=sim, frames=arrays["frames"], actions=arrays["actions"],
+                    episode=arrays["episode"], step=arrays["step"], seed=int(meta["seed"])), meta
 
 
 def goal_image(scene: Scene, start: SimState, goal: Array | None = None) -> Array:
@@ -326,6 +403,7 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
 __all__ = [
     "AGENT_BUDGETS",
     "REWARDS",
+    "STARTS_FORMAT",
     "TINY_AGENT_BUDGETS",
     "RewardMethod",
     "StartSet",
@@ -334,8 +412,10 @@ __all__ = [
     "held_out_starts",
     "latent_masked_method",
     "load_method",
+    "load_starts",
     "moved_goal_images",
     "progress_method",
     "run_method",
+    "save_starts",
     "turned_goal_images",
 ]
