@@ -34,22 +34,24 @@
 #                 bf16 (eval/bench_world_model.py --what generate --profile), each profiled
 #                 with jax.profiler -> OUT/profile.tgz (both JSONs with their kernel
 #                 summaries, and the Perfetto traces)
-#   table     7   eval/push_t_table.py --resume with the shipped models on data/push_t_play:
+#   table     7   eval/push_t_table.py --resume with the shipped models on the fixed starts
+#                 of eval/starts/push_t_seed7.npz (no play data needed: regenerated play data
+#                 holds other states at the same episodes and steps):
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
 #                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
 #                 (default 25); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
-#                 partial table), copied with its .md and figures to OUT
+#                 partial table, if there is one), copied with its .md and figures to OUT
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
 #   tablebc   7   the BC rows of the table: eval/push_t_table.py --merge with the runs of
 #                 the dp and act steps (those that exist; --policy diffusion_policy, act,
 #                 act_ensemble) on the table's starts, 5 runs each for as many steps as the
-#                 table's longest MCTS episode; the table (and .md) copied to OUT as for table.
-#                 Without data/push_t_play it starts from the starts the table records (the
-#                 committed table has them); with it, the starts drawn must match them
+#                 table's longest MCTS episode (so run it after the MCTS rows: 300 steps
+#                 without any); on the start file's states, as table; the table (and .md)
+#                 copied to OUT as for table
 #   tune      7   the table's protocol on another start set, for settings not tuned on the
 #                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
@@ -124,6 +126,8 @@ export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jax_cache}
 [ -n "${COMMIT:-}" ] && export WPJAX_GIT_COMMIT=$COMMIT
 sc=${SCENE:-push_t}
+# the push-T table's fixed starts (eval/push_t_table.py --save-starts; see that script)
+STARTS=eval/starts/push_t_seed7.npz
 if [ -n "${WHEELS:-}" ]; then
   site=$(mktemp -d)
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -291,7 +295,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            # a fresh machine continues the committed (partial) table
            [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
              || cp eval/results/push_t_table.json runs/table/
-           step table 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
+           step table 590 python3 eval/push_t_table.py --starts "$STARTS" --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-25}" \
              --no-step-progress --out runs/table/push_t_table.json
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
@@ -303,10 +307,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
              bc_policies
              if [ ${#pols[@]} -eq 0 ]; then echo "tablebc: no runs/dp_push_t or runs/act_push_t"\
                "(run the dp or act step first)"; else
-               # without the play data, the starts the table records (a table written
-               # before it recorded them needs the data step first)
-               data=(); [ -f data/push_t_play/meta.json ] && data=(--data data/push_t_play)
-               step tablebc 590 python3 eval/push_t_table.py ${data[@]+"${data[@]}"} --prior none \
+               step tablebc 590 python3 eval/push_t_table.py --starts "$STARTS" --prior none \
                  "${pols[@]}" --merge --figures 0 --out runs/table/push_t_table.json
                for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
                  [ -f "$f" ] && cp "$f" "$OUT/"; done
