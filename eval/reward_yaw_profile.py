@@ -2,19 +2,20 @@ r"""How the push-T table's rewards value the T at the goal position as its yaw t
 the goal's: a diagnostic of spurious optima (a reward that also peaks at a wrong yaw leads a
 short search to centre the T in the wrong orientation).
 
-    python eval/reward_yaw_profile.py --starts-from eval/results/push_t_table.json   # CPU
+    python eval/reward_yaw_profile.py --starts-from eval/starts/push_t_seed7.npz   # CPU, ~1 min
     python eval/reward_yaw_profile.py --data data/push_t_play      # CPU, about 2 minutes
     python eval/reward_yaw_profile.py --data runs/push_t_play --num-starts 2 --offsets 13 \
         --out runs/reward_yaw_profile.json                            # a quick check
 
 Starts: the table's (:func:`wpjax.agent.tasks.held_out_starts`, ``--start-seed`` 7, the first
 ``--num-starts``, default all 100; with ``--held-out-fraction`` and ``--split-seed`` as in
-``eval/push_t_table.py``). ``--starts-from TABLE.json`` takes them from the ``starts`` record
-of a table instead of drawing them from ``--data``, each start's camera frame rendered from
-its recorded state: the table's very states. Drawing them from play data regenerated on
-another machine gives the same episodes and steps but, MJX being chaotic over a 1,250-step
-episode, other states (regenerated on a CPU, 84 of the committed table's 100 GPU starts move
-by more than 0.1 cm, median 17 cm).
+``eval/push_t_table.py``). ``--starts-from`` takes them from a start file
+(``eval/starts/push_t_seed7.npz``, :func:`wpjax.agent.tasks.load_starts`) or from the
+``starts`` record of a table JSON (each start's camera frame rendered from its recorded state)
+instead of drawing them from ``--data``. Drawing them from play data regenerated on another
+machine gives the same episodes and steps but, MJX being chaotic over a 1,250-step episode,
+other states: 84 of the 100 starts recorded from an H100's play data lie more than 0.1 cm
+(median 17 cm) from the CPU's, of which the start file was made.
 
 For each start and each yaw offset δ of ``--offsets`` evenly spaced values in [−π, π], the
 frame is :func:`wpjax.agent.tasks.goal_image` of the goal pose turned by δ (so the T sits at
@@ -90,7 +91,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="push-T play dataset (the starts drawn from it)")
-    src.add_argument("--starts-from", type=Path, help="a push-T table JSON: its recorded starts")
+    src.add_argument("--starts-from", type=Path,
+                     help="a start file (.npz) or a push-T table JSON that records its starts")
     p.add_argument("--rewards", nargs="+", default=list(tasks.REWARDS),
                    choices=(*tasks.REWARDS, PIXELS))
     for name, path in CHECKPOINTS.items():
@@ -219,29 +221,38 @@ def plot(path: Path, offsets: np.ndarray, profiles: dict[str, np.ndarray]) -> No
 
 
 def recorded_starts(args) -> tuple:
-    """``(scene, starts)``: the first ``--num-starts`` of the starts ``--starts-from`` records
-    (:func:`push_t_table.starts_from_record`), with each start's frame rendered from its state
+    """``(scene, starts)``: the first ``--num-starts`` of the starts of ``--starts-from``: a
+    start file's with their camera histories, or a table's ``starts`` record
+    (:func:`push_t_table.starts_from_record`) with each start's frame rendered from its state
     as the only frame of its history. Exits with a message naming what is wrong."""
     import json
 
     from push_t_table import starts_from_record
 
     path = args.starts_from
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise SystemExit(f"--starts-from: {path} is not a readable results file ({e})") from e
-    if not isinstance(doc, dict) or "starts" not in doc:
-        raise SystemExit(f"--starts-from: {path} records no starts")
+    if path.suffix == ".npz":
+        try:
+            starts, meta = tasks.load_starts(path)
+        except ValueError as e:
+            raise SystemExit(f"--starts-from: {e}") from e
+        doc, res = dict(config=meta, starts=None), int(starts.frames.shape[2])
+    else:
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"--starts-from: {path} is not a readable results file ({e})") from e
+        if not isinstance(doc, dict) or "starts" not in doc:
+            raise SystemExit(f"--starts-from: {path} records no starts")
     cfg = doc.get("config", {})
     for key in ("held_out_fraction", "split_seed"):
         if key in cfg and cfg[key] != getattr(args, key):
             raise SystemExit(f"--{key.replace('_', '-')} {getattr(args, key)} differs from the "
                              f"{cfg[key]} of the starts recorded in {path}")  # fmt: skip
-    try:
-        starts, res = starts_from_record(doc["starts"], path)
-    except ValueError as e:
-        raise SystemExit(f"--starts-from: {e}") from e
+    if doc["starts"] is not None:
+        try:
+            starts, res = starts_from_record(doc["starts"], path)
+        except ValueError as e:
+            raise SystemExit(f"--starts-from: {e}") from e
     if starts.seed != args.start_seed:
         raise SystemExit(f"--starts-from: {path} records starts of seed {starts.seed}, not "
                          f"--start-seed {args.start_seed}")  # fmt: skip
@@ -250,6 +261,8 @@ def recorded_starts(args) -> tuple:
                          f"--num-starts {args.num_starts}")  # fmt: skip
     starts = starts.take(np.arange(args.num_starts))
     scene = make_scene("push_t", resolution=res)
+    if doc["starts"] is None:  # a start file: the recorded camera frames
+        return scene, starts
     frames = np.asarray(jax.jit(jax.vmap(scene.render))(
         jax.tree.map(jnp.asarray, starts.sim)))  # fmt: skip
     return scene, tasks.StartSet(sim=starts.sim, frames=frames[:, None],

@@ -121,6 +121,11 @@ def test_tiny_run_on_the_shipped_rewards(tmp_path):
     doc2 = json.loads(again.read_text())
     assert doc2["rows"] == doc["rows"] and doc2["starts"]["states"] == "recorded"
     assert [r["episode"] for r in doc2["per_start"]] == [r["episode"] for r in doc["per_start"]]
+    npz = tasks.save_starts(tmp_path / "starts.npz", starts, held_out_fraction=0.1, split_seed=0)
+    assert profile.main(["--starts-from", str(npz), "--rewards", "geometric", "pixels_masked",
+                         "--num-starts", "1", "--offsets", "13", "--at", "start",
+                         "--out", str(again)]) == 0
+    assert json.loads(again.read_text())["rows"] == doc["rows"]  # a start file: the same
     with pytest.raises(SystemExit, match="fewer than --num-starts 2"):
         profile.main(["--starts-from", str(rec), "--num-starts", "2", "--out", str(again)])
     with pytest.raises(SystemExit, match="seed 7, not --start-seed 8"):
