@@ -53,7 +53,8 @@
 #                 without any); on the start file's states, as table; the table (and .md)
 #                 copied to OUT as for table
 #   tune      7   the table's protocol on another start set, for settings not tuned on the
-#                 table's starts: METHODS (default mcts_geometric), TUNE_SEED (8),
+#                 table's starts (eval/starts/push_t_seed<TUNE_SEED>.npz if it exists, else
+#                 drawn from data/push_t_play): METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
 #                 budget has 4, and every table episode used all 5 plans) ->
 #                 OUT/tune_<method>_seed<seed>_r<replans>.json (resumable like table)
@@ -314,7 +315,10 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
              fi ;;
     tune) r=${REPLANS:-9}; name=tune_${METHODS:-mcts_geometric}_seed${TUNE_SEED:-8}_r$r
           mkdir -p runs/tune
-          step tune 590 python3 eval/push_t_table.py --data data/push_t_play --resume \
+          # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
+          src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz
+          [ -f "$f" ] && src=(--starts "$f")
+          step tune 590 python3 eval/push_t_table.py "${src[@]}" --resume \
             --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \
             --num-starts "${TUNE_STARTS:-20}" --batch "${TUNE_BATCH:-10}" --max-replans "$r" \
             --figures 0 --no-step-progress --out "runs/tune/$name.json"
