@@ -39,7 +39,7 @@
 #                 holds other states at the same episodes and steps):
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
 #                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
-#                 (default 25); the table
+#                 (default 20: two 217-s slices and the compile fit one call); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
@@ -297,7 +297,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
              || cp eval/results/push_t_table.json runs/table/
            step table 590 python3 eval/push_t_table.py --starts "$STARTS" --resume \
-             --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-25}" \
+             --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-20}" \
              --no-step-progress --out runs/table/push_t_table.json
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
              [ -f "$f" ] && cp "$f" "$OUT/"; done
