@@ -105,7 +105,10 @@
 #                 them the rate hardly decays; a run in the same out directory resumes;
 #                 DP_VARIANT / ACT_VARIANT=pusher: model.net.pusher_obs=true into
 #                 runs/*_push_t_pusher, which bceval and tablebc evaluate as
-#                 diffusion_policy_pusher, act_pusher, act_ensemble_pusher) on
+#                 diffusion_policy_pusher, act_pusher, act_ensemble_pusher; DP_OVERRIDES /
+#                 ACT_OVERRIDES: more config overrides, space-separated key=value, e.g.
+#                 "model.shift_pixels=8 optim.weight_decay=0.1", recorded in the run's
+#                 config.json) on
 #                 data/push_t_demos (written first when missing, as
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
 #   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
@@ -249,12 +252,14 @@ for s in "$@"; do
         demoset && step "dp$sfx" $((m * 60 + 90)) python3 train/diffusion_policy.py \
           --data data/push_t_demos --config configs/diffusion_policy_push_t.py --out "runs/$r" \
           train.max_minutes="$m" ${DP_STEPS:+train.steps=$DP_STEPS} ${over[@]+"${over[@]}"} \
+          ${DP_OVERRIDES:-} \
         && tar czf "$OUT/dp${sfx}_run.tgz" --exclude=checkpoints --exclude='params*' \
              --exclude=best_params -C runs "$r" ;;
     act) m=${ACT_MINUTES:-4}; variant "${ACT_VARIANT:-}"; r=act_push_t$sfx
          demoset && step "act$sfx" $((m * 60 + 90)) python3 train/act.py \
            --config configs/act_push_t.py --data data/push_t_demos --out "runs/$r" \
            train.max_minutes="$m" ${ACT_STEPS:+train.steps=$ACT_STEPS} ${over[@]+"${over[@]}"} \
+           ${ACT_OVERRIDES:-} \
          && tar czf "$OUT/act${sfx}_run.tgz" --exclude=checkpoints --exclude='params*' \
               --exclude=best_params -C runs "$r" ;;
     bceval) bc_policies; args=(${pols[@]+"${pols[@]}"})
