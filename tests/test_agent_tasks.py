@@ -96,6 +96,11 @@ def test_start_files_keep_states_and_histories_exactly_and_refuse_bad_files(ds, 
     with pytest.raises(ValueError, match=r"lacks \['step'\]"):
         load_starts(tmp_path / "nostep.npz")
     assert json.loads(str(arrays["meta"]))["format"] == "wpjax-starts"
+    no_seed = json.loads(str(arrays["meta"]))
+    del no_seed["seed"]
+    np.savez(tmp_path / "noseed.npz", **dict(arrays, meta=np.array(json.dumps(no_seed))))
+    with pytest.raises(ValueError, match=r"lacks integer \['seed'\]"):
+        load_starts(tmp_path / "noseed.npz")
     assert zipfile.is_zipfile(path)
 
 

@@ -172,13 +172,17 @@ def load_starts(path) -> tuple[StartSet, dict]:
         raise ValueError(f"start file {path} is not a readable .npz ({e})") from e
     try:
         meta = json.loads(str(arrays.pop("meta")))
-        assert isinstance(meta, dict) and meta.get("format") == STARTS_FORMAT
-    except (KeyError, ValueError, AssertionError) as e:
+    except (KeyError, ValueError) as e:
         raise ValueError(f"{path} is not a wpjax start file (no valid 'meta')") from e
+    if not isinstance(meta, dict) or meta.get("format") != STARTS_FORMAT:
+        raise ValueError(f"{path} is not a wpjax start file (its 'meta' is not one)")
+    bad = [k for k in ("seed", "history", "count") if not isinstance(meta.get(k), int)]
+    if bad:
+        raise ValueError(f"start file {path}: its meta lacks integer {bad}")
     missing = sorted(set(_START_FIELDS) - set(arrays))
     if missing:
         raise ValueError(f"start file {path} lacks {missing}")
-    n, h = len(arrays["episode"]), int(meta.get("history", -1))
+    n, h = len(arrays["episode"]), meta["history"]
     want = dict(frames=(n, h), actions=(n, h), qpos=(n,), qvel=(n,), episode=(n,), step=(n,))
     ndim = dict(frames=5, actions=3, qpos=2, qvel=2, episode=1, step=1)
     for k, lead in want.items():
