@@ -593,18 +593,15 @@ def read_old(args, num_starts: int) -> dict | None:
 
 def save_starts(args) -> int:
     """``--save-starts``: draw the table's starts from ``--data`` and write the start file."""
-    import json
-
     from wpjax.checkpoint import portable_path
 
     try:
         ds = load_dataset(args.data, verify=True)
-        meta = json.loads((args.data / "meta.json").read_text())
-    except (DatasetError, OSError, ValueError) as e:
+    except DatasetError as e:
         raise SystemExit(f"--data: {e}") from e
     starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, START_HISTORY,
                                    args.held_out_fraction, args.split_seed)  # fmt: skip
-    sha = {k: v.get("sha256") for k, v in meta["fields"].items()}
+    sha = {k: v["sha256"] for k, v in ds.meta["fields"].items()}
     tasks.save_starts(args.save_starts, starts, held_out_fraction=args.held_out_fraction,
                       split_seed=args.split_seed, resolution=int(ds["frames"].shape[1]),
                       dataset=dict(path=portable_path(args.data), sha256=sha,
