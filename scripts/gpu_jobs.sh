@@ -144,6 +144,11 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee
 python3 -c "import jax; print(jax.__version__, jax.devices())" || exit 1
 
 left() { echo $((TOTAL - ($(date +%s) - T0))); }
+mirror() {  # file: copy it to OUT every 5 s while a step runs (it is written atomically)
+  ( while sleep 5; do [ -f "$1" ] && cp -f "$1" "$OUT/"; done ) &
+  MIRROR=$!
+}
+unmirror() { kill "$MIRROR" 2>/dev/null; wait "$MIRROR" 2>/dev/null; }
 step() {  # name limit_s command...
   local name=$1 limit=$2 l
   shift 2
@@ -301,9 +306,13 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            # a fresh machine continues the committed (partial) table
            [ -f runs/table/push_t_table.json ] || [ ! -f eval/results/push_t_table.json ] \
              || cp eval/results/push_t_table.json runs/table/
+           # each finished slice is copied to OUT as it lands, so that the slices done come
+           # back even if the call is cut off before the step ends
+           mirror runs/table/push_t_table.json
            step table 590 python3 eval/push_t_table.py --starts "$STARTS" --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-20}" \
              --no-step-progress --out runs/table/push_t_table.json
+           unmirror
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
              [ -f "$f" ] && cp "$f" "$OUT/"; done
            for f in runs/table/figures/*.png; do [ -f "$f" ] && cp "$f" "$OUT/"; done ;;

@@ -10,6 +10,14 @@ import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# The suite compiles far more than it runs: with XLA's LLVM backend at -O0 the whole suite took
+# 632 s instead of 1,079 s on a 2-core CPU (its longest training loops run a few seconds
+# slower, its compilations much faster). Tests only; the library never sets it. Set the flag
+# yourself in XLA_FLAGS to override. Subprocesses of the CLI tests inherit it.
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
+
 # Importing wpjax first sets the XLA flags MJX needs on the CPU (see wpjax/_xla.py); importing
 # jax does not start a backend, so the flags still take effect.
 import wpjax  # noqa: E402,F401
