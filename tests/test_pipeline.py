@@ -44,6 +44,8 @@ def test_a_stage_whose_inputs_are_missing_stops_the_pipeline(tmp_path, capsys):
     (["--minutes", "world_model=x"], "not a number"),
     (["--minutes", "demos=3"], "unknown trainer"),
     (["--minutes", "prior=0"], "must be > 0"),
+    (["--starts", "no/such.npz"], "no file no/such.npz"),
+    (["--tiny", "--starts", "eval/starts/push_t_seed7.npz"], "16-pixel"),
 ])  # fmt: skip
 def test_bad_arguments_are_named(tmp_path, capsys, argv, match):
     with pytest.raises(SystemExit):
@@ -67,3 +69,15 @@ def test_a_partial_table_is_not_complete(tmp_path):
     assert table.complete()
     table.done.write_text("{not json")
     assert not table.complete()
+
+
+def test_the_table_runs_on_the_committed_starts_unless_told_otherwise(tmp_path):
+    table = pp.parse_args(["--root", str(tmp_path)]).all[-1].command
+    i = table.index("--starts")
+    assert table[i + 1] == str(pp.STARTS) and "--data" not in table
+    assert (pp.ROOT / pp.STARTS).is_file()
+    table = pp.parse_args(["--root", str(tmp_path), "--starts", "data"]).all[-1].command
+    assert table[table.index("--data") + 1] == str(tmp_path / "data" / "push_t_play")
+    assert "--starts" not in table
+    tiny = pp.parse_args(["--root", str(tmp_path), "--tiny"]).all[-1].command
+    assert "--data" in tiny and "--starts" not in tiny

@@ -20,6 +20,12 @@ an interrupted table keeps its finished slices of starts (``--resume``). ``--red
 runs a finished stage again (a trainer then continues from its checkpoint for another
 ``--minutes`` budget).
 
+The table runs on the committed table's 100 starts (``eval/starts/push_t_seed7.npz``), so
+that its rows compare start by start with ``eval/results/push_t_table.json``: play data
+regenerated on another machine holds other states at the same episodes and steps.
+``--starts data`` draws the starts from the pipeline's own held-out play data instead (as
+``--tiny`` does), ``--starts FILE`` takes another start file.
+
 Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
 H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5, progress 4, 100
 demonstrations ~14 (two rounds of 64 starts), Diffusion Policy 4, ACT 4, the table ~10: about
@@ -38,6 +44,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# the committed push-T table's 100 starts (eval/push_t_table.py --save-starts): a pipeline's
+# regenerated play data holds other states at the same episodes and steps, so its table runs
+# on these unless told otherwise, and compares start by start with the committed one
+# (relative to the repository, where every stage runs)
+STARTS = Path("eval/starts/push_t_seed7.npz")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +88,10 @@ MINUTES = dict(world_model=15.0, prior=4.0, tracker=4.0, encoder=5.0, progress=4
 TINY_MINUTES = {k: 2.0 for k in MINUTES}
 
 
-def stages(root: Path, tiny: bool, minutes: dict[str, float]) -> list[Stage]:
-    """The stages in the order they run."""
+def stages(root: Path, tiny: bool, minutes: dict[str, float],
+           starts: Path | None = None) -> list[Stage]:
+    """The stages in the order they run. The table runs from the start file ``starts`` when
+    given, else from starts drawn from the pipeline's own play data."""
     play, demos = root / "data" / "push_t_play", root / "data" / "push_t_demos"
     suffix = "tiny" if tiny else "push_t"
     gen = (["--hours", "0.02", "--resolution", "16", "--envs", "2"] if tiny
@@ -97,7 +110,8 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float]) -> list[Stage]:
     # Tiny budgets rarely reach 2.5 cm: the CPU check accepts any episode (it tests plumbing).
     demo_args = (["--tiny", "--num", "2", "--success-cm", "100", "--success-yaw", "4"] if tiny
                  else ["--num", "100"])  # fmt: skip
-    table = ["eval/push_t_table.py", "--data", str(play),
+    source = ["--data", str(play)] if starts is None else ["--starts", str(starts)]
+    table = ["eval/push_t_table.py", *source,
              "--world-model", str(root / "wm" / "params"),
              "--prior", str(root / "prior" / "params"),
              "--tracker", str(root / "tracker" / "params"),
@@ -133,8 +147,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--redo", nargs="*", default=[], help="run these even if complete")
     p.add_argument("--minutes", nargs="*", default=[], metavar="STAGE=M",
                    help=f"trainer budgets in minutes (defaults {MINUTES})")
+    p.add_argument("--starts", default=None, metavar="FILE|data",
+                   help=f"the table's start file (default {STARTS}, the "
+                        "committed table's starts; 'data' draws them from the pipeline's own "
+                        "play data, as --tiny always does)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = p.parse_args(argv)
+    if args.starts is None:
+        args.starts = None if args.tiny else STARTS
+    elif args.starts == "data":
+        args.starts = None
+    else:
+        if args.tiny:
+            p.error("--starts: --tiny draws its 16-pixel starts from its own data")
+        if not Path(args.starts).is_file():
+            p.error(f"--starts: no file {args.starts}")
+        args.starts = Path(args.starts).resolve()  # the stages run in the repository
     minutes = dict(TINY_MINUTES if args.tiny else MINUTES)
     for spec in args.minutes:
         name, _, value = spec.partition("=")
@@ -146,7 +174,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--minutes {spec}: {value!r} is not a number")
         if minutes[name] <= 0:
             p.error(f"--minutes {spec}: must be > 0")
-    args.all = stages(args.root, args.tiny, minutes)
+    args.all = stages(args.root, args.tiny, minutes, args.starts)
     names = [s.name for s in args.all]
     for opt in ("stages", "redo"):
         unknown = [s for s in (getattr(args, opt) or []) if s not in names]
