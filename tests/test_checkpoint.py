@@ -97,47 +97,54 @@ def small_state(width=8, step=0):
     return ck.TrainState(step, params, optimizer.init(params), np.random.default_rng(0))
 
 
+def restore(directory, like, **kwargs):
+    """One restore through a Checkpointer that is closed afterwards, also when it raises."""
+    with ck.Checkpointer(directory) as checkpointer:
+        return checkpointer.restore(like, **kwargs)
+
+
 def test_keep_last_k_atomic_and_idempotent(tmp_path):
-    checkpointer = ck.Checkpointer(tmp_path / "ckpt", keep=2)
-    for s in range(1, 5):
-        checkpointer.save(small_state(step=s), {"s": s})
-    checkpointer.save(small_state(step=4), {"s": "again"})  # an existing step: no-op
-    assert checkpointer.steps() == [3, 4] and ck.latest_step(tmp_path / "ckpt") == 4
-    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["3", "4"]  # no tmp dirs
-    state, config = checkpointer.restore(small_state(), step=3)
-    assert state.step == 3 and config == {"s": 3}
-    assert ck.Checkpointer(tmp_path / "ckpt").restore(small_state())[1] == {"s": 4}
+    with ck.Checkpointer(tmp_path / "ckpt", keep=2) as checkpointer:
+        for s in range(1, 5):
+            checkpointer.save(small_state(step=s), {"s": s})
+        checkpointer.save(small_state(step=4), {"s": "again"})  # an existing step: no-op
+        assert checkpointer.steps() == [3, 4] and ck.latest_step(tmp_path / "ckpt") == 4
+        assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["3", "4"]  # no tmp
+        state, config = checkpointer.restore(small_state(), step=3)
+        assert state.step == 3 and config == {"s": 3}
+    assert checkpointer._manager is None  # closed by the with block
+    assert restore(tmp_path / "ckpt", small_state())[1] == {"s": 4}
     assert ck.latest_step(tmp_path / "nowhere") is None
 
 
 def test_missing_empty_and_corrupt_checkpoints_name_the_path(tmp_path):
     with pytest.raises(ck.CheckpointError, match=r"nowhere: checkpoint directory does not"):
-        ck.Checkpointer(tmp_path / "nowhere").restore(small_state())
+        restore(tmp_path / "nowhere", small_state())
     (tmp_path / "empty").mkdir()
     with pytest.raises(ck.CheckpointError, match=r"empty: no checkpoints"):
-        ck.Checkpointer(tmp_path / "empty").restore(small_state())
-    checkpointer = ck.Checkpointer(tmp_path / "ckpt")
-    checkpointer.save(small_state(step=1))
-    with pytest.raises(ck.CheckpointError, match=r"ckpt/7: no checkpoint for step 7"):
-        checkpointer.restore(small_state(), step=7)
+        restore(tmp_path / "empty", small_state())
+    with ck.Checkpointer(tmp_path / "ckpt") as checkpointer:
+        checkpointer.save(small_state(step=1))
+        with pytest.raises(ck.CheckpointError, match=r"ckpt/7: no checkpoint for step 7"):
+            checkpointer.restore(small_state(), step=7)
     with pytest.raises(
         ck.CheckpointError,
         match=r"ckpt/1: cannot restore.*does not match this model: params/l1/bias/value: expected",
     ):
-        ck.Checkpointer(tmp_path / "ckpt").restore(small_state(width=16))
+        restore(tmp_path / "ckpt", small_state(width=16))
     for f in (tmp_path / "ckpt" / "1" / "state" / "d").rglob("*"):  # corrupt the array data
         f.write_bytes(b"garbage")
     with pytest.raises(
         ck.CheckpointError, match=r"ckpt/1: cannot restore checkpoint, it is corrupt"
     ):
-        ck.Checkpointer(tmp_path / "ckpt").restore(small_state())
+        restore(tmp_path / "ckpt", small_state())
     for f in (tmp_path / "ckpt" / "1" / "state").rglob("*"):  # and every other stored byte
         if f.is_file():
             f.write_bytes(b"garbage")
     with pytest.raises(
         ck.CheckpointError, match=r"ckpt/1: cannot restore checkpoint, it is corrupt"
     ):
-        ck.Checkpointer(tmp_path / "ckpt").restore(small_state())
+        restore(tmp_path / "ckpt", small_state())
 
 
 def test_params_round_trip_and_shape_checks(tmp_path):

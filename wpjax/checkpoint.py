@@ -210,6 +210,13 @@ class Checkpointer:
             self._manager.close()
             self._manager = None
 
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        """``with Checkpointer(d) as c:`` closes it on the way out, also after an error."""
+        self.close()
+
 
 def _pure(params: Any) -> Any:
     return nnx.to_pure_dict(params) if isinstance(params, nnx.State) else params
