@@ -17,6 +17,10 @@
 # must fit the device tool's 64 MiB: carry the MuJoCo pair slimmed by
 # `python scripts/slim_wheels.py .whl .whl_min` (11 MB instead of 33; WHEELS=.whl_min).
 # COMMIT=<sha> records that commit in the results' provenance when the checkout has no .git.
+# RETURN_CACHE=1 also returns JAX's compilation cache (runs/jax_cache, every program compiled
+# on this machine: the table's slice program, ~80 s to compile) as OUT/jax_cache.tgz when it
+# is under 15 MiB; unpacked into runs/jax_cache here and carried (carry runs/jax_cache), a
+# fresh machine of the same GPU model and jax version loads it instead of compiling.
 #
 # Steps (the issue each one is for, and the command it runs):
 #   bench     4   eval/bench_planner.py with the oracle-plan rows (batch 20 and 100)
@@ -354,4 +358,10 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
     *) echo "unknown step $s (see: bash $0)"; exit 2 ;;
   esac
 done
+if [ -n "${RETURN_CACHE:-}" ] && [ -d "$JAX_COMPILATION_CACHE_DIR" ]; then
+  tar czf "$OUT/jax_cache.tgz" -C "$JAX_COMPILATION_CACHE_DIR" .
+  if (($(stat -c %s "$OUT/jax_cache.tgz") > 15 * 1024 * 1024)); then
+    echo "RETURN_CACHE: the cache is over 15 MiB, not returned"; rm -f "$OUT/jax_cache.tgz"
+  fi
+fi
 ls -la "$OUT"
