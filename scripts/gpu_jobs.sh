@@ -336,10 +336,12 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
           # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz
           [ -f "$f" ] && src=(--starts "$f")
+          mirror "runs/tune/$name.json"  # its slices come back as they land, as for table
           step tune 590 python3 eval/push_t_table.py "${src[@]}" --resume \
             --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \
             --num-starts "${TUNE_STARTS:-20}" --batch "${TUNE_BATCH:-10}" --max-replans "$r" \
             --figures 0 --no-step-progress --out "runs/tune/$name.json"
+          unmirror
           [ -f "runs/tune/$name.json" ] && cp "runs/tune/$name.json" "$OUT/" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
