@@ -152,7 +152,7 @@ mirror() {  # file: copy it to OUT every 5 s while a step runs (it is written at
   ( while sleep 5; do [ -f "$1" ] && cp -f "$1" "$OUT/"; done ) &
   MIRROR=$!
 }
-unmirror() { kill "$MIRROR" 2>/dev/null; wait "$MIRROR" 2>/dev/null; }
+unmirror() { kill "$MIRROR" 2>/dev/null; wait "$MIRROR" 2>/dev/null; return 0; }
 step() {  # name limit_s command...
   local name=$1 limit=$2 l
   shift 2
