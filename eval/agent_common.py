@@ -14,11 +14,20 @@ from wpjax.planning.oracle_settings import add_budget_flags, budgets_from_args
 
 
 def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
-    """``--data --world-model --prior --encoder --tiny --devices`` and the agent's budget
-    flags."""
-    p.add_argument("--data", type=Path, required=True, help=f"{scene} play dataset")
-    p.add_argument("--world-model", type=Path, required=True)
-    p.add_argument("--prior", type=Path, required=True)
+    """``--data --starts --save-starts --held-out-fraction --split-seed --world-model --prior
+    --encoder --tiny --devices`` and the agent's budget flags."""
+    p.add_argument("--data", type=Path, default=None,
+                   help=f"{scene} play dataset (the problems are drawn from it)")  # fmt: skip
+    p.add_argument("--starts", type=Path, default=None,
+                   help="a problem file (--save-starts) instead of --data: the problems' states "
+                   "fixed once, as drawn from the play data")  # fmt: skip
+    p.add_argument("--save-starts", type=Path, default=None, metavar="FILE",
+                   help="draw the problems from --data, write them to FILE (.npz) and exit")
+    p.add_argument("--held-out-fraction", type=float, default=0.1,
+                   help="the world model's episode split the problems come from (0.1)")
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--world-model", type=Path, default=None)
+    p.add_argument("--prior", type=Path, default=None)
     p.add_argument("--encoder", default="pixel", help="encoder params, or 'pixel' (default)")
     p.add_argument("--tiny", action="store_true",
                    help="CPU-check sizes; every plan is executed (an untrained model's plans "
@@ -32,10 +41,22 @@ def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
 
 def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Paths that must exist; sets ``args.budgets``, ``args.min_plan_return`` and
-    ``args.mesh`` (the devices the batch is split over)."""
-    for name in ("data", "world_model", "prior"):
-        if not getattr(args, name).exists():
-            p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
+    ``args.mesh`` (the devices the batch is split over). ``--save-starts`` needs only
+    ``--data``; an evaluation needs ``--world-model``, ``--prior`` and one of ``--data`` and
+    ``--starts``."""
+    if args.save_starts is not None:
+        if args.data is None or args.starts is not None or args.save_starts.suffix != ".npz":
+            p.error("--save-starts FILE.npz draws the problems from --data (not --starts)")
+        names = ("data",)
+    else:
+        if (args.data is None) == (args.starts is None):
+            p.error("give one of --data (draw the problems) and --starts (a problem file)")
+        names = ("data" if args.data is not None else "starts", "world_model", "prior")
+    for name in names:
+        value = getattr(args, name)
+        if value is None or not value.exists():
+            p.error(f"--{name.replace('_', '-')}: {value} does not exist" if value is not None
+                    else f"--{name.replace('_', '-')} is needed")  # fmt: skip
     if args.encoder != "pixel" and not Path(args.encoder).exists():
         p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
@@ -44,19 +65,65 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
     args.mesh = mesh_from_args(p, args)
 
 
+def load_dataset_arg(args: argparse.Namespace, verify: bool = False):
+    """The dataset of ``--data``, or None without it; a bad dataset exits with its error."""
+    if args.data is None:
+        return None
+    try:
+        return load_dataset(args.data, verify=verify)
+    except DatasetError as e:
+        raise SystemExit(f"--data: {e}") from e
+
+
 def load_models(args: argparse.Namespace):
-    """``(dataset, world_model, wm_params, prior, prior_params)``; a bad dataset exits with
-    its error."""
+    """``(dataset or None, world_model, wm_params, prior, prior_params)``."""
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
 
-    try:
-        ds = load_dataset(args.data, verify=False)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
+    ds = load_dataset_arg(args)
     wm, wm_params = wm_lib.load(args.world_model)
     prior, prior_params = prior_lib.load(args.prior)
     return ds, wm, wm_params, prior, prior_params
+
+
+def save_problems(args: argparse.Namespace, starts: tasks.StartSet, ds, what: str,
+                  extra: dict | None = None, **meta) -> int:
+    """``--save-starts``: write the drawn problems (``starts`` from ``ds``, with ``extra``
+    arrays and ``meta``) to the file and say so."""
+    from wpjax.checkpoint import portable_path
+    from wpjax.results import provenance
+
+    tasks.save_drawn_starts(args.save_starts, ds, starts, args.held_out_fraction,
+                            args.split_seed, extra, provenance=provenance(), **meta)  # fmt: skip
+    print(f"wrote {portable_path(args.save_starts)}: {len(starts)} {what} of seed "
+          f"{starts.seed} from {portable_path(args.data)}")
+    return 0
+
+
+def load_problems(args: argparse.Namespace, scene: str, seed: int, num: int,
+                  history: int) -> tuple[tasks.StartSet, dict]:
+    """``(starts, meta)`` of ``--starts``, checked against this run's seed, split, scene and
+    the world model's ``history`` (:func:`wpjax.agent.tasks.check_start_file`); anything else
+    exits with a message naming the file."""
+    try:
+        starts, meta = tasks.load_starts(args.starts)
+        tasks.check_start_file(args.starts, starts, meta, seed=seed, num=num,
+                               held_out_fraction=args.held_out_fraction,
+                               split_seed=args.split_seed, scene=scene,
+                               history=history)  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"--starts: {e}") from e
+    return starts, meta
+
+
+def problems_record(args: argparse.Namespace) -> dict | None:
+    """The ``config`` entry of ``--starts`` (its path and content digest), None without."""
+    if args.starts is None:
+        return None
+    from wpjax.checkpoint import portable_path
+    from wpjax.results import files_digest
+
+    return dict(path=portable_path(args.starts), digest=files_digest(args.starts, content=True))
 
 
 def encoder(spec) -> tuple:

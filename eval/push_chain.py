@@ -27,6 +27,15 @@ lengths already in ``--out`` (made with the same settings), and its multi-modali
 part has none; the IoU figure is redrawn over all lengths, and each part's cases figure is
 ``<out stem>_cases_L<lengths>.png``. Each part is its own batch, with its own planner keys.
 
+Problem file: ``--data D --save-starts FILE.npz`` draws the problems of every length
+(histories of 4 frames) and writes them, each with its goal state, goal frame and length, and
+the dataset's record (:func:`wpjax.agent.tasks.save_drawn_starts`); ``--starts FILE`` runs
+from that file instead of ``--data`` (the first ``--per-length`` problems of each length of
+``--lengths``), so the problems are the same states on every machine. The committed
+``eval/starts/push_chain_seed13.npz`` holds 20 problems of each of the lengths 8, 16, 32 and
+64, drawn on the CPU from ``python -m wpjax.data.generate --scene push_chain --hours 4
+--resolution 64 --seed 0``.
+
 Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
 ``per_problem`` records, ``multimodality``, ``figures/<out stem>_iou.png`` (IoU and
 coverage against length, medians) and ``figures/<out stem>_cases.png`` (the best and the worst
@@ -89,6 +98,52 @@ def chunk_problems(ds, length: int, num: int, seed: int, history: int,
     return starts, goal, np.asarray(ds["frames"][g + length])
 
 
+def all_problems(ds, args: argparse.Namespace, history: int):
+    """The problems of every length of ``--lengths`` drawn from ``ds`` (:func:`chunk_problems`,
+    seed ``--seed`` + length), concatenated in that order: ``(starts, goal, goal_frames)``."""
+    parts = [chunk_problems(ds, length, args.per_length, args.seed + length, history,
+                            args.held_out_fraction, args.split_seed)
+             for length in args.lengths]  # fmt: skip
+    starts = tasks.StartSet(
+        sim=SimState(qpos=np.concatenate([p[0].sim.qpos for p in parts]),
+                     qvel=np.concatenate([p[0].sim.qvel for p in parts])),
+        frames=np.concatenate([p[0].frames for p in parts]),
+        actions=np.concatenate([p[0].actions for p in parts]),
+        episode=np.concatenate([p[0].episode for p in parts]),
+        step=np.concatenate([p[0].step for p in parts]), seed=args.seed)  # fmt: skip
+    goal = SimState(qpos=np.concatenate([p[1].qpos for p in parts]),
+                    qvel=np.concatenate([p[1].qvel for p in parts]))  # fmt: skip
+    return starts, goal, np.concatenate([p[2] for p in parts])
+
+
+def file_problems(args: argparse.Namespace, history: int):
+    """``(starts, goal, goal_frames)`` of the problem file ``--starts``, as
+    :func:`all_problems` orders them: the first ``--per-length`` problems of each length of
+    ``--lengths`` in the file (anything missing exits with a message naming the file)."""
+    starts, meta = agent_common.load_problems(args, "push_chain", args.seed, 0, history)
+    extra = meta["extra"]
+    need = ("goal_qpos", "goal_qvel", "goal_frames", "length")
+    if any(k not in extra for k in need):
+        raise SystemExit(f"--starts: {args.starts} lacks the goals of a push-chain problem "
+                         f"file ({', '.join(need)}; it holds {sorted(extra)})")  # fmt: skip
+    if extra["goal_frames"].shape[1:] != starts.frames.shape[2:] or \
+            extra["goal_frames"].dtype != np.uint8:
+        raise SystemExit(f"--starts: {args.starts}: goal frames {extra['goal_frames'].dtype} "
+                         f"{extra['goal_frames'].shape} against start frames uint8 "
+                         f"{starts.frames.shape}")  # fmt: skip
+    rows = []
+    for length in args.lengths:
+        have = np.flatnonzero(extra["length"] == length)
+        if len(have) < args.per_length:
+            raise SystemExit(f"--starts: {args.starts} holds {len(have)} problems of length "
+                             f"{length}, not --per-length {args.per_length}")  # fmt: skip
+        rows.append(have[: args.per_length])
+    rows = np.concatenate(rows)
+    goal = SimState(qpos=extra["goal_qpos"][rows].astype(np.float32),
+                    qvel=extra["goal_qvel"][rows].astype(np.float32))  # fmt: skip
+    return starts.take(rows), goal, extra["goal_frames"][rows]
+
+
 def chain_masks(scene, poses, pusher) -> np.ndarray:
     """Amodal chain masks ``bool [B, H, W]`` of poses ``[B, n_links, 3]``."""
     m = jax.jit(jax.vmap(lambda p, q: scene.renderer.masks(p, q, amodal=True)))(
@@ -144,8 +199,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lengths", type=int, nargs="*", default=None, help="(8 16 32 64; tiny 4 8)")
     p.add_argument("--per-length", type=int, default=None, help="problems per length (20; 2)")
     p.add_argument("--seed", type=int, default=13)
-    p.add_argument("--held-out-fraction", type=float, default=0.1)
-    p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--multimodal-length", type=int, default=None, help="(32; tiny 8; 0: none)")
     p.add_argument("--metric-resolution", type=int, default=128)
@@ -167,31 +220,35 @@ def main(argv=None) -> int:
     from world_model_fidelity import plot_errors  # the PIL line plot of the fidelity eval
 
     args = parse_args(argv)
+    if args.save_starts is not None:
+        ds = agent_common.load_dataset_arg(args, verify=True)
+        starts, goal, goal_frames = all_problems(ds, args, tasks.START_HISTORY)
+        return agent_common.save_problems(
+            args, starts, ds, "push-chain problems",
+            extra=dict(goal_qpos=goal.qpos, goal_qvel=goal.qvel, goal_frames=goal_frames,
+                       length=np.repeat(args.lengths, args.per_length)),
+            lengths=args.lengths, per_length=args.per_length)  # fmt: skip
     config = dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   metric_resolution=args.metric_resolution,
                   budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+    if args.held_out_fraction != 0.1 or args.split_seed != 0:
+        config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
+    if args.starts is not None:
+        config["starts_file"] = agent_common.problems_record(args)
     old = agent_common.merge_base(args, config, ignore=("lengths",))  # before any work
     ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
-    scene = make_scene("push_chain", resolution=int(ds["frames"].shape[1]))
+    # every length in one batch (one compilation); problem b of length L is row offset[L] + b
+    if ds is None:
+        starts, goal, goal_frames = file_problems(args, wm.history)
+    else:
+        starts, goal, goal_frames = all_problems(ds, args, wm.history)
+    scene = make_scene("push_chain", resolution=int(starts.frames.shape[2]))
     metric = make_scene("push_chain", resolution=args.metric_resolution)
     method = reward_method(args, scene)
     poses_of = jax.jit(jax.vmap(scene.poses))
     pusher_of = jax.jit(jax.vmap(scene.pusher))
-    # every length in one batch (one compilation); problem b of length L is row offset[L] + b
-    parts = [chunk_problems(ds, length, args.per_length, args.seed + length, wm.history,
-                            args.held_out_fraction, args.split_seed)
-             for length in args.lengths]  # fmt: skip
-    starts = tasks.StartSet(
-        sim=SimState(qpos=np.concatenate([p[0].sim.qpos for p in parts]),
-                     qvel=np.concatenate([p[0].sim.qvel for p in parts])),
-        frames=np.concatenate([p[0].frames for p in parts]),
-        actions=np.concatenate([p[0].actions for p in parts]),
-        episode=np.concatenate([p[0].episode for p in parts]),
-        step=np.concatenate([p[0].step for p in parts]), seed=args.seed)  # fmt: skip
-    g_sim = SimState(qpos=jnp.concatenate([p[1].qpos for p in parts]),
-                     qvel=jnp.concatenate([p[1].qvel for p in parts]))  # fmt: skip
-    goal_frames = np.concatenate([p[2] for p in parts])
+    g_sim = jax.tree.map(jnp.asarray, goal)
     length_of = np.repeat(args.lengths, args.per_length)
     g_poses = np.asarray(poses_of(g_sim))
     num = len(length_of)

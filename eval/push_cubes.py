@@ -38,6 +38,14 @@ plan's world-model frames over the simulator's open-loop replay). The tasks run 
 ``--tasks one --merge`` runs a task alone and keeps the other task's rows already in
 ``--out`` (same settings), for a machine whose time limit one batch of both would exceed
 (each task's planner keys then differ from those of the joint batch).
+
+Problem file: ``--data D --save-starts FILE.npz`` draws the starts (``--num-problems``, seed
+``--start-seed``, histories of 4 frames) and writes them with the dataset's record
+(:func:`wpjax.agent.tasks.save_drawn_starts`); ``--starts FILE`` then runs from that file
+instead of ``--data``, so the problems are the same states on every machine (MJX play data
+regenerated elsewhere holds other states at the same episodes and steps). The committed
+``eval/starts/push_cubes_seed11.npz`` holds the 50 evaluation starts, drawn on the CPU from
+``python -m wpjax.data.generate --scene push_cubes --hours 4 --resolution 64 --seed 0``.
 """
 
 from __future__ import annotations
@@ -201,14 +209,29 @@ def main(argv=None) -> int:
 
     args = parse_args(argv)
     n = args.num_problems
+    if args.save_starts is not None:
+        ds = agent_common.load_dataset_arg(args, verify=True)
+        starts = tasks.held_out_starts(ds, n, args.start_seed, tasks.START_HISTORY,
+                                       args.held_out_fraction, args.split_seed)  # fmt: skip
+        return agent_common.save_problems(args, starts, ds, "push-cubes starts")
     config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
                   min_goal_shift_m=MIN_GOAL_SHIFT_M)  # fmt: skip
+    if args.held_out_fraction != 0.1 or args.split_seed != 0:
+        config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
+    if args.starts is not None:
+        config["starts_file"] = agent_common.problems_record(args)
     old = agent_common.merge_base(args, config)  # before any work
     ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
-    scene = make_scene("push_cubes", resolution=int(ds["frames"].shape[1]))
-    starts = tasks.held_out_starts(ds, n, args.start_seed, wm.history)
+    if ds is None:  # --starts
+        starts, _ = agent_common.load_problems(args, "push_cubes", args.start_seed, n,
+                                               wm.history)  # fmt: skip
+        starts = starts.take(np.arange(n))
+    else:
+        starts = tasks.held_out_starts(ds, n, args.start_seed, wm.history,
+                                       args.held_out_fraction, args.split_seed)  # fmt: skip
+    scene = make_scene("push_cubes", resolution=int(starts.frames.shape[2]))
     poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
     rows, records, figures = [], [], []
     key = jax.random.PRNGKey(args.plan_seed)

@@ -105,7 +105,13 @@ from wpjax.planning.oracle_settings import (  # noqa: E402
     budgets_from_args,
     planner_configs,
 )
-from wpjax.results import fingerprint, merge_methods, provenance, write_results  # noqa: E402
+from wpjax.results import (  # noqa: E402
+    files_digest,
+    fingerprint,
+    merge_methods,
+    provenance,
+    write_results,
+)
 from wpjax.sim import SimState, make_scene  # noqa: E402
 from wpjax.sim.metrics import THRESHOLDS_M  # noqa: E402
 
@@ -131,7 +137,7 @@ MCTS_METHODS = tuple(METHOD_REWARDS)
 # slices can still be resumed. A checkpoint added later is stamped only into the digest of the
 # method that uses it (``progress_turns``, ``progress_turns_any``).
 DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
-START_HISTORY = 4  # frames of history a start brings (the shipped world model's); see --starts
+START_HISTORY = tasks.START_HISTORY  # see --starts
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -324,20 +330,6 @@ def markdown_table(rows: list[dict], num_starts: int) -> str:
         lines += ["", "Not complete: " + "; ".join(f"{m}: {k} of {num_starts} starts"
                                                    for m, k in partial.items()) + "."]  # fmt: skip
     return "\n".join(lines) + "\n"
-
-
-def files_digest(path: Path, content: bool) -> str:
-    """A hash of the files under ``path``: their names and sizes, and with ``content`` their
-    bytes."""
-    import hashlib
-
-    h = hashlib.sha256()
-    files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
-    for q in files:
-        h.update(f"{q.relative_to(path) if path.is_dir() else q.name}:{q.stat().st_size};".encode())
-        if content:
-            h.update(q.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def settings_digest(name: str, args, n: int, batch: int) -> str:
@@ -601,12 +593,8 @@ def save_starts(args) -> int:
         raise SystemExit(f"--data: {e}") from e
     starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, START_HISTORY,
                                    args.held_out_fraction, args.split_seed)  # fmt: skip
-    sha = {k: v["sha256"] for k, v in ds.meta["fields"].items()}
-    tasks.save_starts(args.save_starts, starts, held_out_fraction=args.held_out_fraction,
-                      split_seed=args.split_seed, resolution=int(ds["frames"].shape[1]),
-                      dataset=dict(path=portable_path(args.data), sha256=sha,
-                                   metadata=ds.metadata),
-                      provenance=provenance())  # fmt: skip
+    tasks.save_drawn_starts(args.save_starts, ds, starts, args.held_out_fraction,
+                            args.split_seed, provenance=provenance())  # fmt: skip
     print(f"wrote {portable_path(args.save_starts)}: {len(starts)} starts of seed "
           f"{args.start_seed} from {portable_path(args.data)}")
     return 0
@@ -617,16 +605,11 @@ def file_starts(args) -> tuple[tasks.StartSet, int]:
     flags' seed and split (anything else exits with a message)."""
     try:
         starts, meta = tasks.load_starts(args.starts)
+        tasks.check_start_file(args.starts, starts, meta, seed=args.start_seed,
+                               num=args.num_starts, held_out_fraction=args.held_out_fraction,
+                               split_seed=args.split_seed, scene="push_t")  # fmt: skip
     except ValueError as e:
         raise SystemExit(f"--starts: {e}") from e
-    for key in ("held_out_fraction", "split_seed"):
-        if meta.get(key) != getattr(args, key):
-            raise SystemExit(f"--{key.replace('_', '-')} {getattr(args, key)} differs from the "
-                             f"{meta.get(key)} of the start file {args.starts}")  # fmt: skip
-    if starts.seed != args.start_seed or len(starts) < args.num_starts:
-        raise SystemExit(f"--starts: {args.starts} holds {len(starts)} starts of seed "
-                         f"{starts.seed}, not {args.num_starts} of --start-seed "
-                         f"{args.start_seed}")  # fmt: skip
     return starts.take(np.arange(args.num_starts)), int(starts.frames.shape[2])
 
 

@@ -78,7 +78,10 @@
 #                 --merge, EVAL_ARGS appended: one part of the evaluation per call if all of
 #                 it exceeds a call's limit (push-cubes: "--tasks all", then "--tasks one";
 #                 push-chain: "--lengths 8 16 --multimodal-length 0", then "--lengths 32 64"),
-#                 merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/
+#                 merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
+#                 the problems come from the committed problem file
+#                 (eval/starts/push_cubes_seed11.npz, push_chain_seed13.npz: the same states
+#                 on every machine, so this step needs no play data), else from the data
 #   priorev   5   eval/prior_play.py on the push-T prior run
 #   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
 #                 checkpoints/push_t_demos_seed200.work, new rounds of DEMO_ROUND starts
@@ -231,7 +234,9 @@ for s in "$@"; do
                mkdir -p "runs/${sc}_eval"
                [ -f "runs/${sc}_eval/$sc.json" ] || [ ! -f "eval/results/$sc.json" ] \
                  || cp "eval/results/$sc.json" "runs/${sc}_eval/"
-               step sceneeval 590 python3 "eval/$sc.py" --data "data/${sc}_play" \
+               f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
+               probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
+               step sceneeval 590 python3 "eval/$sc.py" "${probs[@]}" \
                  --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
                  --encoder "runs/encoder_$sc/params" --merge ${EVAL_ARGS:-} \
                  --out "runs/${sc}_eval/$sc.json"

@@ -5,7 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wpjax.agent.tasks import goal_image, held_out_starts, load_starts, save_starts
+from wpjax.agent.tasks import (
+    check_start_file,
+    goal_image,
+    held_out_starts,
+    load_starts,
+    save_drawn_starts,
+    save_starts,
+)
 from wpjax.data import load_dataset, train_test_split_episodes, write_dataset
 from wpjax.sim import make_scene
 
@@ -102,6 +109,48 @@ def test_start_files_keep_states_and_histories_exactly_and_refuse_bad_files(ds, 
     with pytest.raises(ValueError, match=r"lacks integer \['seed'\]"):
         load_starts(tmp_path / "noseed.npz")
     assert zipfile.is_zipfile(path)
+
+
+def test_start_files_keep_extra_arrays_and_the_draw_which_the_check_compares(ds, tmp_path):
+    """Extra per-start arrays (a push-chain problem's goal) round-trip; a drawn file records
+    its dataset, and :func:`check_start_file` names the setting that differs."""
+    s = held_out_starts(ds, 4, seed=2, history=2, held_out_fraction=0.4, split_seed=1)
+    goal = np.arange(4 * 6, dtype=np.float32).reshape(4, 6)
+    length = np.array([3, 3, 5, 5])
+    path = save_drawn_starts(tmp_path / "p.npz", ds, s, 0.4, 1,
+                             extra=dict(goal_qpos=goal, length=length), note="x")  # fmt: skip
+    back, meta = load_starts(path)
+    assert sorted(meta["extra"]) == ["goal_qpos", "length"] and meta["note"] == "x"
+    np.testing.assert_array_equal(meta["extra"]["goal_qpos"], goal)
+    np.testing.assert_array_equal(meta["extra"]["length"], length)
+    assert meta["resolution"] == 4 and meta["dataset"]["sha256"]["qpos"] == \
+        ds.meta["fields"]["qpos"]["sha256"]
+    assert meta["dataset"]["metadata"]["kind"] == "play"
+    ok = dict(seed=2, num=4, held_out_fraction=0.4, split_seed=1, history=2)
+    check_start_file(path, back, meta, **ok)  # passes
+    check_start_file(path, back, meta, **dict(ok, num=3))  # fewer than the file holds
+    for change, match in ((dict(seed=3), "holds 4 starts of seed 2, not 4 of seed 3"),
+                          (dict(num=5), "holds 4 starts of seed 2, not 5"),
+                          (dict(split_seed=0), "--split-seed 0 differs from the 1"),
+                          (dict(held_out_fraction=0.1), "--held-out-fraction 0.1 differs"),
+                          (dict(history=4), "histories of 2 frames, the world model needs 4")):
+        with pytest.raises(ValueError, match=match):
+            check_start_file(path, back, meta, **dict(ok, **change))
+    meta["dataset"]["metadata"]["scene"] = "push_t"
+    check_start_file(path, back, meta, **ok, scene="push_t")
+    with pytest.raises(ValueError, match="holds push_t starts, not push_chain ones"):
+        check_start_file(path, back, meta, **ok, scene="push_chain")
+    with pytest.raises(ValueError, match=r"extra 'length' has shape \(3,\), not \[4"):
+        save_starts(tmp_path / "bad.npz", s, extra=dict(length=length[:3]))
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(tmp_path / "lost.npz", **{k: v for k, v in arrays.items() if k != "extra_length"})
+    with pytest.raises(ValueError, match=r"extra arrays \['goal_qpos'\] against meta"):
+        load_starts(tmp_path / "lost.npz")
+    nan = dict(arrays, extra_goal_qpos=np.full_like(goal, np.nan))
+    np.savez(tmp_path / "nan.npz", **nan)
+    with pytest.raises(ValueError, match="extra 'goal_qpos' is float32"):
+        load_starts(tmp_path / "nan.npz")
 
 
 def test_goal_image_shows_the_t_at_the_goal_and_a_clear_pusher():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from scripts import load_script
 from wpjax.data import load_dataset, train_test_split_episodes
@@ -56,3 +57,54 @@ def test_overlay_colours_and_cases_sheet(tmp_path):
     sheet = np.asarray(Image.open(path))
     assert sheet.shape == (2 * (4 + 14 + 4), 2 * (4 + 4), 3)
     np.testing.assert_array_equal(sheet[14:18, 0:4], img)  # first case under its label
+
+
+def test_problem_file_holds_every_length_with_its_goals(play_push_t16, tmp_path, capsys):
+    """``--save-starts`` writes the problems of every length with their goal states and
+    frames; ``--starts`` gives back those of the run's lengths in the order of a draw from the
+    data, and refuses a file of another scene, without goals or with too few problems."""
+    import json
+
+    from wpjax.agent import tasks
+    from wpjax.data import load_dataset
+
+    f = tmp_path / "problems.npz"
+    flags = ["--lengths", "3", "5", "--per-length", "2", "--held-out-fraction", "0.5",
+             "--multimodal-length", "0"]  # fmt: skip
+    assert pch.main(["--data", play_push_t16, "--save-starts", str(f), *flags]) == 0
+    assert "4 push-chain problems of seed 13" in capsys.readouterr().out
+    # the tiny data is push-T's: as a push-chain file it is refused ...
+    wm = tmp_path / "wm"
+    wm.mkdir()
+    run = ["--starts", str(f), "--world-model", str(wm), "--prior", str(wm)]
+    args = pch.parse_args([*run, *flags])
+    with pytest.raises(SystemExit, match="holds push_t starts, not push_chain ones"):
+        pch.file_problems(args, tasks.START_HISTORY)
+    # ... and read back once its record says push-chain
+    with np.load(f) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["dataset"]["metadata"]["scene"] = "push_chain"
+    np.savez(f, **dict(arrays, meta=np.array(json.dumps(meta))))
+    starts, goal, frames = pch.file_problems(args, tasks.START_HISTORY)
+    want = pch.all_problems(load_dataset(play_push_t16), args, tasks.START_HISTORY)
+    np.testing.assert_array_equal(starts.sim.qpos, want[0].sim.qpos)
+    np.testing.assert_array_equal(starts.frames, want[0].frames)
+    np.testing.assert_array_equal(goal.qpos, want[1].qpos)
+    np.testing.assert_array_equal(frames, want[2])
+    one = pch.parse_args([*run, "--lengths", "5", "--per-length", "1", "--held-out-fraction",
+                          "0.5", "--multimodal-length", "0"])  # fmt: skip
+    s1, g1, f1 = pch.file_problems(one, tasks.START_HISTORY)
+    np.testing.assert_array_equal(s1.sim.qpos, want[0].sim.qpos[2:3])  # the first of length 5
+    np.testing.assert_array_equal(f1, want[2][2:3])
+    for argv, match in ((["--lengths", "4"], "holds 0 problems of length 4"),
+                        (["--per-length", "3"], "holds 2 problems of length 3, not")):
+        a = pch.parse_args([*run, *flags, *argv])
+        with pytest.raises(SystemExit, match=match):
+            pch.file_problems(a, tasks.START_HISTORY)
+    plain = tmp_path / "starts.npz"  # a start file without goals
+    tasks.save_starts(plain, starts, held_out_fraction=0.5, split_seed=0)
+    a = pch.parse_args(["--starts", str(plain), "--world-model", str(wm), "--prior", str(wm),
+                        *flags])  # fmt: skip
+    with pytest.raises(SystemExit, match="lacks the goals of a push-chain problem file"):
+        pch.file_problems(a, tasks.START_HISTORY)

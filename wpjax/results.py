@@ -113,6 +113,19 @@ def fingerprint(settings: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
+def files_digest(path: str | os.PathLike, content: bool) -> str:
+    """A hash of the files under ``path``: their names and sizes, and with ``content`` their
+    bytes."""
+    path = Path(path)
+    h = hashlib.sha256()
+    files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
+    for q in files:
+        h.update(f"{q.relative_to(path) if path.is_dir() else q.name}:{q.stat().st_size};".encode())
+        if content:
+            h.update(q.read_bytes())
+    return h.hexdigest()[:16]
+
+
 _COMMIT_AT_START = git_commit()
 
 

@@ -126,13 +126,21 @@ def held_out_starts(
 
 
 STARTS_FORMAT = "wpjax-starts"
+START_HISTORY = 4  # frames of history a start file's starts bring (the shipped world models')
+_EXTRA = "extra_"  # the key prefix of save_starts' extra arrays
 _START_FIELDS = {"frames": np.uint8, "actions": np.float32, "qpos": np.float32,
                  "qvel": np.float32, "episode": np.int64, "step": np.int64}  # fmt: skip
 
 
-def save_starts(path, starts: StartSet, **meta: Any) -> Path:
+def save_starts(path, starts: StartSet, extra: dict[str, np.ndarray] | None = None,
+                **meta: Any) -> Path:
     """Write ``starts`` to the start file ``path`` (``.npz``, atomically) with ``meta`` (JSON
-    values: how they were drawn) next to the arrays; returns ``path``."""
+    values: how they were drawn) next to the arrays; returns ``path``.
+
+    ``extra``: more per-start arrays (leading axis ``[B]``; e.g. the goal state and frame of
+    each push-chain problem), kept under their names and returned by :func:`load_starts` in
+    ``meta["extra"]``.
+    """
     import json
 
     from wpjax.fileio import atomic_path
@@ -140,18 +148,68 @@ def save_starts(path, starts: StartSet, **meta: Any) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"save_starts: {path} must end in .npz")
+    extra = {k: np.asarray(v) for k, v in (extra or {}).items()}
+    for k, v in extra.items():
+        if v.ndim == 0 or v.shape[0] != len(starts):
+            raise ValueError(f"save_starts: extra {k!r} has shape {v.shape}, not "
+                             f"[{len(starts)}, …]")
     doc = dict(format=STARTS_FORMAT, version=1, seed=int(starts.seed), count=len(starts),
-               history=int(starts.frames.shape[1]), **meta)  # fmt: skip
+               history=int(starts.frames.shape[1]), extra=sorted(extra), **meta)  # fmt: skip
     arrays = dict(frames=starts.frames, actions=starts.actions, qpos=starts.sim.qpos,
                   qvel=starts.sim.qvel, episode=starts.episode, step=starts.step)  # fmt: skip
     arrays = {k: np.asarray(v, _START_FIELDS[k]) for k, v in arrays.items()}
+    arrays |= {_EXTRA + k: v for k, v in extra.items()}
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
     return path
 
 
+def save_drawn_starts(path, ds: Dataset, starts: StartSet, held_out_fraction: float,
+                      split_seed: int, extra: dict[str, np.ndarray] | None = None,
+                      **meta: Any) -> Path:
+    """:func:`save_starts` for starts drawn from the dataset ``ds`` (by :func:`held_out_starts`
+    or the like): the file records the episode split, the frames' resolution and the dataset
+    (its path, metadata and the SHA-256 of each field), so that :func:`check_start_file` can
+    tell a file of another scene, split or seed."""
+    from wpjax.checkpoint import portable_path
+
+    sha = {k: v["sha256"] for k, v in ds.meta["fields"].items()}
+    return save_starts(path, starts, extra, held_out_fraction=held_out_fraction,
+                       split_seed=split_seed, resolution=int(ds["frames"].shape[1]),
+                       dataset=dict(path=portable_path(ds.path), sha256=sha,
+                                    metadata=ds.metadata), **meta)  # fmt: skip
+
+
+def check_start_file(path, starts: StartSet, meta: dict, *, seed: int, num: int,
+                     held_out_fraction: float, split_seed: int, scene: str | None = None,
+                     history: int | None = None) -> None:
+    """Whether the start file ``path`` (``starts, meta`` from :func:`load_starts`) holds at
+    least ``num`` starts drawn with ``seed`` on the episode split ``(held_out_fraction,
+    split_seed)``, from play data of ``scene`` and with ``history`` frames (each checked when
+    given; a file without the scene's record passes that check).
+
+    Raises:
+        ValueError: naming the file and the first setting that differs.
+    """
+    for key, want in (("held_out_fraction", held_out_fraction), ("split_seed", split_seed)):
+        if meta.get(key) != want:
+            raise ValueError(f"--{key.replace('_', '-')} {want} differs from the "
+                             f"{meta.get(key)} of the start file {path}")  # fmt: skip
+    if starts.seed != seed or len(starts) < num:
+        raise ValueError(f"{path} holds {len(starts)} starts of seed {starts.seed}, not {num} "
+                         f"of seed {seed}")  # fmt: skip
+    drawn_in = ((meta.get("dataset") or {}).get("metadata") or {}).get("scene")
+    if scene is not None and drawn_in not in (None, scene):
+        raise ValueError(f"{path} holds {drawn_in} starts, not {scene} ones")
+    if history is not None and starts.frames.shape[1] != history:
+        raise ValueError(f"{path} holds histories of {starts.frames.shape[1]} frames, the world "
+                         f"model needs {history} (the draw depends on it: save the starts "
+                         f"again)")  # fmt: skip
+
+
 def load_starts(path) -> tuple[StartSet, dict]:
-    """``(starts, meta)`` of a start file written by :func:`save_starts`.
+    """``(starts, meta)`` of a start file written by :func:`save_starts`; ``meta["extra"]``
+    holds its extra arrays by name (empty without).
 
     Raises:
         ValueError: naming the file and what is wrong (missing, not a start file, a field
@@ -194,6 +252,15 @@ def load_starts(path) -> tuple[StartSet, dict]:
                                          for k in ("actions", "qpos", "qvel")):  # fmt: skip
         raise ValueError(f"start file {path}: {n} starts against meta count "
                          f"{meta.get('count')}, or non-finite actions or states")  # fmt: skip
+    extra = {k[len(_EXTRA):]: v for k, v in arrays.items() if k.startswith(_EXTRA)}
+    if sorted(extra) != sorted(meta.get("extra", [])):
+        raise ValueError(f"start file {path}: extra arrays {sorted(extra)} against meta "
+                         f"{meta.get('extra', [])}")  # fmt: skip
+    for k, v in extra.items():
+        if v.ndim == 0 or v.shape[0] != n or (v.dtype.kind == "f" and not np.isfinite(v).all()):
+            raise ValueError(f"start file {path}: extra {k!r} is {v.dtype} {v.shape}, expected "
+                             f"leading axis {n} and finite values")  # fmt: skip
+    meta["extra"] = extra
     sim = SimState(qpos=arrays["qpos"], qvel=arrays["qvel"])
     return StartSet(sim=sim, frames=arrays["frames"], actions=arrays["actions"],
                     episode=arrays["episode"], step=arrays["step"], seed=int(meta["seed"])), meta
@@ -421,5 +488,7 @@ __all__ = [
     "progress_method",
     "run_method",
     "save_starts",
+    "save_drawn_starts",
+    "check_start_file",
     "turned_goal_images",
 ]
