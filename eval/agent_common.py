@@ -22,7 +22,8 @@ def add_model_flags(p: argparse.ArgumentParser, scene: str) -> None:
                    help="a problem file (--save-starts) instead of --data: the problems' states "
                    "fixed once, as drawn from the play data")  # fmt: skip
     p.add_argument("--save-starts", type=Path, default=None, metavar="FILE",
-                   help="draw the problems from --data, write them to FILE (.npz) and exit")
+                   help="draw the problems from --data, write them to FILE (.npz) and exit "
+                   "(histories of --world-model's length if given, else 4)")  # fmt: skip
     p.add_argument("--held-out-fraction", type=float, default=0.1,
                    help="the world model's episode split the problems come from (0.1)")
     p.add_argument("--split-seed", type=int, default=0)
@@ -47,7 +48,7 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
     if args.save_starts is not None:
         if args.data is None or args.starts is not None or args.save_starts.suffix != ".npz":
             p.error("--save-starts FILE.npz draws the problems from --data (not --starts)")
-        names = ("data",)
+        names = ("data",) + (("world_model",) if args.world_model is not None else ())
     else:
         if (args.data is None) == (args.starts is None):
             p.error("give one of --data (draw the problems) and --starts (a problem file)")
@@ -84,6 +85,16 @@ def load_models(args: argparse.Namespace):
     wm, wm_params = wm_lib.load(args.world_model)
     prior, prior_params = prior_lib.load(args.prior)
     return ds, wm, wm_params, prior, prior_params
+
+
+def saved_history(args: argparse.Namespace) -> int:
+    """The frames of history ``--save-starts`` gives each problem: the ``--world-model``'s
+    when one is given, else :data:`wpjax.agent.tasks.START_HISTORY` (the shipped configs')."""
+    if args.world_model is None:
+        return tasks.START_HISTORY
+    from wpjax import world_model as wm_lib
+
+    return wm_lib.load(args.world_model)[0].history
 
 
 def save_problems(args: argparse.Namespace, starts: tasks.StartSet, ds, what: str,

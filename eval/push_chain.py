@@ -28,10 +28,11 @@ part has none; the IoU figure is redrawn over all lengths, and each part's cases
 ``<out stem>_cases_L<lengths>.png``. Each part is its own batch, with its own planner keys.
 
 Problem file: ``--data D --save-starts FILE.npz`` draws the problems of every length
-(histories of 4 frames) and writes them, each with its goal state, goal frame and length, and
-the dataset's record (:func:`wpjax.agent.tasks.save_drawn_starts`); ``--starts FILE`` runs
-from that file instead of ``--data`` (the first ``--per-length`` problems of each length of
-``--lengths``), so the problems are the same states on every machine. The committed
+(histories as long as ``--world-model``'s if given, else 4 frames) and writes them, each
+with its goal state, goal frame and length, and the dataset's record
+(:func:`wpjax.agent.tasks.save_drawn_starts`); ``--starts FILE`` runs from that file instead
+of ``--data`` (the first ``--per-length`` problems of each length of ``--lengths``), so the
+problems are the same states on every machine. The committed
 ``eval/starts/push_chain_seed13.npz`` holds 20 problems of each of the lengths 8, 16, 32 and
 64, drawn on the CPU from ``python -m wpjax.data.generate --scene push_chain --hours 4
 --resolution 64 --seed 0``.
@@ -210,7 +211,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.multimodal_length = 8 if args.tiny else 32
     if min(args.lengths) < 1 or args.per_length < 1:
         p.error("--lengths and --per-length must be >= 1")
-    if args.multimodal_length and args.multimodal_length not in args.lengths:
+    if args.save_starts is None and args.multimodal_length and \
+            args.multimodal_length not in args.lengths:
         p.error(f"--multimodal-length {args.multimodal_length} is not one of --lengths")
     agent_common.check_model_flags(p, args)
     return args
@@ -222,7 +224,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.save_starts is not None:
         ds = agent_common.load_dataset_arg(args, verify=True)
-        starts, goal, goal_frames = all_problems(ds, args, tasks.START_HISTORY)
+        starts, goal, goal_frames = all_problems(ds, args, agent_common.saved_history(args))
         return agent_common.save_problems(
             args, starts, ds, "push-chain problems",
             extra=dict(goal_qpos=goal.qpos, goal_qvel=goal.qvel, goal_frames=goal_frames,

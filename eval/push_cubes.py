@@ -40,7 +40,8 @@ plan's world-model frames over the simulator's open-loop replay). The tasks run 
 (each task's planner keys then differ from those of the joint batch).
 
 Problem file: ``--data D --save-starts FILE.npz`` draws the starts (``--num-problems``, seed
-``--start-seed``, histories of 4 frames) and writes them with the dataset's record
+``--start-seed``, histories as long as ``--world-model``'s if given, else 4 frames) and
+writes them with the dataset's record
 (:func:`wpjax.agent.tasks.save_drawn_starts`); ``--starts FILE`` then runs from that file
 instead of ``--data``, so the problems are the same states on every machine (MJX play data
 regenerated elsewhere holds other states at the same episodes and steps). The committed
@@ -211,7 +212,8 @@ def main(argv=None) -> int:
     n = args.num_problems
     if args.save_starts is not None:
         ds = agent_common.load_dataset_arg(args, verify=True)
-        starts = tasks.held_out_starts(ds, n, args.start_seed, tasks.START_HISTORY,
+        starts = tasks.held_out_starts(ds, n, args.start_seed,
+                                       agent_common.saved_history(args),
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
         return agent_common.save_problems(args, starts, ds, "push-cubes starts")
     config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,

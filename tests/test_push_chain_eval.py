@@ -71,7 +71,8 @@ def test_problem_file_holds_every_length_with_its_goals(play_push_t16, tmp_path,
     f = tmp_path / "problems.npz"
     flags = ["--lengths", "3", "5", "--per-length", "2", "--held-out-fraction", "0.5",
              "--multimodal-length", "0"]  # fmt: skip
-    assert pch.main(["--data", play_push_t16, "--save-starts", str(f), *flags]) == 0
+    # saving needs no --multimodal-length among the lengths (nothing runs)
+    assert pch.main(["--data", play_push_t16, "--save-starts", str(f), *flags[:-2]]) == 0
     assert "4 push-chain problems of seed 13" in capsys.readouterr().out
     # the tiny data is push-T's: as a push-chain file it is refused ...
     wm = tmp_path / "wm"

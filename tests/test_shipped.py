@@ -206,3 +206,47 @@ def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documen
         np.testing.assert_allclose(ep["qpos"][0], np.asarray(start.qpos), atol=1e-6)
         pos, yaw = pose_errors(jnp.asarray(ep["poses"][rec["success_step"]][0]), goal)
         assert float(pos) <= crit.pos_m and float(yaw) <= crit.yaw_rad
+
+
+# the committed problem files and what their evaluations ask of them (seed, count)
+START_FILES = {"push_t_seed7.npz": ("push_t", 7, 100), "push_t_seed8.npz": ("push_t", 8, 20),
+               "push_cubes_seed11.npz": ("push_cubes", 11, 50),
+               "push_chain_seed13.npz": ("push_chain", 13, 80)}  # fmt: skip
+
+
+def test_every_committed_start_file_is_documented_here():
+    have = sorted(p.name for p in (ROOT.parent / "eval" / "starts").glob("*.npz"))
+    assert have == sorted(START_FILES)
+
+
+@pytest.mark.parametrize("name", sorted(START_FILES))
+def test_committed_start_files_hold_the_states_their_frames_show(name):
+    """Each committed start file passes its evaluation's checks, names no machine path, and
+    its states render to the frames it holds (a push-chain goal state to its goal frame):
+    the states and frames are of one draw."""
+    import numpy as np
+
+    from wpjax.agent import tasks
+    from wpjax.sim import SimState, make_scene
+
+    path = ROOT.parent / "eval" / "starts" / name
+    scene_name, seed, count = START_FILES[name]
+    starts, meta = tasks.load_starts(path)
+    tasks.check_start_file(path, starts, meta, seed=seed, num=count, held_out_fraction=0.1,
+                           split_seed=0, scene=scene_name, history=tasks.START_HISTORY)
+    assert len(starts) == count and meta["resolution"] == starts.frames.shape[2] == 64
+    _no_absolute_paths({k: v for k, v in meta.items() if k != "extra"})
+    scene = make_scene(scene_name, resolution=64)
+    render = jax.jit(jax.vmap(scene.render))
+    pick = np.arange(0, count, max(1, count // 8))  # a few of them: the CPU renders slowly
+    sim = jax.tree.map(lambda x: jnp.asarray(x[pick]), starts.sim)
+    diff = np.abs(np.asarray(render(sim), np.int16) - starts.frames[pick, -1])
+    assert diff.mean() < 0.5, f"{name}: states and frames differ by {diff.mean():.2f}"
+    if scene_name == "push_chain":
+        x = meta["extra"]
+        assert sorted(set(x["length"].tolist())) == [8, 16, 32, 64]
+        assert np.all(np.bincount(x["length"])[[8, 16, 32, 64]] == 20)
+        goal = SimState(qpos=jnp.asarray(x["goal_qpos"][pick]),
+                        qvel=jnp.asarray(x["goal_qvel"][pick]))  # fmt: skip
+        diff = np.abs(np.asarray(render(goal), np.int16) - x["goal_frames"][pick])
+        assert diff.mean() < 0.5, f"{name}: goal states and frames differ by {diff.mean():.2f}"
