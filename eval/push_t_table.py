@@ -89,6 +89,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
+
+import agent_common  # noqa: E402  (the problem files' flags, shared with push_cubes.py)
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
@@ -96,7 +99,6 @@ from wpjax.agent import tasks  # noqa: E402
 from wpjax.baselines import rollout as ro  # noqa: E402
 from wpjax.checkpoint import CheckpointError  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
-from wpjax.data import DatasetError, load_dataset  # noqa: E402
 from wpjax.fileio import atomic_path  # noqa: E402
 from wpjax.parallel import add_devices_flag, mesh_from_args  # noqa: E402
 from wpjax.planning.oracle_settings import (  # noqa: E402
@@ -109,7 +111,6 @@ from wpjax.results import (  # noqa: E402
     files_digest,
     fingerprint,
     merge_methods,
-    provenance,
     write_results,
 )
 from wpjax.sim import SimState, make_scene  # noqa: E402
@@ -585,31 +586,18 @@ def read_old(args, num_starts: int) -> dict | None:
 
 def save_starts(args) -> int:
     """``--save-starts``: draw the table's starts from ``--data`` and write the start file."""
-    from wpjax.checkpoint import portable_path
-
-    try:
-        ds = load_dataset(args.data, verify=True)
-    except DatasetError as e:
-        raise SystemExit(f"--data: {e}") from e
+    ds = agent_common.load_dataset_arg(args, verify=True)
     starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, START_HISTORY,
                                    args.held_out_fraction, args.split_seed)  # fmt: skip
-    tasks.save_drawn_starts(args.save_starts, ds, starts, args.held_out_fraction,
-                            args.split_seed, provenance=provenance())  # fmt: skip
-    print(f"wrote {portable_path(args.save_starts)}: {len(starts)} starts of seed "
-          f"{args.start_seed} from {portable_path(args.data)}")
-    return 0
+    return agent_common.save_problems(args, starts, ds, "push-T starts")
 
 
-def file_starts(args) -> tuple[tasks.StartSet, int]:
+def file_starts(args, history: int | None) -> tuple[tasks.StartSet, int]:
     """``(starts, resolution)`` of ``--starts``: its first ``--num-starts``, drawn with the
-    flags' seed and split (anything else exits with a message)."""
-    try:
-        starts, meta = tasks.load_starts(args.starts)
-        tasks.check_start_file(args.starts, starts, meta, seed=args.start_seed,
-                               num=args.num_starts, held_out_fraction=args.held_out_fraction,
-                               split_seed=args.split_seed, scene="push_t")  # fmt: skip
-    except ValueError as e:
-        raise SystemExit(f"--starts: {e}") from e
+    flags' seed and split and with ``history`` frames when given (anything else exits with a
+    message)."""
+    starts, _ = agent_common.load_problems(args, "push_t", args.start_seed, args.num_starts,
+                                           history)  # fmt: skip
     return starts.take(np.arange(args.num_starts)), int(starts.frames.shape[2])
 
 
@@ -619,8 +607,17 @@ def main(argv: list[str] | None = None) -> int:
         return save_starts(args)
     old = read_old(args, args.num_starts)
     recorded = (old or {}).get("starts")
+    history = START_HISTORY
+    if args.methods:
+        from wpjax import world_model as wm_lib
+
+        try:
+            wm, wm_params = wm_lib.load(args.world_model)
+        except (CheckpointError, ConfigError, ValueError) as e:
+            raise SystemExit(f"--world-model: {e}") from e
+        history = wm.history
     if args.starts is not None:
-        starts, res = file_starts(args)
+        starts, res = file_starts(args, history if args.methods else None)
     elif args.data is None:  # BC rows only, on the starts recorded in --out
         if recorded is None:
             raise SystemExit(f"--data is needed: {args.out} records no starts (a table written "
@@ -638,26 +635,10 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{args.out} records {len(starts)} starts of seed {starts.seed}, "
                              f"not {args.num_starts} of seed {args.start_seed}")
     else:
-        try:
-            ds = load_dataset(args.data, verify=False)
-        except DatasetError as e:
-            raise SystemExit(f"--data: {e}") from e
+        ds = agent_common.load_dataset_arg(args)
         res = int(ds["frames"].shape[1])
     scene = make_scene("push_t", resolution=res)
     rows, per_start, timing, figures = [], [], [], []
-    history = START_HISTORY
-    if args.methods:
-        from wpjax import world_model as wm_lib
-
-        try:
-            wm, wm_params = wm_lib.load(args.world_model)
-        except (CheckpointError, ConfigError, ValueError) as e:
-            raise SystemExit(f"--world-model: {e}") from e
-        history = wm.history
-        if args.starts is not None and starts.frames.shape[1] != history:
-            raise SystemExit(f"--starts: {args.starts} holds histories of "
-                             f"{starts.frames.shape[1]} frames, the world model needs "
-                             f"{history} (the draw depends on it: save the starts again)")
     if args.data is not None:
         starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, history,
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
@@ -674,10 +655,7 @@ def main(argv: list[str] | None = None) -> int:
         goal="scene.goal (T at the board centre)",
     )  # fmt: skip
     if args.starts is not None:
-        from wpjax.checkpoint import portable_path
-
-        config["starts_file"] = dict(path=portable_path(args.starts),
-                                     digest=files_digest(args.starts, content=True))
+        config["starts_file"] = agent_common.problems_record(args)
 
     def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
         """Everything so far (finished methods and the one in progress) to ``--out``."""
