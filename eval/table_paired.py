@@ -110,6 +110,16 @@ def load_table(path: Path) -> dict:
     return doc
 
 
+def source_record(path: Path, doc: dict) -> dict:
+    """The ``source`` entry of a result read from the table ``doc`` at ``path``: its path
+    (relative to the checkout when inside it) and provenance."""
+    try:
+        table = str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        table = path.name
+    return {"table": table, "provenance": doc.get("provenance")}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -140,12 +150,7 @@ def main(argv=None):
             print(f"skipped: {e}", file=sys.stderr)
     if not rows:
         raise SystemExit("error: no pair of methods shares a start")
-    try:
-        table = str(args.table.resolve().relative_to(ROOT))
-    except ValueError:
-        table = args.table.name
-    write_results(args.out, rows,
-                  extra={"source": {"table": table, "provenance": doc.get("provenance")}})
+    write_results(args.out, rows, extra={"source": source_record(args.table, doc)})
 
 
 if __name__ == "__main__":
