@@ -47,7 +47,9 @@
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a
 #                 machine without it starts from eval/results/push_t_table.json, the committed
-#                 partial table, if there is one), copied with its .md and figures to OUT
+#                 partial table, if there is one), copied with its .md and figures to OUT;
+#                 TABLE_LIMIT (s, default 590) ends it sooner, to leave the rest of the
+#                 budget to later steps when a slice would not fit anyway
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
 #   tablebc   7   the BC rows of the table: eval/push_t_table.py --merge with the runs of
@@ -318,7 +320,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            # each finished slice is copied to OUT as it lands, so that the slices done come
            # back even if the call is cut off before the step ends
            mirror runs/table/push_t_table.json
-           step table 590 python3 eval/push_t_table.py --starts "$STARTS" --resume \
+           step table "${TABLE_LIMIT:-590}" python3 eval/push_t_table.py --starts "$STARTS" --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-20}" \
              --no-step-progress --out runs/table/push_t_table.json
            unmirror
