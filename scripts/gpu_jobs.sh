@@ -131,6 +131,12 @@
 set -u
 if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
+# every step named is checked before anything runs (a typo would otherwise stop the call
+# only after the steps before it)
+STEPS="bench data wm prior encoder sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
+for s in "$@"; do
+  [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
+done
 T0=$(date +%s)
 mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
