@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +34,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/table_paired.py
 
-from table_paired import THRESHOLDS_CM, load_table, source_record  # noqa: E402
+from table_paired import (  # noqa: E402
+    THRESHOLDS_CM,
+    chosen_methods,
+    load_table,
+    per_start,
+    source_record,
+)
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax.results import write_results  # noqa: E402
@@ -115,21 +120,11 @@ def main(argv=None):
     pos_edges = _edges(p, "pos-edges", args.pos_edges)
 
     doc = load_table(args.table)
-    have = list(dict.fromkeys(r.get("source", r.get("method")) for r in doc["per_start"]))
-    protocols = sorted({r.get("protocol") for r in doc["per_start"]})
-    if args.protocol not in protocols:
-        p.error(f"--protocol {args.protocol!r} is not in the table (it has {protocols})")
-    methods = args.methods or have
-    unknown = [m for m in methods if m not in have]
-    if unknown:
-        p.error(f"--methods {unknown} not in the table (it has {have})")
+    methods = chosen_methods(p, doc, args.methods, args.protocol)
     pos_cm, yaw_rad = start_errors(doc, args.table)
     rows = []
     for m in methods:
-        records: dict[int, list[dict]] = defaultdict(list)
-        for r in doc["per_start"]:
-            if r.get("source", r.get("method")) == m and r.get("protocol") == args.protocol:
-                records[int(r["start"])].append(r)
+        records = per_start(doc, m, args.protocol)
         if not records:
             print(f"skipped: {m} has no {args.protocol} records", file=sys.stderr)
             continue

@@ -110,6 +110,20 @@ def load_table(path: Path) -> dict:
     return doc
 
 
+def chosen_methods(p: argparse.ArgumentParser, doc: dict, methods: list[str] | None,
+                   protocol: str) -> list[str]:
+    """``methods`` (default: every method of the table's ``per_start`` records, in order),
+    after checking that they and ``protocol`` are in the table (else ``p.error``)."""
+    have = list(dict.fromkeys(r.get("source", r.get("method")) for r in doc["per_start"]))
+    protocols = sorted({r.get("protocol") for r in doc["per_start"]})
+    if protocol not in protocols:
+        p.error(f"--protocol {protocol!r} is not in the table (it has {protocols})")
+    unknown = [m for m in methods or () if m not in have]
+    if unknown:
+        p.error(f"--methods {unknown} not in the table (it has {have})")
+    return list(methods or have)
+
+
 def source_record(path: Path, doc: dict) -> dict:
     """The ``source`` entry of a result read from the table ``doc`` at ``path``: its path
     (relative to the checkout when inside it) and provenance."""
@@ -132,14 +146,7 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     doc = load_table(args.table)
-    have = list(dict.fromkeys(r.get("source", r.get("method")) for r in doc["per_start"]))
-    protocols = sorted({r.get("protocol") for r in doc["per_start"]})
-    if args.protocol not in protocols:
-        p.error(f"--protocol {args.protocol!r} is not in the table (it has {protocols})")
-    methods = args.methods or have
-    unknown = [m for m in methods if m not in have]
-    if unknown:
-        p.error(f"--methods {unknown} not in the table (it has {have})")
+    methods = chosen_methods(p, doc, args.methods, args.protocol)
     if len(methods) < 2:
         p.error("--methods needs two or more methods")
     rows = []
