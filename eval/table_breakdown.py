@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/table_paired.py
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/table_paired.py, push_t_table.py
 
 from table_paired import (  # noqa: E402
     THRESHOLDS_CM,
@@ -50,25 +50,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def start_errors(doc: dict, path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(pos_err_cm [N], yaw_err_rad [N])`` of the table's recorded starts against the
-    push-T goal, from their simulator states."""
+    push-T goal, from their simulator states (read by the table's own
+    :func:`push_t_table.starts_from_record`)."""
     import jax
-    import jax.numpy as jnp
+    from push_t_table import starts_from_record
 
-    from wpjax.sim import SimState, make_scene
+    from wpjax.sim import make_scene
     from wpjax.sim.metrics import pose_errors
 
-    rec = doc.get("starts")
+    if not isinstance(doc.get("starts"), dict):
+        raise SystemExit(f"error: {path} records no starts; a table written before starts "
+                         f"were recorded cannot be broken down")  # fmt: skip
     try:
-        qpos = np.asarray(rec["qpos"], np.float32)
-        qvel = np.asarray(rec["qvel"], np.float32)
-    except (KeyError, TypeError, ValueError) as e:
-        raise SystemExit(f"error: {path} records no readable starts ({e!r}); a table written "
-                         f"before starts were recorded cannot be broken down") from None
-    if qpos.ndim != 2 or qvel.shape[0] != qpos.shape[0] or not np.isfinite(qpos).all():
-        raise SystemExit(f"error: {path}: its starts record is malformed (qpos {qpos.shape}, "
-                         f"qvel {qvel.shape}, or non-finite)")  # fmt: skip
+        starts, _ = starts_from_record(doc["starts"], path)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     scene = make_scene("push_t", resolution=16)  # poses only: no frame is rendered
-    poses = jax.vmap(scene.poses)(SimState(qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel)))
+    poses = jax.vmap(scene.poses)(jax.tree.map(np.asarray, starts.sim))
     pos, yaw = pose_errors(poses[:, 0], scene.goal[0])
     return 100.0 * np.asarray(pos), np.asarray(yaw)
 

@@ -36,7 +36,9 @@ def table_doc():
         s = scene.state_from_poses(pose[None], np.array([0.2, 0.2]))
         qpos.append(np.asarray(s.qpos))
         qvel.append(np.asarray(s.qvel))
-    return {"starts": {"qpos": np.array(qpos).tolist(), "qvel": np.array(qvel).tolist()},
+    starts = {"qpos": np.array(qpos).tolist(), "qvel": np.array(qvel).tolist(),
+              "episode": [0, 1, 2, 3], "step": [5, 6, 7, 8], "resolution": 16, "seed": 7}
+    return {"starts": starts,
             "per_start": [], "provenance": {"command": "test"}}
 
 
@@ -44,8 +46,11 @@ def test_start_errors_are_read_from_the_recorded_states(table_doc, tmp_path):
     pos, yaw = bd.start_errors(table_doc, tmp_path)
     np.testing.assert_allclose(pos, [5.0, 12.0, 20.0, 5.0], atol=1e-3)
     np.testing.assert_allclose(yaw, [0.5, 1.5, 2.5, 2.5], atol=1e-4)
-    with pytest.raises(SystemExit, match="records no readable starts"):
+    with pytest.raises(SystemExit, match="records no starts"):
         bd.start_errors({"per_start": []}, tmp_path)
+    bad = {**table_doc["starts"], "qvel": table_doc["starts"]["qvel"][:2]}
+    with pytest.raises(SystemExit, match="malformed"):
+        bd.start_errors({"starts": bad}, tmp_path)
 
 
 def test_bins_count_successes_runs_and_near_misses():
