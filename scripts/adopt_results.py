@@ -15,7 +15,9 @@ r"""Adopt a result JSON that came back from the GPU machine into the repository.
 - prefixes its provenance's ``command`` with ``--command``, the GPU call that ran it
   (``"<call>, which ran: <command>"``), so the file says how to make it again;
 - sets provenance notes given as ``--note KEY=TEXT`` (``status_note``, ``paths_note``);
-- writes the destination atomically (indent 2, as :func:`wpjax.results.write_results` does).
+- writes the destination atomically (indent 2, as :func:`wpjax.results.write_results` does),
+  and, where the JSON came back with its markdown rendering next to it (``t.json`` and
+  ``t.md``, as ``eval/push_t_table.py`` writes them), that ``.md`` next to the destination.
 
 The JSON's numbers are not touched.
 """
@@ -91,6 +93,11 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
         missing = [n for n in names if not (figures / n).is_file()]
         if missing:
             raise SystemExit(f"error: --figures {figures} lacks {missing}")
+    md_src = src.with_suffix(".md")
+    try:
+        md = md_src.read_text() if md_src.is_file() else None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SystemExit(f"error: {md_src}: not a readable markdown file ({e})") from None
     if command and not prov["command"].startswith(command):
         prov["command"] = f"{command}, which ran: {prov['command']}"
     prov.update(notes)
@@ -101,6 +108,9 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
     with atomic_path(dest) as tmp, open(tmp, "w") as f:
         json.dump(doc, f, indent=2, allow_nan=False)
         f.write("\n")
+    if md is not None:
+        with atomic_path(dest.with_suffix(".md")) as tmp:
+            tmp.write_text(md)
     return names
 
 

@@ -26,6 +26,7 @@ def returned(tmp_path):
            "notes": "runs/table/figures/push_t_table_a.png is left alone outside figure keys"}
     src = back / "t.json"
     src.write_text(json.dumps(doc))
+    (back / "t.md").write_text("| method | 5 cm |\n|---|---|\n| a | 50% |\n")
     return src, back, doc
 
 
@@ -46,6 +47,7 @@ def test_adopt_moves_figures_and_names_the_gpu_call(tmp_path):
     figs = tmp_path / "eval" / "results" / "figures"
     assert (figs / "push_t_table_b.png").read_bytes() == b"png-b"
     assert dest.read_text().startswith('{\n  "provenance"')  # indent 2, as write_results
+    assert dest.with_suffix(".md").read_text() == (back / "t.md").read_text()
     # adopting the adopted file again does not prefix the command twice
     adopt.adopt(dest, tmp_path / "eval" / "results" / "u.json",
                 "bash scripts/gpu_jobs.sh $OUT 585 table", None, {}, tmp_path)  # fmt: skip
@@ -69,6 +71,7 @@ def test_bad_input_is_refused_and_nothing_is_written(tmp_path, capsys):
     with pytest.raises(SystemExit, match="no provenance"):
         adopt.adopt(bad, dest, None, None, {}, tmp_path)
     assert not dest.exists() and not (tmp_path / "eval" / "results" / "figures").exists()
+    assert not dest.with_suffix(".md").exists()
     with pytest.raises(SystemExit):
         adopt.main([str(src), str(dest), "--note", "no equals sign"])
     assert "KEY=TEXT" in capsys.readouterr().err
