@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/table_paired.py
 from table_paired import (  # noqa: E402
     THRESHOLDS_CM,
     chosen_methods,
+    default_out,
     load_table,
     per_start,
     source_record,
@@ -111,9 +112,11 @@ def main(argv=None):
                    help="lower edges of the start yaw-error bins, rad (default 0 1 2)")
     p.add_argument("--pos-edges", type=float, nargs="+", default=[0.0, 10.0, 15.0],
                    help="lower edges of the start position-error bins, cm (default 0 10 15)")
-    p.add_argument("--out", type=Path,
-                   default=ROOT / "eval/results/push_t_table_breakdown.json")
+    p.add_argument("--out", type=Path, default=None,
+                   help="default eval/results/push_t_table_breakdown.json for closed_loop, "
+                        "push_t_table_breakdown_<protocol>.json for another protocol")
     args = p.parse_args(argv)
+    out = args.out or default_out("push_t_table_breakdown", args.protocol)
     yaw_edges = _edges(p, "yaw-edges", args.yaw_edges)
     pos_edges = _edges(p, "pos-edges", args.pos_edges)
 
@@ -135,7 +138,7 @@ def main(argv=None):
                      for r in bin_rows(records, values, edges, by)]  # fmt: skip
     if not rows:
         raise SystemExit("error: no method has records under that protocol")
-    write_results(args.out, rows, extra={"source": source_record(args.table, doc)})
+    write_results(out, rows, extra={"source": source_record(args.table, doc)})
 
 
 if __name__ == "__main__":

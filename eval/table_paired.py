@@ -1,6 +1,7 @@
 r"""Paired comparisons of the push-T table's methods, start by start.
 
     python eval/table_paired.py                          # every pair in the committed table
+    python eval/table_paired.py --protocol world_model   # -> ..._paired_world_model.json
     python eval/table_paired.py --methods mcts_progress mcts_progress_turns \
         --protocol closed_loop --out runs/paired.json
 
@@ -134,6 +135,14 @@ def source_record(path: Path, doc: dict) -> dict:
     return {"table": table, "provenance": doc.get("provenance")}
 
 
+def default_out(stem: str, protocol: str) -> Path:
+    """Where a result read from the table goes without ``--out``: ``eval/results/<stem>.json``
+    for the closed loop, ``<stem>_<protocol>.json`` for another protocol, so that running one
+    protocol after the other does not overwrite the first."""
+    suffix = "" if protocol == "closed_loop" else f"_{protocol}"
+    return ROOT / "eval" / "results" / f"{stem}{suffix}.json"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -142,8 +151,11 @@ def main(argv=None):
                    help="the methods to compare pairwise (default: all in the table)")
     p.add_argument("--protocol", default="closed_loop",
                    help="world_model, open_loop or closed_loop (default closed_loop)")
-    p.add_argument("--out", type=Path, default=ROOT / "eval/results/push_t_table_paired.json")
+    p.add_argument("--out", type=Path, default=None,
+                   help="default eval/results/push_t_table_paired.json for closed_loop, "
+                        "push_t_table_paired_<protocol>.json for another protocol")
     args = p.parse_args(argv)
+    out = args.out or default_out("push_t_table_paired", args.protocol)
 
     doc = load_table(args.table)
     methods = chosen_methods(p, doc, args.methods, args.protocol)
@@ -157,7 +169,7 @@ def main(argv=None):
             print(f"skipped: {e}", file=sys.stderr)
     if not rows:
         raise SystemExit("error: no pair of methods shares a start")
-    write_results(args.out, rows, extra={"source": source_record(args.table, doc)})
+    write_results(out, rows, extra={"source": source_record(args.table, doc)})
 
 
 if __name__ == "__main__":

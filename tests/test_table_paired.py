@@ -94,3 +94,11 @@ def test_cli_writes_rows_and_rejects_bad_input(tmp_path, capsys):
     assert "--protocol 'open_loop' is not in the table" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         paired.main(["--table", str(table), "--methods", "a", "--out", str(out)])
+
+
+def test_default_out_keeps_the_protocols_apart():
+    closed = paired.default_out("push_t_table_paired", "closed_loop")
+    wm = paired.default_out("push_t_table_paired", "world_model")
+    assert closed.name == "push_t_table_paired.json"
+    assert wm.name == "push_t_table_paired_world_model.json" and wm.parent == closed.parent
+    assert closed.parent.relative_to(paired.ROOT).as_posix() == "eval/results"
