@@ -66,22 +66,30 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
     args.mesh = mesh_from_args(p, args)
 
 
-def load_dataset_arg(args: argparse.Namespace, verify: bool = False):
-    """The dataset of ``--data``, or None without it; a bad dataset exits with its error."""
+def load_dataset_arg(args: argparse.Namespace, scene: str, verify: bool = False):
+    """The dataset of ``--data``, or None without it; a bad dataset, or one whose metadata
+    names a scene other than ``scene``, exits with its error (before any problem is drawn
+    from it or a file is written)."""
     if args.data is None:
         return None
     try:
-        return load_dataset(args.data, verify=verify)
+        ds = load_dataset(args.data, verify=verify)
     except DatasetError as e:
         raise SystemExit(f"--data: {e}") from e
+    recorded = ds.metadata.get("scene")
+    if recorded not in (None, scene):
+        raise SystemExit(f"--data: {args.data} holds {recorded} play data, this script needs "
+                         f"{scene} data")  # fmt: skip
+    return ds
 
 
-def load_models(args: argparse.Namespace):
-    """``(dataset or None, world_model, wm_params, prior, prior_params)``."""
+def load_models(args: argparse.Namespace, scene: str):
+    """``(dataset or None, world_model, wm_params, prior, prior_params)`` (the dataset as
+    :func:`load_dataset_arg` checks it for ``scene``)."""
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
 
-    ds = load_dataset_arg(args)
+    ds = load_dataset_arg(args, scene)
     wm, wm_params = wm_lib.load(args.world_model)
     prior, prior_params = prior_lib.load(args.prior)
     return ds, wm, wm_params, prior, prior_params

@@ -223,7 +223,7 @@ def main(argv=None) -> int:
 
     args = parse_args(argv)
     if args.save_starts is not None:
-        ds = agent_common.load_dataset_arg(args, verify=True)
+        ds = agent_common.load_dataset_arg(args, "push_chain", verify=True)
         starts, goal, goal_frames = all_problems(ds, args, agent_common.saved_history(args))
         return agent_common.save_problems(
             args, starts, ds, "push-chain problems",
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
     old = agent_common.merge_base(args, config, ignore=("lengths",))  # before any work
-    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
+    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args, "push_chain")
     # every length in one batch (one compilation); problem b of length L is row offset[L] + b
     if ds is None:
         starts, goal, goal_frames = file_problems(args, wm.history)

@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     n = args.num_problems
     if args.save_starts is not None:
-        ds = agent_common.load_dataset_arg(args, verify=True)
+        ds = agent_common.load_dataset_arg(args, "push_cubes", verify=True)
         starts = tasks.held_out_starts(ds, n, args.start_seed,
                                        agent_common.saved_history(args),
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
@@ -225,7 +225,7 @@ def main(argv=None) -> int:
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
     old = agent_common.merge_base(args, config)  # before any work
-    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args)
+    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args, "push_cubes")
     if ds is None:  # --starts
         starts, _ = agent_common.load_problems(args, "push_cubes", args.start_seed, n,
                                                wm.history)  # fmt: skip

@@ -586,7 +586,7 @@ def read_old(args, num_starts: int) -> dict | None:
 
 def save_starts(args) -> int:
     """``--save-starts``: draw the table's starts from ``--data`` and write the start file."""
-    ds = agent_common.load_dataset_arg(args, verify=True)
+    ds = agent_common.load_dataset_arg(args, "push_t", verify=True)
     starts = tasks.held_out_starts(ds, args.num_starts, args.start_seed, START_HISTORY,
                                    args.held_out_fraction, args.split_seed)  # fmt: skip
     return agent_common.save_problems(args, starts, ds, "push-T starts")
@@ -635,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{args.out} records {len(starts)} starts of seed {starts.seed}, "
                              f"not {args.num_starts} of seed {args.start_seed}")
     else:
-        ds = agent_common.load_dataset_arg(args)
+        ds = agent_common.load_dataset_arg(args, "push_t")
         res = int(ds["frames"].shape[1])
     scene = make_scene("push_t", resolution=res)
     rows, per_start, timing, figures = [], [], [], []

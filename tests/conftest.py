@@ -40,3 +40,28 @@ def play_push_t16(tmp_path_factory):
     import tiny_play
 
     return str(tiny_play.generate(tmp_path_factory.mktemp("play") / "push_t"))
+
+
+def _relabelled(src: str, scene: str, dest) -> str:
+    """A copy of the dataset at ``src`` whose metadata names ``scene``."""
+    import json
+
+    shutil.copytree(src, dest)
+    meta = json.loads((dest / "meta.json").read_text())
+    meta["metadata"]["scene"] = scene
+    (dest / "meta.json").write_text(json.dumps(meta))
+    return str(dest)
+
+
+@pytest.fixture(scope="session")
+def play_push_t16_as_cubes(play_push_t16, tmp_path_factory):
+    """``play_push_t16`` labelled push-cubes play data: its frames and states are push-T's, for
+    the tests of the push-cubes script that only draw problems from a dataset (the scripts
+    refuse data of another scene). Read-only, like ``play_push_t16``."""
+    return _relabelled(play_push_t16, "push_cubes", tmp_path_factory.mktemp("play") / "cubes")
+
+
+@pytest.fixture(scope="session")
+def play_push_t16_as_chain(play_push_t16, tmp_path_factory):
+    """``play_push_t16`` labelled push-chain play data (as ``play_push_t16_as_cubes``)."""
+    return _relabelled(play_push_t16, "push_chain", tmp_path_factory.mktemp("play") / "chain")

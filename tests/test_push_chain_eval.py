@@ -59,10 +59,12 @@ def test_overlay_colours_and_cases_sheet(tmp_path):
     np.testing.assert_array_equal(sheet[14:18, 0:4], img)  # first case under its label
 
 
-def test_problem_file_holds_every_length_with_its_goals(play_push_t16, tmp_path, capsys):
+def test_problem_file_holds_every_length_with_its_goals(play_push_t16, play_push_t16_as_chain,
+                                                        tmp_path, capsys):
     """``--save-starts`` writes the problems of every length with their goal states and
-    frames; ``--starts`` gives back those of the run's lengths in the order of a draw from the
-    data, and refuses a file of another scene, without goals or with too few problems."""
+    frames, and refuses another scene's data before writing; ``--starts`` gives back those of
+    the run's lengths in the order of a draw from the data, and refuses a file of another
+    scene, without goals or with too few problems."""
     import json
 
     from wpjax.agent import tasks
@@ -71,24 +73,28 @@ def test_problem_file_holds_every_length_with_its_goals(play_push_t16, tmp_path,
     f = tmp_path / "problems.npz"
     flags = ["--lengths", "3", "5", "--per-length", "2", "--held-out-fraction", "0.5",
              "--multimodal-length", "0"]  # fmt: skip
+    with pytest.raises(SystemExit, match="holds push_t play data, this script needs push_chain"):
+        pch.main(["--data", play_push_t16, "--save-starts", str(f), *flags[:-2]])
+    assert not f.exists()
     # saving needs no --multimodal-length among the lengths (nothing runs)
-    assert pch.main(["--data", play_push_t16, "--save-starts", str(f), *flags[:-2]]) == 0
+    assert pch.main(["--data", play_push_t16_as_chain, "--save-starts", str(f), *flags[:-2]]) == 0
     assert "4 push-chain problems of seed 13" in capsys.readouterr().out
-    # the tiny data is push-T's: as a push-chain file it is refused ...
     wm = tmp_path / "wm"
     wm.mkdir()
     run = ["--starts", str(f), "--world-model", str(wm), "--prior", str(wm)]
     args = pch.parse_args([*run, *flags])
-    with pytest.raises(SystemExit, match="holds push_t starts, not push_chain ones"):
-        pch.file_problems(args, tasks.START_HISTORY)
-    # ... and read back once its record says push-chain
+    # a file whose record names another scene is refused
     with np.load(f) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(str(arrays["meta"]))
-    meta["dataset"]["metadata"]["scene"] = "push_chain"
-    np.savez(f, **dict(arrays, meta=np.array(json.dumps(meta))))
+    meta["dataset"]["metadata"]["scene"] = "push_t"
+    other = tmp_path / "other.npz"
+    np.savez(other, **dict(arrays, meta=np.array(json.dumps(meta))))
+    with pytest.raises(SystemExit, match="holds push_t starts, not push_chain ones"):
+        pch.file_problems(pch.parse_args(["--starts", str(other), *run[2:], *flags]),
+                          tasks.START_HISTORY)  # fmt: skip
     starts, goal, frames = pch.file_problems(args, tasks.START_HISTORY)
-    want = pch.all_problems(load_dataset(play_push_t16), args, tasks.START_HISTORY)
+    want = pch.all_problems(load_dataset(play_push_t16_as_chain), args, tasks.START_HISTORY)
     np.testing.assert_array_equal(starts.sim.qpos, want[0].sim.qpos)
     np.testing.assert_array_equal(starts.frames, want[0].frames)
     np.testing.assert_array_equal(goal.qpos, want[1].qpos)

@@ -79,32 +79,37 @@ def test_one_reward_serves_every_choice_of_cubes(scene):
     assert float(jnp.max(got)) < 0  # the goals differ from the starts
 
 
-def test_problem_file_fixes_the_starts_and_is_checked_against_the_run(play_push_t16, tmp_path,
-                                                                       capsys):
-    """``--save-starts`` writes the starts drawn from --data; ``--starts`` loads them back
-    exactly, and a file of another scene, seed or history is refused with its reason."""
+def test_problem_file_fixes_the_starts_and_is_checked_against_the_run(
+        play_push_t16, play_push_t16_as_cubes, tmp_path, capsys):
+    """``--save-starts`` writes the starts drawn from --data and refuses another scene's data
+    before writing; ``--starts`` loads them back exactly, and a file of another scene, seed or
+    history is refused with its reason."""
     from wpjax.agent import tasks
     from wpjax.data import load_dataset
 
     f = tmp_path / "starts.npz"
     flags = ["--num-problems", "3", "--held-out-fraction", "0.5"]
-    assert pc.main(["--data", play_push_t16, "--save-starts", str(f), *flags]) == 0
+    with pytest.raises(SystemExit, match="holds push_t play data, this script needs push_cubes"):
+        pc.main(["--data", play_push_t16, "--save-starts", str(f), *flags])
+    assert not f.exists()
+    assert pc.main(["--data", play_push_t16_as_cubes, "--save-starts", str(f), *flags]) == 0
     assert "wrote" in capsys.readouterr().out
-    drawn = tasks.held_out_starts(load_dataset(play_push_t16), 3, 11, tasks.START_HISTORY, 0.5)
+    drawn = tasks.held_out_starts(load_dataset(play_push_t16_as_cubes), 3, 11,
+                                  tasks.START_HISTORY, 0.5)  # fmt: skip
     wm = tmp_path / "wm"  # the flags' checks only need the paths to exist
     wm.mkdir()
     args = pc.parse_args(["--starts", str(f), "--world-model", str(wm), "--prior", str(wm),
                           *flags])  # fmt: skip
-    starts, meta = common.load_problems(args, "push_t", 11, 3, tasks.START_HISTORY)
+    starts, meta = common.load_problems(args, "push_cubes", 11, 3, tasks.START_HISTORY)
     np.testing.assert_array_equal(starts.sim.qpos, drawn.sim.qpos)
     np.testing.assert_array_equal(starts.frames, drawn.frames)
     assert meta["provenance"]["command"] and common.problems_record(args)["digest"]
-    with pytest.raises(SystemExit, match="holds push_t starts, not push_cubes ones"):
-        common.load_problems(args, "push_cubes", 11, 3, tasks.START_HISTORY)
+    with pytest.raises(SystemExit, match="holds push_cubes starts, not push_t ones"):
+        common.load_problems(args, "push_t", 11, 3, tasks.START_HISTORY)
     with pytest.raises(SystemExit, match="not 3 of seed 12"):
-        common.load_problems(args, "push_t", 12, 3, tasks.START_HISTORY)
+        common.load_problems(args, "push_cubes", 12, 3, tasks.START_HISTORY)
     with pytest.raises(SystemExit, match="the world model needs 2"):
-        common.load_problems(args, "push_t", 11, 3, 2)
+        common.load_problems(args, "push_cubes", 11, 3, 2)
     for argv, match in ((["--save-starts", str(f)], "draws the problems from --data"),
                         (["--data", play_push_t16, "--starts", str(f), "--world-model", str(wm),
                           "--prior", str(wm)], "give one of --data"),
