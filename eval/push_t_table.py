@@ -64,7 +64,9 @@ rewritten after every slice, so a run cut off by a time limit keeps what it fini
 (``complete: false``, ``starts_done``), and ``--resume`` continues it: slices of a method
 already in ``--out`` with the same ``settings_digest`` (a hash of the checkpoints' bytes, the
 dataset's file sizes, starts, seeds, ``--batch`` and budgets) are kept and only the others run;
-with other settings the method starts over. A 100-start method takes about 5 × 217 s plus an
+with other settings the method starts over. Each slice's commit, machine, JAX version and
+end time are kept in its method's timing (``slice_provenance``), since a resumed table mixes
+runs. A 100-start method takes about 5 × 217 s plus an
 80 s compile at ``--batch 20`` on one H100 (measured for ``mcts_progress``); with
 ``--no-step-progress`` (no host callback in the program) and ``JAX_COMPILATION_CACHE_DIR`` set,
 a later process on the same machine loads that program from JAX's persistent cache instead of
@@ -111,6 +113,7 @@ from wpjax.results import (  # noqa: E402
     files_digest,
     fingerprint,
     merge_methods,
+    provenance,
     write_results,
 )
 from wpjax.sim import SimState, make_scene  # noqa: E402
@@ -421,6 +424,9 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     old_timing = next((t for t in (old or {}).get("timing", [])
                        if t.get("source") == name and reused), {})  # fmt: skip
     compile_s = float(old_timing.get("compile_s", 0.0))  # this run's, if it compiles
+    # which commit, machine and time ran each slice (a resumed table mixes runs)
+    slice_prov = {int(i): v for i, v in old_timing.get("slice_provenance", {}).items()
+                  if int(i) in slice_wall}  # fmt: skip
     for k in stats:
         if old_timing.get(f"{k}_by_slice"):
             stats[k] = [[i, v] for i, v in old_timing[f"{k}_by_slice"] if i in slice_wall]
@@ -437,6 +443,7 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
                     complete=done == n, starts_done=done, compile_s=compile_s, wall_s=wall,
                     wall_s_per_problem=wall / max(done, 1),
                     slice_wall_s={str(i): w for i, w in sorted(slice_wall.items())},
+                    slice_provenance={str(i): v for i, v in sorted(slice_prov.items())},
                     steps_mean=float(np.mean(flat["num_steps"])) if done else None,
                     steps_max=int(np.max(flat["num_steps"])) if done else None,
                     plans_mean=float(np.mean(flat["num_plans"])) if done else None,
@@ -465,6 +472,7 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         t0 = time.perf_counter()
         ep = jax.device_get(jax.block_until_ready(compiled(params, env, k)))
         slice_wall[s] = time.perf_counter() - t0
+        slice_prov[s] = {k: v for k, v in provenance().items() if k != "command"}
         ep = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], ep)
         judged = {
             "world_model": tracked_plan_poses(tracker, t_params, ep.first_plan),

@@ -214,6 +214,9 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert sorted({r["start"] for r in doc["per_start"]}) == [0, 1]
     (t,) = doc["timing"]
     assert t["complete"] and t["starts_done"] == 2 and set(t["slice_wall_s"]) == {"0", "1"}
+    assert set(t["slice_provenance"]) == {"0", "1"}
+    assert t["slice_provenance"]["0"]["git_commit"] == doc["provenance"]["git_commit"]
+    assert t["slice_provenance"]["1"]["device"] == doc["provenance"]["device"]
     (fig,) = doc["figures"]
     assert (out.parent / "figures" / "push_t_table_mcts_progress.png").is_file(), fig
     assert "| mcts_progress (closed_loop) |" in out.with_suffix(".md").read_text()
@@ -221,6 +224,7 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     again = json.loads(out.read_text())
     assert again["per_start"] == doc["per_start"] and again["rows"] == doc["rows"]
     assert again["timing"][0]["slice_wall_s"] == t["slice_wall_s"]  # nothing ran again
+    assert again["timing"][0]["slice_provenance"] == t["slice_provenance"]  # kept, not restamped
     # a BC row added later runs as long as the table's longest MCTS episode
     bc = ["--tiny", "--data", str(data), "--prior", "none", "--policy", "zero", "--merge",
           "--out", str(out)]  # fmt: skip
