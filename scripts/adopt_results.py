@@ -14,7 +14,9 @@ r"""Adopt a result JSON that came back from the GPU machine into the repository.
   folder they came back in; every rewritten figure must be there, or nothing is written);
 - prefixes its provenance's ``command`` with ``--command``, the GPU call that ran it
   (``"<call>, which ran: <command>"``), so the file says how to make it again;
-- sets provenance notes given as ``--note KEY=TEXT`` (``status_note``, ``paths_note``);
+- sets provenance notes given as ``--note KEY=TEXT`` (``status_note``, ``paths_note``), and
+  keeps the notes of the file it replaces that neither the JSON nor ``--note`` sets (a GPU run
+  writes no notes, so a ``paths_note`` written once stays);
 - writes the destination atomically (indent 2, as :func:`wpjax.results.write_results` does),
   and, where the JSON came back with its markdown rendering next to it (``t.json`` and
   ``t.md``, as ``eval/push_t_table.py`` writes them), that ``.md`` next to the destination.
@@ -71,6 +73,18 @@ def rewrite_figures(doc: dict, dest_figures: str) -> list[str]:
     return names
 
 
+def kept_notes(dest: Path) -> dict[str, str]:
+    """The ``*_note`` entries of the provenance of the file at ``dest`` (none if there is no
+    such file or it is not a result)."""
+    try:
+        prov = json.loads(dest.read_text()).get("provenance")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return {}
+    if not isinstance(prov, dict):
+        return {}
+    return {k: v for k, v in prov.items() if k.endswith("_note") and isinstance(v, str)}
+
+
 def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
           notes: dict[str, str], root: Path) -> list[str]:
     """Write ``src`` adopted to ``dest`` (module docstring); returns the figures copied."""
@@ -100,6 +114,7 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
         raise SystemExit(f"error: {md_src}: not a readable markdown file ({e})") from None
     if command and not prov["command"].startswith(command):
         prov["command"] = f"{command}, which ran: {prov['command']}"
+    prov.update({k: v for k, v in kept_notes(dest).items() if k not in prov})
     prov.update(notes)
     (root / dest_figures).mkdir(parents=True, exist_ok=True)
     for n in names:

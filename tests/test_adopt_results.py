@@ -53,6 +53,13 @@ def test_adopt_moves_figures_and_names_the_gpu_call(tmp_path):
                 "bash scripts/gpu_jobs.sh $OUT 585 table", None, {}, tmp_path)  # fmt: skip
     again = json.loads((tmp_path / "eval" / "results" / "u.json").read_text())
     assert again["provenance"]["command"] == got["provenance"]["command"]
+    # adopting a later run over the adopted file keeps its notes unless --note replaces them
+    dest_doc = json.loads(dest.read_text())
+    dest_doc["provenance"]["paths_note"] = "copied from runs/table"
+    dest.write_text(json.dumps(dest_doc))
+    adopt.adopt(src, dest, None, back, {"status_note": "slices 0-1"}, tmp_path)
+    later = json.loads(dest.read_text())["provenance"]
+    assert later["paths_note"] == "copied from runs/table" and later["status_note"] == "slices 0-1"
 
 
 def test_bad_input_is_refused_and_nothing_is_written(tmp_path, capsys):
