@@ -13,6 +13,21 @@ checkpoint of :func:`wpjax.checkpoint.save_params`) every episode of ``--data`` 
 one episode are drawn without replacement by ``numpy.random.default_rng(--seed)`` from all valid
 window starts (all of them if fewer); the model's sampler noise uses ``jax.random.key(--seed)``.
 
+Held-out episodes without a ``split.json``: ``--held-out-fraction F --split-seed S`` take the
+held-out episodes of that split (:func:`wpjax.data.train_test_split_episodes`, the split of
+``train/world_model.py``; a shipped checkpoint records its own in ``config.json``).
+
+**Fixed windows.** ``--save-windows FILE`` writes the drawn windows (their frames, actions,
+recorded T poses, window starts and episodes, with the draw's settings, the scene config and
+the dataset's path and field hashes) to a compressed ``.npz`` and stops; ``--windows FILE``
+then evaluates on exactly those windows, without the dataset: the first ``--episodes`` windows
+and the first ``--steps`` generated steps of the file, whose context length must be the
+model's history. Play data regenerated on another machine diverges from the original once
+MJX's chaos has grown (same episodes, other states), so a committed window file is what makes
+two runs, machines or models comparable. ``eval/windows/push_t_fidelity_seed0.npz`` is the
+push-T one (32 windows of 4 + 64 frames from the held-out episodes of the 4-hour seed-0 play
+data, split 0.1 / seed 0).
+
 Each window starts the model from its first ``h`` ground-truth frames (and the actions that led
 to them), then ``jit(vmap(WorldModel.rollout))`` generates ``--steps`` frames with the recorded
 actions (with the checkpoint's sampler, or the one ``--sampler`` and ``--num-steps`` name; the
@@ -47,8 +62,13 @@ from PIL import Image, ImageDraw
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax.checkpoint import portable_path
-from wpjax.data import choose_window_starts, gather_windows, load_dataset
-from wpjax.results import write_results
+from wpjax.data import (
+    choose_window_starts,
+    gather_windows,
+    load_dataset,
+    train_test_split_episodes,
+)
+from wpjax.results import files_digest, write_results
 from wpjax.runs import read_split
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
@@ -74,6 +94,77 @@ def recorded_windows(ds, name, history: int, steps: int, n: int, seed: int, epis
         raise SystemExit(f"{name}: no window of {window} frames fits ({e})") from None
     w = gather_windows(ds, starts, window, ("frames", "actions"), {"actions": window - 1})
     return starts, w["frames"], w["actions"]
+
+
+WINDOW_FILE_FORMAT = "wpjax fidelity windows v1"
+
+
+def save_windows(path: Path, ds, starts: np.ndarray, frames: np.ndarray, actions: np.ndarray,
+                 recorded: np.ndarray | None, **meta) -> None:
+    """Write the windows (see the module docstring) to ``path`` atomically."""
+    import json
+
+    from wpjax.fileio import atomic_path
+    from wpjax.results import provenance
+
+    ends = np.cumsum(ds.episode_lengths)
+    episode = np.searchsorted(ends, starts, side="right")
+    doc = dict(format=WINDOW_FILE_FORMAT, num_windows=len(starts), **meta,
+               dataset=dict(path=portable_path(ds.path), metadata=ds.metadata,
+                            sha256={k: v["sha256"] for k, v in ds.meta["fields"].items()}),
+               provenance=provenance())  # fmt: skip
+    arrays = dict(frames=np.asarray(frames, np.uint8), actions=np.asarray(actions, np.float32),
+                  window_starts=np.asarray(starts, np.int64),
+                  episode=np.asarray(episode, np.int64))  # fmt: skip
+    if recorded is not None:
+        arrays["recorded_poses"] = np.asarray(recorded, np.float32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
+
+
+def load_windows(path: Path, history: int, steps: int, n: int) -> tuple[dict, dict]:
+    """``(arrays, meta)`` of the window file ``path``: its first ``n`` windows cut to
+    ``history + steps`` frames (``window_starts``, ``frames``, ``actions``, and
+    ``recorded_poses`` when the file has them); exits naming the file and what is wrong."""
+    import json
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:
+        raise SystemExit(f"--windows: {path}: not a readable window file ({e})") from None
+    if meta.get("format") != WINDOW_FILE_FORMAT:
+        raise SystemExit(f"--windows: {path} is not a window file (format "
+                         f"{meta.get('format')!r}; write one with --save-windows)")  # fmt: skip
+    missing = [k for k in ("frames", "actions", "window_starts") if k not in arrays]
+    if missing:
+        raise SystemExit(f"--windows: {path} lacks {missing}")
+    scene = (meta.get("dataset", {}).get("metadata") or {}).get("scene")
+    if scene != "push_t":
+        raise SystemExit(f"--windows: {path} holds {scene} windows; T pose errors need push_t")
+    if meta["history"] != history:
+        raise SystemExit(f"--windows: {path} holds windows with {meta['history']} context "
+                         f"frames, the world model needs {history}")  # fmt: skip
+    if steps > meta["steps"] or n > meta["num_windows"]:
+        raise SystemExit(f"--windows: {path} holds {meta['num_windows']} windows of "
+                         f"{meta['steps']} steps, not {n} of {steps} (lower --episodes or "
+                         f"--steps)")  # fmt: skip
+    f, a = arrays["frames"], arrays["actions"]
+    window = meta["history"] + meta["steps"]
+    if (f.dtype != np.uint8 or f.shape[:2] != (meta["num_windows"], window)
+            or a.shape[:2] != (meta["num_windows"], window - 1)
+            or not np.all(np.isfinite(a))):  # fmt: skip
+        raise SystemExit(f"--windows: {path}: frames {f.dtype} {f.shape} and actions {a.shape} "
+                         f"do not hold {meta['num_windows']} windows of {window} frames "
+                         f"(uint8 frames, finite actions)")  # fmt: skip
+    out = dict(window_starts=arrays["window_starts"][:n], frames=f[:n, : history + steps],
+               actions=a[:n, : history + steps - 1])  # fmt: skip
+    if "recorded_poses" in arrays:
+        out["recorded_poses"] = arrays["recorded_poses"][:n, :steps]
+    return out, meta
 
 
 def psnr_db(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -162,6 +253,14 @@ def parse_args(argv):
     src.add_argument("--params", type=Path, help="inference checkpoint (save_params)")
     p.add_argument("--data", type=Path, help="dataset (default: the run's split.json dataset)")
     p.add_argument("--split", type=Path, help="split.json to take held-out episodes from")
+    p.add_argument("--held-out-fraction", type=float, default=None,
+                   help="take the held-out episodes of this split (with --split-seed) instead "
+                        "of a split.json")
+    p.add_argument("--split-seed", type=int, default=0, help="with --held-out-fraction")
+    p.add_argument("--windows", type=Path, default=None,
+                   help="evaluate on the fixed windows of this file (no --data)")
+    p.add_argument("--save-windows", type=Path, default=None,
+                   help="write the drawn windows to this file and stop")
     p.add_argument("--episodes", type=int, default=32, help="windows to evaluate")
     p.add_argument("--steps", type=int, default=64, help="generated steps per window")
     p.add_argument("--seed", type=int, default=0, help="window choice and sampler noise")
@@ -176,38 +275,74 @@ def parse_args(argv):
                    help="override the schedule's smallest non-zero σ (default: the checkpoint's)")
     p.add_argument("--gif-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.windows is not None:
+        given = [f for f, v in (("--data", args.data), ("--split", args.split),
+                                ("--held-out-fraction", args.held_out_fraction),
+                                ("--save-windows", args.save_windows)) if v is not None]
+        if given:
+            p.error(f"--windows fixes the windows: drop {' '.join(given)}")
+    if args.held_out_fraction is not None:
+        if args.split is not None or args.run is not None:
+            p.error("--held-out-fraction replaces a split.json: not with --split or --run")
+        if not 0 < args.held_out_fraction < 1:
+            p.error(f"--held-out-fraction must be in (0, 1), got {args.held_out_fraction}")
+    if args.episodes < 1 or args.steps < 1:
+        p.error("--episodes and --steps must be >= 1")
+    return args
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     params_dir = args.run / "params" if args.run else args.params
-    split_path = args.split or (args.run / "split.json" if args.run else None)
-    split, split_data = read_split(split_path) if split_path else (None, None)
-    data = args.data or split_data
-    if data is None:
-        raise SystemExit("--data is required with --params (and no --split)")
-    ds = load_dataset(data, verify=False)
-    if ds.metadata.get("scene") != "push_t":
-        raise SystemExit(
-            f"{data}: T pose errors need a push_t dataset, got {ds.metadata.get('scene')}"
-        )
-    scene = make_scene("push_t", **ds.metadata["scene_config"])
     wm, params = load_world_model(params_dir)
     try:
         wm = with_sampler(wm, args.sampler, args.num_steps, args.init_noise, args.sigma_min)
     except ValueError as e:
         raise SystemExit(f"--sampler/--num-steps/--init-noise/--sigma-min: {e}") from e
     h, steps = wm.history, args.steps
-    if split is not None:
-        if split["episode_lengths"] != ds.episode_lengths.tolist():
-            raise SystemExit(f"{split_path}: its episode lengths do not match {data}")
-        episodes = np.asarray(split["held_out_episodes"], np.int64)
-        which = "held_out"
+    if args.windows is not None:
+        w, wmeta = load_windows(args.windows, h, steps, args.episodes)
+        starts, frames, actions = w["window_starts"], w["frames"], w["actions"]
+        recorded = w.get("recorded_poses")
+        scene_config = wmeta["dataset"]["metadata"]["scene_config"]
+        data, which = wmeta["dataset"]["path"], wmeta["episodes_from"]
     else:
-        episodes, which = np.arange(ds.num_episodes), "all"
-    starts, frames, actions = recorded_windows(ds, data, h, steps, args.episodes, args.seed,
-                                               episodes)  # fmt: skip
+        split_path = args.split or (args.run / "split.json" if args.run else None)
+        split, split_data = read_split(split_path) if split_path else (None, None)
+        data = args.data or split_data
+        if data is None:
+            raise SystemExit("--data is required with --params (and no --split)")
+        ds = load_dataset(data, verify=False)
+        if ds.metadata.get("scene") != "push_t":
+            raise SystemExit(
+                f"{data}: T pose errors need a push_t dataset, got {ds.metadata.get('scene')}"
+            )
+        scene_config = ds.metadata["scene_config"]
+        if split is not None:
+            if split["episode_lengths"] != ds.episode_lengths.tolist():
+                raise SystemExit(f"{split_path}: its episode lengths do not match {data}")
+            episodes = np.asarray(split["held_out_episodes"], np.int64)
+            which = "held_out"
+        elif args.held_out_fraction is not None:
+            _, episodes = train_test_split_episodes(ds.num_episodes, args.held_out_fraction,
+                                                    args.split_seed)  # fmt: skip
+            which = f"held_out (fraction {args.held_out_fraction}, split seed {args.split_seed})"
+        else:
+            episodes, which = np.arange(ds.num_episodes), "all"
+        starts, frames, actions = recorded_windows(ds, data, h, steps, args.episodes,
+                                                   args.seed, episodes)  # fmt: skip
+        recorded = None
+        if ds.has("poses"):
+            recorded = np.stack([np.asarray(ds["poses"][s + h : s + h + steps, 0])
+                                 for s in starts])  # fmt: skip
+        if args.save_windows is not None:
+            save_windows(args.save_windows, ds, starts, frames, actions, recorded, history=h,
+                         steps=steps, seed=args.seed, episodes_from=which)  # fmt: skip
+            print(f"wrote {portable_path(args.save_windows)}: {len(starts)} windows of {h} + "
+                  f"{steps} frames from {which} episodes of {portable_path(data)}")
+            return 0
+    scene = make_scene("push_t", **scene_config)
     t0 = time.perf_counter()
     gen = recorded_rollout(wm, params, frames, actions, jax.random.key(args.seed))
     gen = np.asarray(jax.block_until_ready(gen))  # [N, T, H, W, C]
@@ -222,8 +357,7 @@ def main(argv=None) -> int:
     yaw_err = np.where(missing, np.inf, yaw_err)
     psnr = psnr_db(gen, true)  # [N, T]
     meas = None
-    if ds.has("poses"):
-        recorded = np.stack([np.asarray(ds["poses"][s + h : s + h + steps, 0]) for s in starts])
+    if recorded is not None:
         mp, my = (np.asarray(e, np.float64) for e in pose_errors(pose_true, jnp.asarray(recorded)))
         meas = (
             np.where(np.isfinite(mp), mp * 100.0, np.inf),
@@ -280,6 +414,8 @@ def main(argv=None) -> int:
         "params": portable_path(params_dir),
         "dataset": portable_path(data),
         "episodes_from": which,
+        "windows_file": None if args.windows is None else dict(
+            path=portable_path(args.windows), digest=files_digest(args.windows, content=True)),
         "window_starts": starts.tolist(),
         "history": h,
         "steps": steps,

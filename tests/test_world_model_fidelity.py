@@ -66,3 +66,58 @@ def test_sampler_overrides_reach_the_model_and_are_checked(play64, tmp_path):
     with pytest.raises(SystemExit, match="num_steps"):  # before any rollout
         _run(play64, tmp_path / "bad.json", "--num-steps", "0")
     assert not (tmp_path / "bad.json").exists()
+
+
+def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, capsys):
+    """``--save-windows`` writes the drawn windows; ``--windows`` evaluates on them without the
+    dataset and gives the numbers of the run from the dataset; a bad or mismatched file is
+    refused naming what is wrong, before anything is written."""
+    import numpy as np
+
+    f = tmp_path / "windows" / "w.npz"
+    split = ["--held-out-fraction", "0.5", "--split-seed", "0"]
+    assert _run(play64, tmp_path / "unused.json", *split, "--save-windows", str(f)) == 0
+    assert "wrote" in capsys.readouterr().out and not (tmp_path / "unused.json").exists()
+    direct, fixed = tmp_path / "direct.json", tmp_path / "fixed.json"
+    assert _run(play64, direct, *split) == 0
+    assert fidelity.main(["--params", "checkpoints/world_model_push_t", "--windows", str(f),
+                          "--episodes", "2", "--steps", "2", "--gif-episodes", "0",
+                          "--out", str(fixed)]) == 0  # fmt: skip
+    a, b = json.loads(direct.read_text()), json.loads(fixed.read_text())
+    assert a["rows"] == b["rows"] and a["window_starts"] == b["window_starts"]
+    assert b["windows_file"]["path"].endswith("w.npz") and b["windows_file"]["digest"]
+    assert b["episodes_from"] == a["episodes_from"]
+    from wpjax.data import load_dataset, train_test_split_episodes
+
+    ds = load_dataset(play64)
+    _, held = train_test_split_episodes(ds.num_episodes, 0.5, 0)
+    ends = np.cumsum(ds.episode_lengths)
+    assert set(np.searchsorted(ends, a["window_starts"], side="right")) <= set(held.tolist())
+
+    def refused(path, match, *extra):
+        with pytest.raises(SystemExit, match=match):
+            fidelity.main(["--params", "checkpoints/world_model_push_t", "--windows", str(path),
+                           "--episodes", "2", "--steps", "2", *extra,
+                           "--out", str(tmp_path / "bad.json")])  # fmt: skip
+        assert not (tmp_path / "bad.json").exists()
+
+    refused(f, r"holds 2 windows of 2 steps, not 2 of 3", "--steps", "3")
+    refused(f, r"holds 2 windows of 2 steps, not 3 of 2", "--episodes", "3")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    refused(junk, "not a readable window file")
+    with np.load(f) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    for key, value, match in (("history", 2, "needs 4"), ("format", "x", "not a window file")):
+        bad = tmp_path / f"bad_{key}.npz"
+        np.savez(bad, **dict(arrays, meta=np.array(json.dumps(dict(meta, **{key: value})))))
+        refused(bad, match)
+    nan = tmp_path / "nan.npz"
+    acts = arrays["actions"].copy()
+    acts[0, 0, 0] = np.nan
+    np.savez(nan, **dict(arrays, actions=acts))
+    refused(nan, "finite actions")
+    with pytest.raises(SystemExit):
+        fidelity.parse_args(["--params", "x", "--windows", str(f), "--data", str(play64)])
+    assert "drop --data" in capsys.readouterr().err
