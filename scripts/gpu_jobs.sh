@@ -69,7 +69,9 @@
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
 #                 the same machine resumes it for another WM_MINUTES (one call of 590 s holds
 #                 6 minutes after the data step, 7 with the fidelity step). For push-T then
-#                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/); the
+#                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/), on
+#                 held-out windows of this data and on the committed fixed windows
+#                 (eval/windows/push_t_fidelity_seed0.npz: ..._windows.json); the
 #                 run's params, config, metrics, samples (and fidelity files) as
 #                 OUT/wm_<scene>_run.tgz (the Orbax training checkpoints stay behind)
 #   prior     5,8 train/prior.py configs/prior_<scene>.py; the run (without its checkpoints)
@@ -225,7 +227,10 @@ for s in "$@"; do
           train.max_minutes="$m" \
         && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
           --run runs/wm_push_t --data data/push_t_play \
-          --out runs/wm_push_t/fidelity/world_model_fidelity.json; }
+          --out runs/wm_push_t/fidelity/world_model_fidelity.json \
+          && step wmfidw 120 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
+          --windows eval/windows/push_t_fidelity_seed0.npz \
+          --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
         [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
           --exclude="wm_$sc/checkpoints" "wm_$sc" ;;
     prior) step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
