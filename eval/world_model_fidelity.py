@@ -22,7 +22,8 @@ recorded T poses, window starts and episodes, with the draw's settings, the scen
 the dataset's path and field hashes) to a compressed ``.npz`` and stops; ``--windows FILE``
 then evaluates on exactly those windows, without the dataset: the first ``--episodes`` windows
 and the first ``--steps`` generated steps of the file, whose context length must be the
-model's history. Play data regenerated on another machine diverges from the original once
+model's history; with ``--run``, windows from an episode its ``split.json`` trained on are
+refused. Play data regenerated on another machine diverges from the original once
 MJX's chaos has grown (same episodes, other states), so a committed window file is what makes
 two runs, machines or models comparable. ``eval/windows/push_t_fidelity_seed0.npz`` is the
 push-T one (32 windows of 4 + 64 frames from the held-out episodes of the 4-hour seed-0 play
@@ -162,6 +163,8 @@ def load_windows(path: Path, history: int, steps: int, n: int) -> tuple[dict, di
                          f"(uint8 frames, finite actions)")  # fmt: skip
     out = dict(window_starts=arrays["window_starts"][:n], frames=f[:n, : history + steps],
                actions=a[:n, : history + steps - 1])  # fmt: skip
+    if "episode" in arrays:
+        out["episode"] = arrays["episode"][:n]
     if "recorded_poses" in arrays:
         out["recorded_poses"] = arrays["recorded_poses"][:n, :steps]
     return out, meta
@@ -307,6 +310,13 @@ def main(argv=None) -> int:
         recorded = w.get("recorded_poses")
         scene_config = wmeta["dataset"]["metadata"]["scene_config"]
         data, which = wmeta["dataset"]["path"], wmeta["episodes_from"]
+        if args.run is not None and (args.run / "split.json").is_file():
+            trained = set(read_split(args.run / "split.json")[0]["train_episodes"])
+            seen = sorted(trained & set(w.get("episode", np.zeros(0, int)).tolist()))
+            if seen:
+                raise SystemExit(f"--windows: {args.windows} has windows from episodes {seen} "
+                                 f"that {args.run} trained on (its split.json); draw windows "
+                                 f"from its held-out episodes with --save-windows")  # fmt: skip
     else:
         split_path = args.split or (args.run / "split.json" if args.run else None)
         split, split_data = read_split(split_path) if split_path else (None, None)

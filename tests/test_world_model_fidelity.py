@@ -4,6 +4,7 @@ its sampler overrides."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -118,6 +119,17 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
     acts[0, 0, 0] = np.nan
     np.savez(nan, **dict(arrays, actions=acts))
     refused(nan, "finite actions")
+    # a run that trained on a window's episode refuses the file
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "params").symlink_to(Path("checkpoints/world_model_push_t").resolve())
+    (run / "split.json").write_text(json.dumps({"dataset": str(play64),
+                                                "train_episodes": held.tolist(),
+                                                "held_out_episodes": []}))  # fmt: skip
+    with pytest.raises(SystemExit, match="that .* trained on"):
+        fidelity.main(["--run", str(run), "--windows", str(f), "--episodes", "2", "--steps",
+                       "2", "--out", str(tmp_path / "bad.json")])  # fmt: skip
+    assert not (tmp_path / "bad.json").exists()
     with pytest.raises(SystemExit):
         fidelity.parse_args(["--params", "x", "--windows", str(f), "--data", str(play64)])
     assert "drop --data" in capsys.readouterr().err
