@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
@@ -293,7 +292,7 @@ def main(argv=None) -> int:
         "seed": args.seed, "render_max_abs_diff": render_diff, "closed_loop_s": loop_s,
         "figure": str(figure),
     }  # fmt: skip
-    write_results(args.out, rows, command=" ".join(["python", *sys.argv]), extra=extra)
+    write_results(args.out, rows, extra=extra)
     for what in dict.fromkeys(r["what"] for r in rows):  # the same rows, one table per kind
         group = [{k: v for k, v in r.items() if k != "what"} for r in rows if r["what"] == what]
         print(f"\n{what}\n{format_table(group)}")

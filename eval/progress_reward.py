@@ -42,7 +42,6 @@ the first ``--plot-runs`` chunks (thin) and their mean (bold), as in the paper's
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import jax
@@ -256,7 +255,7 @@ def main(argv=None) -> int:
         "window_starts": chosen,
         "figures": [portable_path(figure)] if panels else [],
     }  # fmt: skip
-    write_results(args.out, rows + targets, command=" ".join(sys.argv), extra=extra)
+    write_results(args.out, rows + targets, extra=extra)
     return 0
 
 

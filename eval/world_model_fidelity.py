@@ -52,7 +52,6 @@ for ``--gif-episodes`` windows, the context frames first).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -64,6 +63,7 @@ from PIL import Image, ImageDraw
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax.checkpoint import portable_path
 from wpjax.data import (
+    DatasetError,
     choose_window_starts,
     gather_windows,
     load_dataset,
@@ -295,6 +295,17 @@ def parse_args(argv):
     return args
 
 
+def _split_field(path: Path, key: str) -> list[int]:
+    """The episode list ``key`` of a ``split.json``, in its order; a file without it exits
+    naming both."""
+    try:
+        return [int(e) for e in read_split(path)[0][key]]
+    except DatasetError as e:
+        raise SystemExit(str(e)) from e
+    except (KeyError, TypeError, ValueError) as e:
+        raise SystemExit(f"{path}: not a readable split.json (no list {key!r}: {e})") from e
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     params_dir = args.run / "params" if args.run else args.params
@@ -311,7 +322,7 @@ def main(argv=None) -> int:
         scene_config = wmeta["dataset"]["metadata"]["scene_config"]
         data, which = wmeta["dataset"]["path"], wmeta["episodes_from"]
         if args.run is not None and (args.run / "split.json").is_file():
-            trained = set(read_split(args.run / "split.json")[0]["train_episodes"])
+            trained = set(_split_field(args.run / "split.json", "train_episodes"))
             seen = sorted(trained & set(w.get("episode", np.zeros(0, int)).tolist()))
             if seen:
                 raise SystemExit(f"--windows: {args.windows} has windows from episodes {seen} "
@@ -319,7 +330,10 @@ def main(argv=None) -> int:
                                  f"from its held-out episodes with --save-windows")  # fmt: skip
     else:
         split_path = args.split or (args.run / "split.json" if args.run else None)
-        split, split_data = read_split(split_path) if split_path else (None, None)
+        try:
+            split, split_data = read_split(split_path) if split_path else (None, None)
+        except DatasetError as e:
+            raise SystemExit(str(e)) from e
         data = args.data or split_data
         if data is None:
             raise SystemExit("--data is required with --params (and no --split)")
@@ -330,9 +344,9 @@ def main(argv=None) -> int:
             )
         scene_config = ds.metadata["scene_config"]
         if split is not None:
-            if split["episode_lengths"] != ds.episode_lengths.tolist():
+            if split.get("episode_lengths") != ds.episode_lengths.tolist():
                 raise SystemExit(f"{split_path}: its episode lengths do not match {data}")
-            episodes = np.asarray(split["held_out_episodes"], np.int64)
+            episodes = np.asarray(_split_field(split_path, "held_out_episodes"), np.int64)
             which = "held_out"
         elif args.held_out_fraction is not None:
             _, episodes = train_test_split_episodes(ds.num_episodes, args.held_out_fraction,
@@ -437,7 +451,7 @@ def main(argv=None) -> int:
         "figures": [str(fig_dir / f"{stem}_error.png")]
                    + ([str(fig_dir / f"{stem}.gif")] if g > 0 else []),  # written ones only
     }
-    write_results(args.out, rows, command=" ".join(sys.argv), extra=extra)
+    write_results(args.out, rows, extra=extra)
     return 0
 
 

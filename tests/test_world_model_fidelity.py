@@ -130,6 +130,19 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
         fidelity.main(["--run", str(run), "--windows", str(f), "--episodes", "2", "--steps",
                        "2", "--out", str(tmp_path / "bad.json")])  # fmt: skip
     assert not (tmp_path / "bad.json").exists()
+    # a corrupt split.json, or one without the episode list, is refused naming the file
+    for text, match in (("{not json", "not a readable split.json"),
+                        (json.dumps({"dataset": str(play64)}), "no list 'train_episodes'")):
+        (run / "split.json").write_text(text)
+        with pytest.raises(SystemExit, match=match):
+            fidelity.main(["--run", str(run), "--windows", str(f), "--episodes", "2",
+                           "--steps", "2", "--out", str(tmp_path / "bad.json")])  # fmt: skip
+        assert not (tmp_path / "bad.json").exists()
+    (run / "split.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="not a readable split.json"):
+        fidelity.main(["--run", str(run), "--episodes", "2", "--steps", "2",
+                       "--out", str(tmp_path / "bad.json")])  # fmt: skip
+    assert b["provenance"]["command"].startswith("python ")
     with pytest.raises(SystemExit):
         fidelity.parse_args(["--params", "x", "--windows", str(f), "--data", str(play64)])
     assert "drop --data" in capsys.readouterr().err
