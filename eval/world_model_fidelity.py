@@ -42,11 +42,14 @@ error (counted in ``t_missing_frac``; a non-finite statistic is written as null)
 true frames against the recorded poses (the floor of the comparison; the pusher can occlude the
 T).
 
-Rows: ``what = "step"`` for every step, then ``what = "target"`` rows for steps 16 and 64 (those
-reached) with the issue's targets: median position error <= 1 cm at step 16 and <= 3 cm at step
-64, median yaw error <= 0.1 rad at step 64, each with ``meets_target``. Figures next to the JSON
-under ``figures/``: ``<stem>_error.png`` (error vs step) and ``<stem>.gif`` (true | generated
-for ``--gif-episodes`` windows, the context frames first).
+Rows: ``what = "step"`` for every step; ``what = "window"`` for every window (its errors at
+step 16 and at the last step, and how far the true T moved: :func:`window_rows`) and two
+``what = "by_motion"`` rows (median errors over the windows whose true T stays still, within
+1 cm and 0.1 rad, and over those where it is pushed); then ``what = "target"`` rows for steps
+16 and 64 (those reached) with the issue's targets: median position error <= 1 cm at step 16
+and <= 3 cm at step 64, median yaw error <= 0.1 rad at step 64, each with ``meets_target``.
+Figures next to the JSON under ``figures/``: ``<stem>_error.png`` (error vs step) and
+``<stem>.gif`` (true | generated for ``--gif-episodes`` windows, the context frames first).
 """
 
 from __future__ import annotations
@@ -180,6 +183,55 @@ def psnr_db(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def stat(x: np.ndarray, q: float) -> float | None:
     v = float(np.percentile(x, q, method="nearest"))
     return v if np.isfinite(v) else None
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+STILL_CM, STILL_RAD = 1.0, 0.1  # a window whose true T moves less than both is "still"
+
+
+def window_rows(starts: np.ndarray, pos_err: np.ndarray, yaw_err: np.ndarray, psnr: np.ndarray,
+                pose_context: np.ndarray, pose_true: np.ndarray) -> list[dict]:
+    """Per-window errors and how far the true T moved, then the errors grouped by that motion.
+
+    Args:
+        starts: window starts ``[N]``.
+        pos_err, yaw_err, psnr: per window and step ``[N, T]`` (cm, rad, dB; inf: no T).
+        pose_context: the T's measured pose on the last context frame ``[N, 1, 3]``.
+        pose_true: its measured pose on the true frames of the steps ``[N, T, 3]``.
+
+    Returns:
+        ``what = "window"`` rows (errors at step 16, if reached, and at the last step; the true
+        T's largest displacement ``t_moved_cm`` and turn ``t_turned_rad`` from the context over
+        the window) and ``what = "by_motion"`` rows: medians over the windows whose T stays
+        within 1 cm and 0.1 rad of its context pose (``still``: the model must not invent
+        motion) and over the others (``pushed``: it must predict the contact).
+    """
+    n, t = pos_err.shape
+    moved_cm = np.nanmax(np.linalg.norm(pose_true[..., :2] - pose_context[..., :2], axis=-1),
+                         axis=1) * 100.0  # fmt: skip
+    dyaw = pose_true[..., 2] - pose_context[..., 2]
+    turned = np.nanmax(np.abs(np.arctan2(np.sin(dyaw), np.cos(dyaw))), axis=1)
+    at = sorted({k for k in (16, t) if k <= t})
+    rows = []
+    for i in range(n):
+        row = {"what": "window", "window": i, "start": int(starts[i])}
+        for k in at:
+            row[f"pos_err_cm_step{k}"] = _finite(pos_err[i, k - 1])
+            row[f"yaw_err_rad_step{k}"] = _finite(yaw_err[i, k - 1])
+            row[f"psnr_db_step{k}"] = _finite(psnr[i, k - 1])
+        row["t_moved_cm"], row["t_turned_rad"] = _finite(moved_cm[i]), _finite(turned[i])
+        rows.append(row)
+    still = (moved_cm < STILL_CM) & (turned < STILL_RAD)
+    for name, sel in (("still", still), ("pushed", ~still)):
+        row = {"what": "by_motion", "motion": name, "windows": int(sel.sum())}
+        for k in at:
+            for key, x in ((f"pos_err_cm_step{k}", pos_err), (f"yaw_err_rad_step{k}", yaw_err)):
+                row[f"{key}_median"] = stat(x[sel, k - 1], 50) if sel.any() else None
+        rows.append(row)
+    return rows
 
 
 # ---------------------------------------------------------------------- figures (PIL only)
@@ -399,6 +451,8 @@ def main(argv=None) -> int:
             row["meas_pos_err_cm_median"] = stat(meas[0][:, k], 50)
             row["meas_yaw_err_rad_median"] = stat(meas[1][:, k], 50)
         rows.append(row)
+    rows += window_rows(starts, pos_err, yaw_err, psnr, np.asarray(measure(jnp.asarray(
+        frames[:, h - 1 : h]))), np.asarray(pose_true))  # fmt: skip
     for step, targets in TARGETS.items():
         if step > steps:
             continue
