@@ -44,8 +44,8 @@ T).
 
 Rows: ``what = "step"`` for every step; ``what = "window"`` for every window (its errors at
 step 16 and at the last step, and how far the true T moved: :func:`window_rows`) and two
-``what = "by_motion"`` rows (median errors over the windows whose true T stays still, within
-1 cm and 0.1 rad, and over those where it is pushed); then ``what = "target"`` rows for steps
+``what = "by_motion"`` rows (median errors over the half of the windows whose true T moves
+least, and over the other half); then ``what = "target"`` rows for steps
 16 and 64 (those reached) with the issue's targets: median position error <= 1 cm at step 16
 and <= 3 cm at step 64, median yaw error <= 0.1 rad at step 64, each with ``meets_target``.
 Figures next to the JSON under ``figures/``: ``<stem>_error.png`` (error vs step) and
@@ -189,12 +189,9 @@ def _finite(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
-STILL_CM, STILL_RAD = 1.0, 0.1  # a window whose true T moves less than both is "still"
-
-
 def window_rows(starts: np.ndarray, pos_err: np.ndarray, yaw_err: np.ndarray, psnr: np.ndarray,
                 pose_context: np.ndarray, pose_true: np.ndarray) -> list[dict]:
-    """Per-window errors and how far the true T moved, then the errors grouped by that motion.
+    """Per-window errors and how far the true T moved, then the errors by that motion.
 
     Args:
         starts: window starts ``[N]``.
@@ -205,9 +202,10 @@ def window_rows(starts: np.ndarray, pos_err: np.ndarray, yaw_err: np.ndarray, ps
     Returns:
         ``what = "window"`` rows (errors at step 16, if reached, and at the last step; the true
         T's largest displacement ``t_moved_cm`` and turn ``t_turned_rad`` from the context over
-        the window) and ``what = "by_motion"`` rows: medians over the windows whose T stays
-        within 1 cm and 0.1 rad of its context pose (``still``: the model must not invent
-        motion) and over the others (``pushed``: it must predict the contact).
+        the window), then two ``what = "by_motion"`` rows: median errors over the windows whose
+        true T moves less than the median window's ``t_moved_cm`` (``less``) and over the rest
+        (``more``), each with the range of ``t_moved_cm`` it covers: does the error come with
+        the pushes the model must predict?
     """
     n, t = pos_err.shape
     moved_cm = np.nanmax(np.linalg.norm(pose_true[..., :2] - pose_context[..., :2], axis=-1),
@@ -224,12 +222,18 @@ def window_rows(starts: np.ndarray, pos_err: np.ndarray, yaw_err: np.ndarray, ps
             row[f"psnr_db_step{k}"] = _finite(psnr[i, k - 1])
         row["t_moved_cm"], row["t_turned_rad"] = _finite(moved_cm[i]), _finite(turned[i])
         rows.append(row)
-    still = (moved_cm < STILL_CM) & (turned < STILL_RAD)
-    for name, sel in (("still", still), ("pushed", ~still)):
-        row = {"what": "by_motion", "motion": name, "windows": int(sel.sum())}
+    order = np.argsort(np.where(np.isfinite(moved_cm), moved_cm, np.inf), kind="stable")
+    less = np.zeros(n, bool)
+    less[order[: n // 2]] = True
+    for name, sel in (("less", less), ("more", ~less)):
+        if not sel.any():
+            continue
+        row = {"what": "by_motion", "motion": name, "windows": int(sel.sum()),
+               "t_moved_cm_min": _finite(moved_cm[sel].min()),
+               "t_moved_cm_max": _finite(moved_cm[sel].max())}  # fmt: skip
         for k in at:
             for key, x in ((f"pos_err_cm_step{k}", pos_err), (f"yaw_err_rad_step{k}", yaw_err)):
-                row[f"{key}_median"] = stat(x[sel, k - 1], 50) if sel.any() else None
+                row[f"{key}_median"] = stat(x[sel, k - 1], 50)
         rows.append(row)
     return rows
 

@@ -46,8 +46,7 @@ def test_writes_per_step_rows_figures_and_the_sampler(play64, tmp_path):
     assert [r["start"] for r in windows] == doc["window_starts"]
     assert all(r["pos_err_cm_step2"] is not None for r in windows)
     motion = [r for r in doc["rows"] if r["what"] == "by_motion"]
-    assert [r["motion"] for r in motion] == ["still", "pushed"]
-    assert sum(r["windows"] for r in motion) == 2
+    assert [(r["motion"], r["windows"]) for r in motion] == [("less", 1), ("more", 1)]
     for f in doc["figures"]:
         assert (tmp_path / "figures" / f.split("/")[-1]).is_file(), f
 
@@ -154,27 +153,31 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
     assert "drop --data" in capsys.readouterr().err
 
 
-def test_window_rows_split_still_from_pushed_windows():
-    """A window whose true T stays within 1 cm and 0.1 rad counts as still; the per-window
-    errors are those at step 16 and the last step; a missing T gives null, not inf."""
+def test_window_rows_group_the_windows_by_how_far_the_true_t_moved():
+    """Per-window errors at step 16 and the last step, the true T's largest displacement and
+    turn from the context; the half of the windows that moves least against the rest; a
+    missing T gives null, not inf."""
     import numpy as np
 
-    n, t = 3, 20
-    pos = np.tile(np.arange(1.0, t + 1.0), (n, 1)) * np.array([[1.0], [2.0], [3.0]])  # cm
+    n, t = 4, 20
+    pos = np.tile(np.arange(1.0, t + 1.0), (n, 1)) * np.arange(1.0, n + 1.0)[:, None]  # cm
     yaw = pos / 100.0
     psnr = np.full((n, t), 30.0)
     pos[2, -1] = np.inf  # window 2 lost the T at the last step
     context = np.zeros((n, 1, 3))
     true = np.zeros((n, t, 3))
     true[1, 5, 0] = 0.05  # window 1: the T is pushed 5 cm at step 6, then back
-    true[2, :, 2] = 0.05  # window 2: turned 0.05 rad only: still
-    rows = fidelity.window_rows(np.array([7, 8, 9]), pos, yaw, psnr, context, true)
+    true[3, :, 1] = 0.02  # window 3: 2 cm
+    true[2, :, 2] = 0.5  # window 2: turned only
+    rows = fidelity.window_rows(np.array([7, 8, 9, 10]), pos, yaw, psnr, context, true)
     win = [r for r in rows if r["what"] == "window"]
-    assert [r["start"] for r in win] == [7, 8, 9]
+    assert [r["start"] for r in win] == [7, 8, 9, 10]
     assert win[0]["pos_err_cm_step16"] == 16.0 and win[0]["pos_err_cm_step20"] == 20.0
     assert win[2]["pos_err_cm_step20"] is None and win[2]["yaw_err_rad_step20"] == 0.6
-    assert win[1]["t_moved_cm"] == pytest.approx(5.0) and win[2]["t_turned_rad"] == 0.05
-    still, pushed = (r for r in rows if r["what"] == "by_motion")
-    assert (still["motion"], still["windows"], pushed["windows"]) == ("still", 2, 1)
-    assert pushed["pos_err_cm_step16_median"] == 32.0
-    assert still["pos_err_cm_step16_median"] in (16.0, 48.0)  # nearest-rank median of two
+    assert win[1]["t_moved_cm"] == pytest.approx(5.0) and win[2]["t_turned_rad"] == 0.5
+    less, more = (r for r in rows if r["what"] == "by_motion")
+    assert (less["motion"], less["windows"], more["windows"]) == ("less", 2, 2)
+    assert (less["t_moved_cm_min"], less["t_moved_cm_max"]) == (0.0, 0.0)  # windows 0 and 2
+    assert more["t_moved_cm_min"] == pytest.approx(2.0) and more["t_moved_cm_max"] == 5.0
+    assert less["pos_err_cm_step16_median"] in (16.0, 48.0)  # nearest-rank median of two
+    assert more["pos_err_cm_step16_median"] in (32.0, 64.0)
