@@ -351,13 +351,19 @@ def parse_args(argv):
     return args
 
 
-def _split_field(path: Path, key: str) -> list[int]:
-    """The episode list ``key`` of a ``split.json``, in its order; a file without it exits
-    naming both."""
+def _read_split(path: Path) -> tuple[dict, Path]:
+    """:func:`wpjax.runs.read_split`, exiting with its message on a bad file."""
     try:
-        return [int(e) for e in read_split(path)[0][key]]
+        return read_split(path)
     except DatasetError as e:
         raise SystemExit(str(e)) from e
+
+
+def _episode_list(split: dict, path: Path, key: str) -> list[int]:
+    """The episode list ``key`` of the ``split.json`` ``split`` read from ``path``, in its
+    order; a file without it exits naming both."""
+    try:
+        return [int(e) for e in split[key]]
     except (KeyError, TypeError, ValueError) as e:
         raise SystemExit(f"{path}: not a readable split.json (no list {key!r}: {e})") from e
 
@@ -378,7 +384,8 @@ def main(argv=None) -> int:
         scene_config = wmeta["dataset"]["metadata"]["scene_config"]
         data, which = wmeta["dataset"]["path"], wmeta["episodes_from"]
         if args.run is not None and (args.run / "split.json").is_file():
-            trained = set(_split_field(args.run / "split.json", "train_episodes"))
+            run_split = args.run / "split.json"
+            trained = set(_episode_list(_read_split(run_split)[0], run_split, "train_episodes"))
             seen = sorted(trained & set(w.get("episode", np.zeros(0, int)).tolist()))
             if seen:
                 raise SystemExit(f"--windows: {args.windows} has windows from episodes {seen} "
@@ -386,10 +393,7 @@ def main(argv=None) -> int:
                                  f"from its held-out episodes with --save-windows")  # fmt: skip
     else:
         split_path = args.split or (args.run / "split.json" if args.run else None)
-        try:
-            split, split_data = read_split(split_path) if split_path else (None, None)
-        except DatasetError as e:
-            raise SystemExit(str(e)) from e
+        split, split_data = _read_split(split_path) if split_path else (None, None)
         data = args.data or split_data
         if data is None:
             raise SystemExit("--data is required with --params (and no --split)")
@@ -402,7 +406,8 @@ def main(argv=None) -> int:
         if split is not None:
             if split.get("episode_lengths") != ds.episode_lengths.tolist():
                 raise SystemExit(f"{split_path}: its episode lengths do not match {data}")
-            episodes = np.asarray(_split_field(split_path, "held_out_episodes"), np.int64)
+            episodes = np.asarray(_episode_list(split, split_path, "held_out_episodes"),
+                                  np.int64)  # fmt: skip
             which = "held_out"
         elif args.held_out_fraction is not None:
             _, episodes = train_test_split_episodes(ds.num_episodes, args.held_out_fraction,
