@@ -120,6 +120,7 @@ def make_config(args: argparse.Namespace, dtype: str) -> WorldModelConfig:
         "action_dim": args.action_dim,
         "history": args.history,
         "dtype": dtype,
+        "fast_variance": args.fast_variance,
     }
     if args.tiny:
         sizes.update(levels=(8, 8), res_blocks=1, cond_dim=4 * args.history, head_dim=8)
@@ -366,6 +367,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="XLA backend optimisation level 0: compiles faster, runs slower; for code-path "
         "checks only (default: on with --tiny on a CPU)",
     )
+    add("--fast-variance", action="store_true", help="one-pass group-norm statistics "
+        "(DenoiserConfig.fast_variance): the same network up to rounding, less memory traffic")
     add("--seed", type=int, default=0)
     add("--profile", default=None, help="profile one rollout of every generate row into this "
         "folder (jax.profiler, Perfetto traces); the rows get where the device time went")
@@ -415,11 +418,14 @@ def main(argv: list[str] | None = None) -> None:
     opt = optax.chain(
         optax.clip_by_global_norm(args.clip), optax.adamw(args.lr, weight_decay=args.weight_decay)
     )
-    diamond = make_config(args, "float32").denoiser == DenoiserConfig() and s.size == 64
+    # DIAMOND's sizes, whichever way the group norms take their statistics
+    sizes = dataclasses.replace(make_config(args, "float32").denoiser, fast_variance=False)
+    diamond = sizes == DenoiserConfig() and s.size == 64
     common = {
         "config": "tiny" if args.tiny else "diamond" if diamond else "custom",
         "frame_size": s.size,
         "param_dtype": "float32",
+        "fast_variance": args.fast_variance,
     }
     if args.fast_compile:
         common["fast_compile"] = True

@@ -69,6 +69,20 @@ def test_group_norm_normalises_per_group():
     assert nn.group_norm(x.astype(jnp.bfloat16), 2).dtype == jnp.bfloat16
 
 
+def test_group_norm_fast_variance_matches_two_pass():
+    # a large common offset is where one-pass statistics lose precision first
+    x = randn(2, 8, 8, 64, seed=3) * 2 + 50
+    np.testing.assert_allclose(
+        nn.group_norm(x, 2, fast_variance=True), nn.group_norm(x, 2), rtol=1e-3, atol=1e-3
+    )
+    const = jnp.full((1, 4, 4, 32), 7.0)  # zero variance: clamped at 0, output 0, never NaN
+    np.testing.assert_array_equal(nn.group_norm(const, 1, fast_variance=True), 0.0)
+    cfg = nn.DenoiserConfig(levels=(32, 32), res_blocks=1, cond_dim=16, fast_variance=True)
+    den = nn.Denoiser(cfg, rngs=rngs())
+    assert den.norm_out.fast_variance and den.down[0][0].norm1.fast_variance
+    assert den.mid[0].attention.norm.fast_variance
+
+
 def test_ada_group_norm_scale_shift():
     norm = nn.AdaGroupNorm(8, 4, rngs=rngs())
     x, cond = randn(2, 4, 4, 8, seed=1), randn(2, 4, seed=2)

@@ -39,11 +39,18 @@ class SelfAttention2d(nnx.Module):
         channels: number of channels C.
         head_dim: channels per head (8 in DIAMOND).
         dtype: compute dtype (logits and softmax are float32).
+        fast_variance: one-pass group-norm statistics (see :func:`wpjax.nn.norm.group_norm`).
         rngs: parameter initialisation.
     """
 
     def __init__(
-        self, channels: int, head_dim: int = 8, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs
+        self,
+        channels: int,
+        head_dim: int = 8,
+        *,
+        dtype: jnp.dtype = jnp.float32,
+        fast_variance: bool = False,
+        rngs: nnx.Rngs,
     ):
         self.heads = max(1, channels // head_dim)
         if channels % self.heads:
@@ -51,7 +58,7 @@ class SelfAttention2d(nnx.Module):
                 f"attention: {channels} channels not divisible into {self.heads} heads"
             )
         self.dtype = dtype
-        self.norm = GroupNorm(channels, dtype=dtype, rngs=rngs)
+        self.norm = GroupNorm(channels, dtype=dtype, fast_variance=fast_variance, rngs=rngs)
         self.qkv = nnx.Linear(channels, 3 * channels, dtype=dtype, rngs=rngs)
         self.out = nnx.Linear(channels, channels, kernel_init=_ZERO, dtype=dtype, rngs=rngs)
 
@@ -79,6 +86,7 @@ class ResBlock(nnx.Module):
         attention: add a :class:`SelfAttention2d` after the residual sum.
         head_dim: channels per attention head.
         dtype: compute dtype.
+        fast_variance: one-pass group-norm statistics (see :func:`wpjax.nn.norm.group_norm`).
         rngs: parameter initialisation.
     """
 
@@ -91,15 +99,17 @@ class ResBlock(nnx.Module):
         attention: bool = False,
         head_dim: int = 8,
         dtype: jnp.dtype = jnp.float32,
+        fast_variance: bool = False,
         rngs: nnx.Rngs,
     ):
+        gn = {"dtype": dtype, "fast_variance": fast_variance, "rngs": rngs}
         self.skip = nnx.Conv(c_in, c_out, (1, 1), dtype=dtype, rngs=rngs) if c_in != c_out else None
-        self.norm1 = AdaGroupNorm(c_in, cond_dim, dtype=dtype, rngs=rngs)
+        self.norm1 = AdaGroupNorm(c_in, cond_dim, **gn)
         self.conv1 = conv3x3(c_in, c_out, dtype=dtype, rngs=rngs)
-        self.norm2 = AdaGroupNorm(c_out, cond_dim, dtype=dtype, rngs=rngs)
+        self.norm2 = AdaGroupNorm(c_out, cond_dim, **gn)
         self.conv2 = conv3x3(c_out, c_out, zero_init=True, dtype=dtype, rngs=rngs)
         self.attention = (
-            SelfAttention2d(c_out, head_dim, dtype=dtype, rngs=rngs) if attention else None
+            SelfAttention2d(c_out, head_dim, **gn) if attention else None
         )
 
     def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:

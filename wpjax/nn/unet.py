@@ -45,6 +45,10 @@ class DenoiserConfig:
         fourier_seed: seed of the fixed Fourier-feature frequencies (fixed by the config, so a
             model rebuilt from its config has the same ones).
         dtype: compute dtype, ``"float32"`` or ``"bfloat16"`` (parameters stay float32).
+        fast_variance: group norms take their variance in one pass over the activations
+            (``mean(x²) − mean²``, see :func:`wpjax.nn.norm.group_norm`) instead of two. The same
+            network function up to rounding, with less memory traffic; off by default, so that
+            checkpoints trained before it existed keep their exact numerics.
     """
 
     frame_channels: int = 3
@@ -57,6 +61,7 @@ class DenoiserConfig:
     head_dim: int = 8
     fourier_seed: int = 0
     dtype: str = "float32"
+    fast_variance: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "levels", tuple(self.levels))
@@ -108,6 +113,7 @@ class Denoiser(nnx.Module):
         self.config = config
         c, dt = config, config.compute_dtype
         kw = {"dtype": dt, "rngs": rngs}
+        gn = {**kw, "fast_variance": c.fast_variance}
         d = c.cond_dim
         self.noise_embed = FourierFeatures(d, seed=c.fourier_seed)
         self.action_embed = nnx.Linear(c.action_dim, d // c.history, **kw)
@@ -116,7 +122,7 @@ class Denoiser(nnx.Module):
         self.conv_in = conv3x3((c.history + 1) * c.frame_channels, c.levels[0], **kw)
 
         n, lv = c.res_blocks, c.levels
-        attn = {"head_dim": c.head_dim, **kw}
+        attn = {"head_dim": c.head_dim, **gn}
         down, up, downsamples, upsamples = [], [], [], []
         for i, c2 in enumerate(lv):
             c1 = lv[max(0, i - 1)]
@@ -133,7 +139,7 @@ class Denoiser(nnx.Module):
         self.downsamples = nnx.List(downsamples)  # before level i + 1
         self.upsamples = nnx.List(upsamples)  # after the up blocks of level i + 1
         self.mid = nnx.List([ResBlock(lv[-1], lv[-1], d, attention=True, **attn) for _ in range(2)])
-        self.norm_out = GroupNorm(lv[0], **kw)
+        self.norm_out = GroupNorm(lv[0], **gn)
         self.conv_out = conv3x3(lv[0], c.frame_channels, zero_init=True, **kw)
 
     def condition(self, c_noise: jax.Array, past_actions: jax.Array) -> jax.Array:
