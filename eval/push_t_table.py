@@ -70,7 +70,11 @@ runs. A 100-start method takes about 5 × 217 s plus an
 80 s compile at ``--batch 20`` on one H100 (measured for ``mcts_progress``); with
 ``--no-step-progress`` (no host callback in the program) and ``JAX_COMPILATION_CACHE_DIR`` set,
 a later process on the same machine loads that program from JAX's persistent cache instead of
-compiling it again (same results; 24 s instead of 80 on the H100).
+compiling it again (same results; 24 s instead of 80 on the H100). ``--time-limit S`` stops
+before a slice that would not end within S seconds of the script's start (the slowest slice
+of the method so far, plus its recorded compile time if the program is not compiled yet, plus
+5%), so that a call under a time limit does not spend its last minutes on a slice it cannot
+finish; the table stays resumable.
 Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
@@ -86,9 +90,11 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+T0 = time.monotonic()  # --time-limit counts from here, before JAX is imported
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
@@ -196,6 +202,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="no progress lines from inside the compiled search (a host callback); "
                    "without it, JAX's persistent compilation cache (JAX_COMPILATION_CACHE_DIR) "
                    "can keep the compiled slice program for the next process")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="do not start an MCTS slice that would end more than S seconds after "
+                   "the script started (estimated from the method's slice and compile times "
+                   "so far); the methods' remaining slices are left for --resume")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
@@ -212,6 +222,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         v = getattr(args, name)
         if v is not None and v < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     if args.save_starts is not None:
@@ -381,6 +393,25 @@ def check_kept_starts(name: str, records: list[dict], starts, out: Path) -> None
                          f"regenerate the dataset with the same seed or run without --resume")
 
 
+def slice_time_short(limit: float | None, slice_wall: dict, compile_s: float | None,
+                     now: float | None = None) -> str | None:
+    """Why the next slice would not end within ``limit`` s of :data:`T0`, or ``None`` if it
+    would (or no slice time is known yet, or there is no limit).
+
+    The estimate is the slowest slice so far (``slice_wall``: slice -> s), plus ``compile_s``
+    (the recorded compile time; ``None`` once compiled), plus 5%."""
+    if limit is None or not slice_wall:
+        return None
+    need = 1.05 * (max(slice_wall.values()) + (compile_s or 0.0))
+    left = limit - ((time.monotonic() if now is None else now) - T0)
+    if need <= left:
+        return None
+    what = f"slice {max(slice_wall.values()):.0f} s" + (
+        f" + compile {compile_s:.0f} s" if compile_s else "")
+    return f"it needs about {need:.0f} s ({what}, +5%), {max(left, 0.0):.0f} s are left of " \
+           f"--time-limit {limit:g}"
+
+
 def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
              old: dict | None, save) -> dict:
     """All starts of one MCTS method, slice by slice (``--batch`` problems per jitted call).
@@ -420,7 +451,10 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     keys = jax.random.split(jax.random.PRNGKey(args.plan_seed), n)
     build = jax.jit(jax.vmap(env_start))
     compiled, compile_s, figures = None, 0.0, []
-    stats = {"num_steps": [], "num_plans": [], "plan_length": []}
+    # per start: steps executed, plans searched, the first plan's length, plans executed (the
+    # others were refused for a predicted return <= 0) and segments ended by a drift
+    stats = {"num_steps": [], "num_plans": [], "plan_length": [], "num_accepted": [],
+             "num_drift_stops": []}  # fmt: skip
     old_timing = next((t for t in (old or {}).get("timing", [])
                        if t.get("source") == name and reused), {})  # fmt: skip
     compile_s = float(old_timing.get("compile_s", 0.0))  # this run's, if it compiles
@@ -437,6 +471,8 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         wall = sum(slice_wall.values())
         done = sum(min(batch, n - i * batch) for i in slice_wall)
         flat = {k: [x for _, v in stats[k] for x in v] for k in stats}
+        # slices run before the last two were recorded lack them: means over those that have them
+        mean = {k: float(np.mean(v)) if v else None for k, v in flat.items()}
         devices = 1 if args.mesh is None else int(args.mesh.devices.size)
         return dict(method=name, source=name, problems=n, batch=batch, devices=devices,
                     settings_digest=digest,
@@ -448,11 +484,18 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
                     steps_max=int(np.max(flat["num_steps"])) if done else None,
                     plans_mean=float(np.mean(flat["num_plans"])) if done else None,
                     plan_length_mean=float(np.mean(flat["plan_length"])) if done else None,
+                    accepted_mean=mean["num_accepted"],
+                    drift_stops_mean=mean["num_drift_stops"],
                     **{f"{k}_by_slice": stats[k] for k in stats})  # fmt: skip
 
     for s in range(num_slices):
         if s in slice_wall:
             continue
+        short = slice_time_short(args.time_limit, slice_wall, None if compiled else compile_s)
+        if short:
+            print(f"  stopping before slice {s + 1}/{num_slices}: {short}; --resume runs the "
+                  f"rest", flush=True)  # fmt: skip
+            break
         i = s * batch
         keep = min(batch, n - i)
         idx = np.minimum(np.arange(i, i + batch), n - 1)  # pad the last slice
@@ -486,6 +529,9 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
         stats["num_steps"].append([s, np.asarray(ep.log.num_steps).tolist()])
         stats["num_plans"].append([s, np.asarray(ep.log.num_plans).tolist()])
         stats["plan_length"].append([s, np.asarray(ep.first_plan.length).tolist()])
+        accepted = np.asarray(ep.log.accepted).sum(axis=-1)  # [B]
+        stats["num_accepted"].append([s, accepted.astype(int).tolist()])
+        stats["num_drift_stops"].append([s, np.asarray(ep.log.num_drift_stops).tolist()])
         if s == 0 and args.figures > 0:
             path = args.out.parent / "figures" / f"{args.out.stem}_{name}.png"
             plan_figure(path, scene, ep, agent.chunk, args.figures)

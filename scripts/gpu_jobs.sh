@@ -49,7 +49,10 @@
 #                 machine without it starts from eval/results/push_t_table.json, the committed
 #                 partial table, if there is one), copied with its .md and figures to OUT;
 #                 TABLE_LIMIT (s, default 590) ends it sooner, to leave the rest of the
-#                 budget to later steps when a slice would not fit anyway
+#                 budget to later steps when a slice would not fit anyway; within its limit
+#                 the table starts no slice that its earlier slice (and compile) times say
+#                 cannot end in time (push_t_table.py --time-limit), so such a call ends
+#                 early instead of being cut off mid-slice
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
 #   tablebc   7   the BC rows of the table: eval/push_t_table.py --merge with the runs of
@@ -166,11 +169,17 @@ mirror() {  # file: copy it to OUT every 5 s while a step runs (it is written at
   MIRROR=$!
 }
 unmirror() { kill "$MIRROR" 2>/dev/null; wait "$MIRROR" 2>/dev/null; return 0; }
-step() {  # name limit_s command...
-  local name=$1 limit=$2 l
-  shift 2
+cut() {  # limit_s: that limit, cut to what is left of the budget (less 10 s)
+  local limit=$1 l
   l=$(left)
   ((limit > l - 10)) && limit=$((l - 10))
+  echo "$limit"
+}
+step() {  # name limit_s command...
+  local name=$1 limit l
+  limit=$(cut "$2")
+  l=$(left)
+  shift 2
   if ((limit < 30)); then echo "SKIP $name: $l s left"; return 1; fi
   echo "=== $name: limit $limit s, $l s left, $(date +%T)"
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
@@ -331,9 +340,12 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
            # each finished slice is copied to OUT as it lands, so that the slices done come
            # back even if the call is cut off before the step ends
            mirror runs/table/push_t_table.json
-           step table "${TABLE_LIMIT:-590}" python3 eval/push_t_table.py --starts "$STARTS" --resume \
+           # --time-limit: no slice is started that could not end within the step's limit
+           tl=$(cut "${TABLE_LIMIT:-590}")
+           step table "$tl" python3 eval/push_t_table.py --starts "$STARTS" --resume \
              --methods ${METHODS:-mcts_progress} --batch "${TABLE_BATCH:-20}" \
-             --no-step-progress --out runs/table/push_t_table.json
+             --time-limit $((tl > 35 ? tl - 5 : 30)) --no-step-progress \
+             --out runs/table/push_t_table.json
            unmirror
            for f in runs/table/push_t_table.json runs/table/push_t_table.md; do
              [ -f "$f" ] && cp "$f" "$OUT/"; done
@@ -355,7 +367,9 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz
           [ -f "$f" ] && src=(--starts "$f")
           mirror "runs/tune/$name.json"  # its slices come back as they land, as for table
-          step tune 590 python3 eval/push_t_table.py "${src[@]}" --resume \
+          tl=$(cut 590)
+          step tune "$tl" python3 eval/push_t_table.py "${src[@]}" --resume \
+            --time-limit $((tl > 35 ? tl - 5 : 30)) \
             --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \
             --num-starts "${TUNE_STARTS:-20}" --batch "${TUNE_BATCH:-10}" --max-replans "$r" \
             --figures 0 --no-step-progress --out "runs/tune/$name.json"

@@ -117,6 +117,24 @@ def test_settings_digest_and_resumable(tmp_path):
     assert table.resumable(None, "mcts_geometric", d) == ({}, [])
 
 
+def test_time_limit_skips_a_slice_that_cannot_finish(capsys):
+    t0 = table.T0
+    walls = {0: 180.0, 1: 190.0}
+    assert table.slice_time_short(None, walls, 40.0, now=t0 + 1e6) is None  # no limit
+    assert table.slice_time_short(100.0, {}, 40.0, now=t0 + 99) is None  # nothing to go by
+    # 1.05 * 190 = 199.5 s: fits in 200 s left, not in 199 s
+    assert table.slice_time_short(300.0, walls, None, now=t0 + 100) is None
+    short = table.slice_time_short(300.0, walls, None, now=t0 + 101)
+    assert "199 s are left" in short and "slice 190 s" in short and "compile" not in short
+    # before the program is compiled its recorded compile time counts too
+    short = table.slice_time_short(300.0, walls, 40.0, now=t0 + 100)
+    assert "compile 40 s" in short and "about 242 s" in short
+    assert table.slice_time_short(300.0, walls, 40.0, now=t0 + 58) is None
+    with pytest.raises(SystemExit):
+        table.parse_args(["--starts", "x.npz", "--time-limit", "0"])
+    assert "--time-limit must be > 0" in capsys.readouterr().err
+
+
 def test_resume_refuses_records_made_on_other_starts(tmp_path):
     starts = _starts(4)
     records = table.per_start_rows("mcts_progress", "closed_loop", _metrics(4, 2), starts)
@@ -217,6 +235,8 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert set(t["slice_provenance"]) == {"0", "1"}
     assert t["slice_provenance"]["0"]["git_commit"] == doc["provenance"]["git_commit"]
     assert t["slice_provenance"]["1"]["device"] == doc["provenance"]["device"]
+    assert 0 <= t["accepted_mean"] <= t["plans_mean"] and 0 <= t["drift_stops_mean"]
+    assert [i for i, _ in t["num_accepted_by_slice"]] == [0, 1]
     (fig,) = doc["figures"]
     assert (out.parent / "figures" / "push_t_table_mcts_progress.png").is_file(), fig
     assert "| mcts_progress (closed_loop) |" in out.with_suffix(".md").read_text()
@@ -225,6 +245,7 @@ def test_tiny_table_runs_end_to_end_and_resumes_without_rerunning(tmp_path):
     assert again["per_start"] == doc["per_start"] and again["rows"] == doc["rows"]
     assert again["timing"][0]["slice_wall_s"] == t["slice_wall_s"]  # nothing ran again
     assert again["timing"][0]["slice_provenance"] == t["slice_provenance"]  # kept, not restamped
+    assert again["timing"][0]["num_drift_stops_by_slice"] == t["num_drift_stops_by_slice"]
     # a BC row added later runs as long as the table's longest MCTS episode
     bc = ["--tiny", "--data", str(data), "--prior", "none", "--policy", "zero", "--merge",
           "--out", str(out)]  # fmt: skip
