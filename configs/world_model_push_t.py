@@ -7,7 +7,11 @@ r"""DIAMOND-sized world model on push-T play data, 64×64, for a ~20-minute run 
 Model and optimiser are DIAMOND's (REFERENCE.md): U-Net levels [64, 64, 64, 64], 2 res blocks
 down / 3 up, attention in the middle, 256-d condition, h = 4, one self-fed step per window;
 AdamW lr 1e-4, weight decay 1e-2, ε 1e-8, 100 warm-up steps then constant, clip 1.0. Compute
-in bfloat16 (parameters and optimiser state stay float32).
+in bfloat16 (parameters and optimiser state stay float32), with one-pass group-norm statistics
+(``fast_variance``: 9% more frames/s at batch 1024 on an H200,
+``eval/results/bench_world_model_fast_variance.json``). The shipped
+``checkpoints/world_model_push_t`` predates that option and was trained with two-pass
+statistics (its ``config.json`` has no ``fast_variance``, which loads as off).
 
 Budget: ``train.max_minutes=18`` stops training, evaluates, checkpoints and exports the
 parameters within a 20-minute slot (including start-up and compilation), whatever
@@ -32,6 +36,7 @@ CONFIG = WorldModelTrainConfig(
             res_blocks=2,
             cond_dim=256,
             dtype="bfloat16",
+            fast_variance=True,
         )
     ),
     data=WindowDataConfig(

@@ -125,6 +125,7 @@ def test_load_config_files_by_name_and_path(tmp_path):
     push_t = C.load_config("configs/world_model_push_t.py")
     assert push_t.model.denoiser.levels == (64, 64, 64, 64) and push_t.data.resolution == 64
     assert push_t.model.denoiser.dtype == "bfloat16" and push_t.optim.lr == 1e-4
+    assert push_t.model.denoiser.fast_variance  # DenoiserConfig's default is off
     for cfg in (tiny, push_t):  # the real configs survive JSON
         assert C.from_dict(WorldModelTrainConfig, json.loads(json.dumps(C.to_dict(cfg)))) == cfg
     with pytest.raises(C.ConfigError, match=r"not found.*world_model_tiny"):
