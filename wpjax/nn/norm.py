@@ -43,7 +43,7 @@ def group_norm(
     The variance is ``mean((x - mean)²)`` (two passes over ``x``), or with ``fast_variance``
     ``max(mean(x²) - mean², 0)``: both sums in one pass, so XLA reads ``x`` once for the
     statistics instead of twice (what ``flax.nnx.GroupNorm(use_fast_variance=True)`` does); in
-    float32 it loses precision only where ``|mean|`` is many thousand times the spread.
+    float32 it loses precision only where ``|mean|`` is hundreds of times the spread.
     """
     *lead, c = x.shape
     xg = x.astype(jnp.float32).reshape(*lead, groups, c // groups)  # [B, ..., G, C/G]
