@@ -167,3 +167,66 @@ def test_tiny_model_overfits_constant_frames():
     assert np.isfinite(losses).all()
     assert losses[50] < losses[0] / 3
     assert losses[150] < losses[0] / 8
+
+
+def test_distill_loss_matches_samplers_and_a_one_step_student_learns_the_teacher(model):
+    """The distillation loss is the gap between the two samplers' frames from the same noise:
+    0 for a model against itself, > 0 for 1 Euler step against the teacher's 3; training the
+    1-step student on a fixed batch (noise included) shrinks it; mismatched pairs are refused."""
+    import dataclasses
+
+    teacher, t_params, _, _ = model
+    one = wm_lib.with_sampler(teacher, num_steps=1)
+    h = CONFIG.denoiser.history
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (3, h + 2, H, W, 3), dtype=np.uint8)  # one self-fed step
+    batch = {"frames": frames, "actions": rng.uniform(-1, 1, (3, h + 2, 2)).astype(np.float32)}
+    k = key(4)
+    one.check_teacher(teacher)
+    # a model against itself: only the student's missing clamps could differ
+    unclamped_edm = dataclasses.replace(CONFIG.edm, clamp_denoised=False, clamp_sample=False)
+    same = dataclasses.replace(teacher, config=dataclasses.replace(CONFIG, edm=unclamped_edm))
+    assert float(jax.jit(same.distill_loss, static_argnums=3)(t_params, batch, k, same,
+                                                              t_params)) == 0.0  # fmt: skip
+    # by hand, one window of h + 1 frames: the teacher's 3-step frame and the student's
+    # 1-step frame from one noise draw
+    x = wm_lib.frames_to_float(frames[0, : h + 1])
+    acts = jnp.asarray(batch["actions"][0, : h + 1])
+    noise = jax.random.normal(jax.random.split(k, 1)[0], (H, W, 3))
+    solve = jax.jit(lambda m, e: wm_lib.diffusion.solve(m.net_fn(t_params), noise,
+                                                        (x[:h], acts[:h]), e),
+                    static_argnums=(0, 1))  # fmt: skip
+    target = solve(teacher, CONFIG.edm)
+    pred = solve(one, dataclasses.replace(unclamped_edm, num_steps=1))
+    by_hand = float(jnp.mean(jnp.square(pred - target)))
+    got = jax.jit(lambda f, a: one.example_distill_loss(t_params, f, a, k, teacher, t_params))(
+        frames[0, : h + 1], acts)
+    np.testing.assert_allclose(float(got), by_hand, rtol=1e-5)
+    loss_fn = jax.jit(lambda p: one.distill_loss(p, batch, k, teacher, t_params))
+    start = float(loss_fn(t_params))
+    assert by_hand > 1e-4 and start > 1e-4
+    opt = optax.adam(1e-3)
+    params, opt_state = t_params, opt.init(t_params)
+
+    @jax.jit
+    def train_step(params, opt_state):
+        loss, grads = jax.value_and_grad(lambda p: one.distill_loss(p, batch, k, teacher,
+                                                                    t_params))(params)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    for _ in range(25):
+        params, opt_state, loss = train_step(params, opt_state)
+        assert np.isfinite(float(loss))
+    print(f"distill: loss {start:.4g} -> {float(loss_fn(params)):.4g} in 25 steps")
+    assert float(loss_fn(params)) < start / 2
+    # pairs that cannot be distilled
+    other = wm_lib.WorldModel.create(wm_lib.WorldModelConfig(
+        denoiser=dataclasses.replace(CONFIG.denoiser, levels=(8, 16))), init_key(1))[0]
+    with pytest.raises(ValueError, match=r"differs from the student's in \['levels'\]"):
+        one.check_teacher(other)
+    with pytest.raises(ValueError, match="same noise"):
+        wm_lib.with_sampler(one, init_noise="sigma_max").check_teacher(teacher)
+    fast = dataclasses.replace(CONFIG.denoiser, fast_variance=True, dtype="bfloat16")
+    wm_lib.WorldModel.create(wm_lib.WorldModelConfig(denoiser=fast), init_key(2))[0] \
+        .check_teacher(teacher)  # numerics may differ

@@ -310,6 +310,81 @@ class WorldModel(StaticModel):
         losses = jax.vmap(self.example_loss, in_axes=(None, 0, 0, 0))(params, frames, actions, keys)
         return jnp.mean(losses)
 
+    def check_teacher(self, teacher: WorldModel) -> None:
+        """Raises ValueError unless :meth:`distill_loss` can distil ``teacher`` into this model:
+        the same network sizes (compute dtype and group-norm statistics may differ) and the
+        same starting noise, so both samplers map the same draw to a frame."""
+        ignore = {"dtype": "float32", "fast_variance": False}
+        mine = dataclasses.replace(self.config.denoiser, **ignore)
+        theirs = dataclasses.replace(teacher.config.denoiser, **ignore)
+        if mine != theirs:
+            diff = [f.name for f in dataclasses.fields(mine)
+                    if getattr(mine, f.name) != getattr(theirs, f.name)]  # fmt: skip
+            raise ValueError(f"the teacher's denoiser differs from the student's in {diff}; "
+                             f"distillation starts the student from the teacher's parameters")
+        a, b = self.config.edm, teacher.config.edm
+        if a.init_noise != b.init_noise or (a.init_noise == "sigma_max"
+                                            and a.sigma_max != b.sigma_max):  # fmt: skip
+            raise ValueError(f"student and teacher must start from the same noise: init_noise "
+                             f"{a.init_noise!r} / {b.init_noise!r}, sigma_max {a.sigma_max} / "
+                             f"{b.sigma_max}")
+
+    def example_distill_loss(
+        self,
+        params: nnx.State,
+        frames: jax.Array,
+        actions: jax.Array,
+        key: jax.Array,
+        teacher: WorldModel,
+        teacher_params: nnx.State,
+    ) -> jax.Array:
+        """Sampler-distillation loss of one window (see :meth:`distill_loss`)."""
+        h = self.history
+        x = frames_to_float(frames)  # [T, H, W, C]
+        actions = jnp.asarray(actions, jnp.float32)
+        n = x.shape[0] - h
+        keys = jax.random.split(key, n)
+        student, teach = self.net_fn(params), teacher.net_fn(teacher_params)
+        # unclamped, so that the gradient reaches every pixel; the teacher's own clamps stay
+        edm = dataclasses.replace(self.config.edm, clamp_denoised=False, clamp_sample=False)
+        past, losses = x[:h], []
+        for i in range(n):
+            cond = (past, actions[i : i + h])
+            noise = diffusion.initial_noise(keys[i], x.shape[1:], teacher.config.edm)
+            target = jax.lax.stop_gradient(
+                diffusion.solve(teach, noise, cond, teacher.config.edm))  # fmt: skip
+            pred = diffusion.solve(student, noise, cond, edm)
+            losses.append(jnp.mean(jnp.square(pred - target)))
+            if i + 1 < n:  # the next step sees the teacher's 8-bit frame, as in its rollouts
+                past = jnp.concatenate([past[1:], quantize(target)[None]])
+        return jnp.mean(jnp.stack(losses))
+
+    def distill_loss(
+        self,
+        params: nnx.State,
+        batch: Mapping[str, jax.Array],
+        key: jax.Array,
+        teacher: WorldModel,
+        teacher_params: nnx.State,
+    ) -> jax.Array:
+        """Mean squared error between this model's samples and ``teacher``'s, from the same
+        starting noise and history: distils the teacher's sampler (e.g. 3 Euler steps) into
+        this model's (e.g. 1 step, so a frame costs one denoiser call instead of three).
+
+        The teacher's frame is computed by its own sampler (clamped, without gradient); this
+        model's by its sampler without clamps. ``batch`` is as in :meth:`loss`; with
+        ``T > h + 1`` frames the later steps are conditioned on the teacher's 8-bit frames, as
+        in a teacher rollout. Check the pair with :meth:`check_teacher` first.
+        """
+        frames, actions = jnp.asarray(batch["frames"]), jnp.asarray(batch["actions"])
+        self._check_batch(frames, actions)
+        keys = jax.random.split(key, frames.shape[0])
+        def one(f, a, k):
+            return self.example_distill_loss(params, f, a, k, teacher, teacher_params)
+
+        losses = jax.vmap(one)(frames, actions, keys)
+        return jnp.mean(losses)
+
 
 def recorded_rollout(
     world_model: WorldModel,

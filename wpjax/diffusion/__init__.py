@@ -18,7 +18,13 @@ from wpjax.diffusion.edm import (
     preconditioners,
     sample_training_sigma,
 )
-from wpjax.diffusion.samplers import karras_sigmas, num_network_calls, sample, solve
+from wpjax.diffusion.samplers import (
+    initial_noise,
+    karras_sigmas,
+    num_network_calls,
+    sample,
+    solve,
+)
 
 __all__ = [
     "EDMConfig",
@@ -28,6 +34,7 @@ __all__ = [
     "denoise",
     "denoise_with_output",
     "effective_sigma",
+    "initial_noise",
     "karras_sigmas",
     "loss",
     "loss_and_denoised",

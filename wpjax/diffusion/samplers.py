@@ -104,6 +104,12 @@ def solve(net_fn: NetFn, x_init: jax.Array, cond: Any, config: EDMConfig) -> jax
     return jnp.clip(x, low, high) if config.clamp_sample else x
 
 
+def initial_noise(key: jax.Array, shape: tuple[int, ...], config: EDMConfig) -> jax.Array:
+    """The sampler's starting point: N(0, I), times σ_max with ``init_noise="sigma_max"``."""
+    x = jax.random.normal(key, shape, jnp.float32)
+    return config.sigma_max * x if config.init_noise == "sigma_max" else x
+
+
 def sample(
     net_fn: NetFn, key: jax.Array, shape: tuple[int, ...], cond: Any, config: EDMConfig
 ) -> jax.Array:
@@ -119,7 +125,4 @@ def sample(
     Returns:
         float32 sample of ``shape``.
     """
-    x = jax.random.normal(key, shape, jnp.float32)
-    if config.init_noise == "sigma_max":
-        x = config.sigma_max * x
-    return solve(net_fn, x, cond, config)
+    return solve(net_fn, initial_noise(key, shape, config), cond, config)
