@@ -118,6 +118,43 @@ def test_mismatched_dataset_or_config_is_a_clear_error(data, tmp_path, override,
         run(data, tmp_path / "run", override)
 
 
+def test_distils_a_teacher_into_a_one_step_model(data, tmp_path):
+    """``teacher=`` trains a 1-step model to reproduce a checkpoint's 3-step frames: it starts
+    from the teacher's parameters, logs the distillation loss, and exports a model whose
+    config samples in one step; a teacher of other sizes is a clear error."""
+    teacher = tmp_path / "teacher"
+    assert run(data, teacher, "train.steps=2") == 0
+    student = tmp_path / "student"
+    over = [f"teacher={teacher / 'params'}", "model.edm.num_steps=1"]
+    assert run(data, student, *over, "train.max_minutes=0") == 0  # no step: the teacher as is
+    for x, y in zip(jax.tree.leaves(final_params(teacher)), jax.tree.leaves(final_params(student)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert run(data, student, *over, "train.steps=4") == 0
+    log = read_log(student)
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in log if "loss" in r)
+    assert "held_out_loss" in log[-1]
+    info = json.loads((student / "params" / "config.json").read_text())
+    assert info["teacher"] == str(teacher / "params")
+    assert info["model"]["edm"]["num_steps"] == 1
+    with pytest.raises(C.ConfigError, match=r"teacher=.*differs from the student's in"):
+        run(data, tmp_path / "bad", *over, "model.denoiser.levels=8,16")
+    with pytest.raises(ck.CheckpointError, match=r"teacher=.*nowhere"):
+        run(data, tmp_path / "bad2", f"teacher={tmp_path / 'nowhere'}")
+
+
+def test_push_t_distill_config_fits_the_shipped_teacher():
+    from wpjax import world_model
+
+    cfg = C.load_config("configs/world_model_push_t_distill.py")
+    teacher, _ = world_model.load(ROOT / cfg.teacher)
+    student, _ = WorldModel.create(cfg.model, jax.random.key(0, impl="unsafe_rbg"))
+    student.check_teacher(teacher)  # the shipped model is two-pass, the student one-pass
+    assert cfg.model.edm.num_steps == 1 and teacher.config.edm.num_steps == 3
+    assert cfg.model.denoiser.fast_variance and not teacher.config.denoiser.fast_variance
+
+
 def test_resume_flag_needs_a_checkpoint(data, tmp_path):
     with pytest.raises(ck.CheckpointError, match=r"--resume given but no checkpoint"):
         run(data, tmp_path / "empty", resume=True)
@@ -136,7 +173,8 @@ script.main(["--config", sys.argv[2], "--data", sys.argv[3], "--out", sys.argv[4
 # the programs it ran (the cached build): a data-parallel mesh over both devices
 cfg = C.load_config(sys.argv[2])
 steps = 2 if cfg.optim.schedule == "cosine" else 0
-prog = script.build(cfg.model, cfg.optim, steps, cfg.train.seed, tuple(jax.local_devices()))
+prog = script.build(cfg.model, cfg.optim, steps, cfg.train.seed, tuple(jax.local_devices()),
+                    cfg.teacher)
 assert script.build.cache_info().hits == 1 and prog.mesh.devices.size == 2
 b = tl.shard_batch({"x": np.zeros((cfg.train.batch_size, 1), np.float32)}, prog.mesh)["x"]
 assert len(b.sharding.device_set) == 2  # batch 4 = 2 per device

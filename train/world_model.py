@@ -34,7 +34,7 @@ from PIL import Image
 
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import portable_path, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, save_params
 from wpjax.data import (
     Dataset,
     DatasetError,
@@ -119,18 +119,43 @@ class Programs(NamedTuple):
     rollout: Any
 
 
+def distillation(wm: WorldModel, teacher_path: str, mesh: Any) -> tuple[Any, Any]:
+    """``(loss_fn, params)`` to distil the checkpoint at ``teacher_path`` into ``wm``: the
+    sampler-distillation loss with the teacher (replicated over ``mesh``) bound in, and the
+    teacher's parameters as the student's start (cast to ``wm``'s parameter layout)."""
+    from wpjax import world_model as wm_lib
+
+    try:
+        teacher, t_params = wm_lib.load(Path(teacher_path))
+    except CheckpointError as e:
+        raise CheckpointError(f"teacher={teacher_path}: {e}") from e
+    try:
+        wm.check_teacher(teacher)
+    except ValueError as e:
+        raise config_lib.ConfigError(f"teacher={teacher_path}: {e}") from e
+    t_params = tl.replicate(t_params, mesh)
+    loss = functools.partial(wm.distill_loss, teacher=teacher, teacher_params=t_params)
+    return loss, t_params
+
+
 @functools.lru_cache(maxsize=2)
 def build(
-    model: WorldModelConfig, optim: tl.OptimConfig, steps: int, seed: int, devices: tuple
+    model: WorldModelConfig, optim: tl.OptimConfig, steps: int, seed: int, devices: tuple,
+    teacher: str = "",
 ) -> Programs:
     """Creates the model and jits its functions, cached so that repeated ``main`` calls in one
-    process (a resume, a sweep, the tests) reuse the compiled programs."""
+    process (a resume, a sweep, the tests) reuse the compiled programs. With a ``teacher``
+    checkpoint the loss is the sampler-distillation loss and the parameters start as the
+    teacher's."""
     # Unsafe RBG for initialisation only: threefry's initialisers compile slowly on the CPU.
     wm, params = WorldModel.create(model, jax.random.key(seed, impl="unsafe_rbg"))
     optimizer, schedule = tl.make_optimizer(optim, steps)
     mesh = tl.data_mesh(list(devices))
-    train_step = tl.make_train_step(wm.loss, optimizer, schedule, mesh, seed)
-    eval_step = tl.make_eval_step(wm.loss, mesh)
+    loss = wm.loss
+    if teacher:
+        loss, params = distillation(wm, teacher, mesh)
+    train_step = tl.make_train_step(loss, optimizer, schedule, mesh, seed)
+    eval_step = tl.make_eval_step(loss, mesh)
     return Programs(wm, params, optimizer, mesh, train_step, eval_step, jax.jit(wm.rollout))
 
 
@@ -192,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     train_starts = windows(ds, window, train_eps, "training (h + 1 + data.self_fed_steps)")
     c = cfg.train
     check_batch_size(c.batch_size)
-    prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()))
+    prog = build(cfg.model, cfg.optim, schedule_steps(cfg), c.seed, tuple(jax.local_devices()),
+                 cfg.teacher)  # fmt: skip
     state, log = start_state(out, cfg, prog.params, prog.optimizer, prog.mesh, checkpointer,
                              resume)  # fmt: skip
 
@@ -217,10 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     checkpointer.close()
     info = {"model": config_lib.to_dict(cfg.model), "step": state.step, "run": portable_path(out)}
+    if cfg.teacher:
+        info["teacher"] = cfg.teacher
     save_params(out / "params", state.params, info, overwrite=True)
     last = last_record(log)
     held = f", held-out loss {last['held_out_loss']:.4f}" if last else ""
-    print(f"world model: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
+    what = "world model (distilled)" if cfg.teacher else "world model"
+    print(f"{what}: {reason} at step {state.step}/{c.steps}{held}; run dir {out}")
     return 0
 
 

@@ -422,9 +422,17 @@ class WindowDataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class WorldModelTrainConfig:
-    """Everything ``train/world_model.py`` needs besides the dataset and output paths."""
+    """Everything ``train/world_model.py`` needs besides the dataset and output paths.
+
+    ``teacher``: empty for ordinary training (the denoising loss); else a world-model
+    checkpoint (``params`` directory, relative to the working directory) whose sampler is
+    distilled into ``model``'s (:meth:`wpjax.world_model.WorldModel.distill_loss`): the model
+    starts from the teacher's parameters and learns to produce, with its own sampler (e.g.
+    ``model.edm.num_steps=1``), the teacher's frame from the same noise and history.
+    """
 
     model: WorldModelConfig = WorldModelConfig()
     data: WindowDataConfig = WindowDataConfig()
     optim: OptimConfig = OptimConfig()
     train: LoopConfig = LoopConfig()
+    teacher: str = ""
