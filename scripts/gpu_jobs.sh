@@ -77,6 +77,14 @@
 #                 (eval/windows/push_t_fidelity_seed0.npz: ..._windows.json); the
 #                 run's params, config, metrics, samples (and fidelity files) as
 #                 OUT/wm_<scene>_run.tgz (the Orbax training checkpoints stay behind)
+#   distill   3,7 the push-T world model distilled to one denoiser call a frame
+#                 (configs/world_model_push_t_distill.py; TEACHER, default the shipped
+#                 checkpoints/world_model_push_t, or runs/wm_push_t/params after the wm step)
+#                 on data/push_t_play (the data step) for DISTILL_MINUTES (default 6) into
+#                 runs/wm_distill_push_t (a second call resumes it), then its fidelity on the
+#                 committed fixed windows and one CEM-MPC update with it
+#                 (eval/bench_planning.py --only mpc --batch 1 --world-model ...); the run
+#                 without its checkpoints as OUT/wm_distill_push_t_run.tgz
 #   prior     5,8 train/prior.py configs/prior_<scene>.py; the run (without its checkpoints)
 #                 as OUT/prior_<scene>_run.tgz
 #   encoder   6,8 train/encoder.py configs/encoder_push_t.py (any scene) into
@@ -138,7 +146,7 @@ if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 # every step named is checked before anything runs (a typo would otherwise stop the call
 # only after the steps before it)
-STEPS="bench data wm prior encoder sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
+STEPS="bench data wm distill prior encoder sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
@@ -242,6 +250,18 @@ for s in "$@"; do
           --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
         [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
           --exclude="wm_$sc/checkpoints" "wm_$sc" ;;
+    distill) m=${DISTILL_MINUTES:-6} d=runs/wm_distill_push_t
+             step distill $((m * 60 + 60)) python3 train/world_model.py --config \
+               configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \
+               teacher="${TEACHER:-checkpoints/world_model_push_t}" train.max_minutes="$m" \
+             && step distillfid 150 python3 eval/world_model_fidelity.py --params "$d/params" \
+               --windows eval/windows/push_t_fidelity_seed0.npz --gif-episodes 0 \
+               --out "$d/fidelity/world_model_fidelity_windows.json" \
+             ; [ -d "$d/params" ] && step distillmpc 150 python3 eval/bench_planning.py \
+               --only mpc --batch 1 --repeats 10 --world-model "$d/params" \
+               --out "$d/bench_mpc.json"
+             [ -d "$d/params" ] && tar czf "$OUT/wm_distill_push_t_run.tgz" -C runs \
+               --exclude=wm_distill_push_t/checkpoints wm_distill_push_t ;;
     prior) step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
              --data "data/${sc}_play" --out "runs/prior_$sc" \
            && tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs "prior_$sc" ;;
