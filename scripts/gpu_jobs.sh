@@ -80,8 +80,9 @@
 #   distill   3,7 the push-T world model distilled to one denoiser call a frame
 #                 (configs/world_model_push_t_distill.py; TEACHER, default the shipped
 #                 checkpoints/world_model_push_t, or runs/wm_push_t/params after the wm step)
-#                 on data/push_t_play (the data step) for DISTILL_MINUTES (default 6) into
-#                 runs/wm_distill_push_t (a second call resumes it), then its fidelity on the
+#                 on data/push_t_play (the data step) for DISTILL_MINUTES (default 5, so that
+#                 the three fit one 590-s call; a second call resumes it) into
+#                 runs/wm_distill_push_t, then its fidelity on the
 #                 committed fixed windows and one CEM-MPC update with it
 #                 (eval/bench_planning.py --only mpc --batch 1 --world-model ...); the run
 #                 without its checkpoints as OUT/wm_distill_push_t_run.tgz
@@ -250,7 +251,7 @@ for s in "$@"; do
           --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
         [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
           --exclude="wm_$sc/checkpoints" "wm_$sc" ;;
-    distill) m=${DISTILL_MINUTES:-6} d=runs/wm_distill_push_t
+    distill) m=${DISTILL_MINUTES:-5} d=runs/wm_distill_push_t
              step distill $((m * 60 + 60)) python3 train/world_model.py --config \
                configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \
                teacher="${TEACHER:-checkpoints/world_model_push_t}" train.max_minutes="$m" \
