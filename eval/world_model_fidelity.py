@@ -41,9 +41,9 @@ error (counted in ``t_missing_frac``; a non-finite statistic is written as null)
 ``meas_pos_err_cm_median`` / ``meas_yaw_err_rad_median``: the measurement's own error on the
 true frames against the recorded poses (the floor of the comparison; the pusher can occlude the
 T).
-``--mask hard`` counts only pixels more than half covered by the T's colour (the default,
-``soft``, weighs every pixel by its coverage): a generated frame can carry a faint tint of the
-T's colour that the soft measurement weighs in.
+``--min-coverage 0.2`` leaves out pixels covered by the T's colour by 0.2 or less (the
+default, 0, weighs every pixel by its coverage): a generated frame can carry a faint tint of
+the T's colour that the full soft mask weighs in.
 
 Rows: ``what = "step"`` for every step; ``what = "window"`` for every window (its errors at
 step 16 and at the last step, and how far the true T moved: :func:`window_rows`) and two
@@ -335,10 +335,11 @@ def parse_args(argv):
                    "'sigma_max' σ_max·N(0, I) (EDM; default: the checkpoint's own)")
     p.add_argument("--sigma-min", type=float, default=None,
                    help="override the schedule's smallest non-zero σ (default: the checkpoint's)")
-    p.add_argument("--mask", choices=("soft", "hard"), default="soft",
-                   help="T pixels for the pose measurement: fractional colour coverage (soft), "
-                   "or pixels over half covered (hard: blind to a faint tint of the T's colour "
-                   "in generated frames; wpjax.segment.t_pose_from_frame)")
+    p.add_argument("--min-coverage", type=float, default=0.0,
+                   help="leave pixels covered by the T's colour no more than this out of the "
+                   "pose measurement (0: weigh every pixel by its coverage; 0.2 ignores a "
+                   "faint tint of the T's colour in generated frames; see "
+                   "wpjax.segment.t_pose_from_frame)")
     p.add_argument("--gif-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = p.parse_args(argv)
@@ -355,6 +356,8 @@ def parse_args(argv):
             p.error(f"--held-out-fraction must be in (0, 1), got {args.held_out_fraction}")
     if args.episodes < 1 or args.steps < 1:
         p.error("--episodes and --steps must be >= 1")
+    if not 0 <= args.min_coverage < 1:
+        p.error(f"--min-coverage must be in [0, 1), got {args.min_coverage}")
     return args
 
 
@@ -441,8 +444,9 @@ def main(argv=None) -> int:
     rollout_s = time.perf_counter() - t0
     true = frames[:, h:]
 
-    hard = args.mask == "hard"
-    measure = jax.jit(jax.vmap(jax.vmap(lambda f: t_pose_from_frame(scene, f, hard=hard))))
+    cover = args.min_coverage
+    measure = jax.jit(jax.vmap(jax.vmap(
+        lambda f: t_pose_from_frame(scene, f, min_coverage=cover))))  # fmt: skip
     pose_gen, pose_true = measure(jnp.asarray(gen)), measure(jnp.asarray(true))
     pos_err, yaw_err = (np.asarray(e, np.float64) for e in pose_errors(pose_gen, pose_true))
     missing = ~np.isfinite(pos_err)
@@ -518,7 +522,7 @@ def main(argv=None) -> int:
         "sampler": {"sampler": wm.config.edm.sampler, "num_steps": wm.config.edm.num_steps,
                     "init_noise": wm.config.edm.init_noise,
                     "sigma_min": wm.config.edm.sigma_min},
-        "mask": args.mask,
+        "min_coverage": args.min_coverage,
         "rollout_s": rollout_s,
         "figures": [str(fig_dir / f"{stem}_error.png")]
                    + ([str(fig_dir / f"{stem}.gif")] if g > 0 else []),  # written ones only

@@ -48,6 +48,29 @@ def test_single_frame_and_hard_mask(rendered):
     assert float(pose_errors(pose, true[0])[0]) < 0.006  # pixel size 8 mm
 
 
+def test_min_coverage_ignores_a_faint_tint(rendered):
+    """Leaving out pixels covered 0.2 or less measures rendered T's nearly as well as the full
+    soft mask does, and a faint wash of the T's colour over part of the board (as a 1-step
+    world-model frame can carry) moves the full soft measurement but not this one."""
+    scene, frames, true = rendered
+    est = jax.jit(jax.vmap(lambda f: t_pose_from_frame(scene, f, min_coverage=0.2)))(frames)
+    pos_err, yaw_err = pose_errors(est, true)
+    assert float(jnp.max(pos_err)) < 0.003 and float(jnp.max(yaw_err)) < 0.08
+    assert float(jnp.median(yaw_err)) < 0.02
+    t_col = np.asarray(scenes.OBJECT_COLOURS["t"], np.float32)
+    frame = np.asarray(frames[1], np.float32) / 255.0
+    away = np.asarray(colour_mask(frames[1], scenes.OBJECT_COLOURS["t"], 0.25)) < 0.01
+    wash = np.zeros(frame.shape[:2], bool)
+    wash[:20, :] = True  # a 20-row band of the image, on the pixels away from the T
+    wash &= away
+    tinted = np.where(wash[..., None], 0.9 * frame + 0.1 * t_col, frame)
+    tinted = jnp.asarray(np.round(tinted * 255), jnp.uint8)
+    soft_err = pose_errors(t_pose_from_frame(scene, tinted), true[1])
+    cut_err = pose_errors(t_pose_from_frame(scene, tinted, min_coverage=0.2), true[1])
+    assert float(soft_err[0]) > 0.01 or float(soft_err[1]) > 0.2  # the tint pulls the soft one
+    assert float(cut_err[0]) < 0.003 and float(cut_err[1]) < 0.08
+
+
 def test_empty_mask_is_nan():
     scene = make_scene("push_t", resolution=16)
     pose = moment_pose(jnp.zeros((16, 16)), scene.cameras[0], 16)

@@ -93,6 +93,14 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
     assert a["rows"] == b["rows"] and a["window_starts"] == b["window_starts"]
     assert b["windows_file"]["path"].endswith("w.npz") and b["windows_file"]["digest"]
     assert b["episodes_from"] == a["episodes_from"]
+    cut = tmp_path / "cut.json"  # the same rollouts, the T measured without faint pixels
+    assert fidelity.main(["--params", "checkpoints/world_model_push_t", "--windows", str(f),
+                          "--episodes", "2", "--steps", "2", "--gif-episodes", "0",
+                          "--min-coverage", "0.2", "--out", str(cut)]) == 0  # fmt: skip
+    c = json.loads(cut.read_text())
+    assert b["min_coverage"] == 0.0 and c["min_coverage"] == 0.2
+    steps = [[r["psnr_db_median"] for r in d["rows"] if r["what"] == "step"] for d in (b, c)]
+    assert steps[0] == steps[1]
     from wpjax.data import load_dataset, train_test_split_episodes
 
     ds = load_dataset(play64)
@@ -108,6 +116,10 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
         assert not (tmp_path / "bad.json").exists()
 
     refused(f, r"holds 2 windows of 2 steps, not 2 of 3", "--steps", "3")
+    with pytest.raises(SystemExit):
+        fidelity.main(["--params", "checkpoints/world_model_push_t", "--windows", str(f),
+                       "--min-coverage", "1.5", "--out", str(tmp_path / "bad.json")])
+    assert "--min-coverage must be in [0, 1), got 1.5" in capsys.readouterr().err
     refused(f, r"holds 2 windows of 2 steps, not 3 of 2", "--episodes", "3")
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip")

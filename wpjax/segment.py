@@ -95,17 +95,19 @@ def moment_pose(mask: jax.Array, camera: Camera, resolution: int) -> jax.Array:
     return jnp.concatenate([pose, area[None]])
 
 
-def t_pose_from_frame(scene, frame: jax.Array, tol: float = 0.25, hard: bool = False) -> jax.Array:
+def t_pose_from_frame(
+    scene, frame: jax.Array, tol: float = 0.25, min_coverage: float = 0.0
+) -> jax.Array:
     """The push-T T's ``(x, y, yaw, area)`` ``[4]`` measured in ``frame`` (``[H, W, 3·V]``,
     the first view, ``scene.cameras[0]``).
 
-    ``hard``: a pixel counts fully if :func:`colour_mask` covers more than half of it, else not
-    at all, instead of with its fractional coverage. On rendered frames the two agree, but a
-    generated frame can carry a faint tint of the T's colour over many pixels (a world model
-    sampled with one Euler step does); the soft mask weighs it in, and since the T's second
-    moments differ by less than a factor of two (1214 against 718 mm²), a little weight far
-    from the T can turn the measured axis or flip the sign of its third moment."""
+    ``min_coverage``: pixels that :func:`colour_mask` covers by no more than this are left out
+    (the others keep their fractional coverage). On rendered frames 0.2 changes little (40
+    random poses at 64 px: largest yaw error 0.023 rad instead of 0.013), but a generated frame can carry a faint tint
+    of the T's colour over many pixels (the shipped world model sampled with one Euler step
+    does), which the full soft mask weighs in; since the T's second moments differ by less
+    than a factor of two (1214 against 718 mm²), a little weight far from the T can turn the
+    measured axis or flip the sign of its third moment."""
     mask = colour_mask(jnp.asarray(frame)[..., :3], scenes.OBJECT_COLOURS["t"], tol)
-    if hard:
-        mask = (mask > 0.5).astype(jnp.float32)
+    mask = jnp.where(mask > min_coverage, mask, 0.0)
     return moment_pose(mask, scene.cameras[0], scene.config.resolution)
