@@ -83,7 +83,9 @@
 #                 on data/push_t_play (the data step) for DISTILL_MINUTES (default 5, so that
 #                 the three fit one 590-s call; a second call resumes it) into
 #                 runs/wm_distill_push_t, then its fidelity on the
-#                 committed fixed windows and one CEM-MPC update with it
+#                 committed fixed windows (--min-coverage 0.2, as the committed 1- and
+#                 3-step rows of world_model_fidelity_windows_*cov02_cpu.json) and one
+#                 CEM-MPC update with it
 #                 (eval/bench_planning.py --only mpc --batch 1 --world-model ...); the run
 #                 without its checkpoints as OUT/wm_distill_push_t_run.tgz
 #   prior     5,8 train/prior.py configs/prior_<scene>.py; the run (without its checkpoints)
@@ -257,7 +259,7 @@ for s in "$@"; do
                teacher="${TEACHER:-checkpoints/world_model_push_t}" train.max_minutes="$m" \
              && step distillfid 150 python3 eval/world_model_fidelity.py --params "$d/params" \
                --windows eval/windows/push_t_fidelity_seed0.npz --gif-episodes 0 \
-               --out "$d/fidelity/world_model_fidelity_windows.json" \
+               --min-coverage 0.2 --out "$d/fidelity/world_model_fidelity_windows.json" \
              ; [ -d "$d/params" ] && step distillmpc 150 python3 eval/bench_planning.py \
                --only mpc --batch 1 --repeats 10 --world-model "$d/params" \
                --out "$d/bench_mpc.json"
