@@ -12,9 +12,10 @@ the second step conditioned on the teacher's own 8-bit frame). A frame then cost
 denoiser call instead of three: for MCTS in the world model, and for the CEM-MPC update, whose
 time is proportional to its sequential denoiser calls (README, Speed of planning).
 
-One step costs about twice a world-model training step (the teacher's 3 calls per prediction
-without gradient, the student's one with), so 7 minutes on an H100 hold roughly 5,000 steps at
-batch 128. AdamW at lr 1e-4 (a fine-tune from the teacher), 100 warm-up steps, constant.
+One step should cost about twice a world-model training step (the teacher's 3 calls per
+prediction without gradient, the student's one with): from the 25.7 steps/s measured for world-
+model training at batch 128 on an H100, 7 minutes would hold about 5,000 steps (an estimate;
+no GPU run yet). AdamW at lr 1e-4 (a fine-tune from the teacher), 100 warm-up steps, constant.
 Whether the student is as faithful as the teacher is for ``eval/world_model_fidelity.py`` to
 say (``--params runs/wm_distill_push_t/params``).
 """
