@@ -103,11 +103,11 @@ def t_pose_from_frame(
 
     ``min_coverage``: pixels that :func:`colour_mask` covers by no more than this are left out
     (the others keep their fractional coverage). On rendered frames 0.2 changes little (40
-    random poses at 64 px: largest yaw error 0.023 rad instead of 0.013), but a generated frame can carry a faint tint
-    of the T's colour over many pixels (the shipped world model sampled with one Euler step
-    does), which the full soft mask weighs in; since the T's second moments differ by less
-    than a factor of two (1214 against 718 mm²), a little weight far from the T can turn the
-    measured axis or flip the sign of its third moment."""
+    random poses at 64 px: largest yaw error 0.023 rad instead of 0.013), but a generated
+    frame can carry a faint tint of the T's colour over many pixels (the shipped world model
+    sampled with one Euler step does), which the full soft mask weighs in; since the T's
+    second moments differ by less than a factor of two (1214 against 718 mm²), a little
+    weight far from the T can turn the measured axis or flip the sign of its third moment."""
     mask = colour_mask(jnp.asarray(frame)[..., :3], scenes.OBJECT_COLOURS["t"], tol)
     mask = jnp.where(mask > min_coverage, mask, 0.0)
     return moment_pose(mask, scene.cameras[0], scene.config.resolution)
