@@ -202,6 +202,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="no progress lines from inside the compiled search (a host callback); "
                    "without it, JAX's persistent compilation cache (JAX_COMPILATION_CACHE_DIR) "
                    "can keep the compiled slice program for the next process")
+    p.add_argument("--wm-num-steps", type=int, default=None, metavar="N",
+                   help="the world model samples with N Euler steps instead of its "
+                   "checkpoint's (3), for MCTS and MPC alike; part of the settings digest. "
+                   "Write such runs to their own --out: the table's config records one value")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="do not start an MCTS slice that would end more than S seconds after "
                    "the script started (estimated from the method's slice and compile times "
@@ -218,7 +222,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.num_starts = 2 if args.tiny else 100
     if args.runs is None:
         args.runs = 2 if args.tiny else ro.NUM_RUNS
-    for name in ("num_starts", "runs", "batch", "bc_steps"):
+    for name in ("num_starts", "runs", "batch", "bc_steps", "wm_num_steps"):
         v = getattr(args, name)
         if v is not None and v < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
@@ -363,6 +367,8 @@ def settings_digest(name: str, args, n: int, batch: int) -> str:
                     start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
                     split_seed=args.split_seed, plan_seed=args.plan_seed,
                     budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+    if getattr(args, "wm_num_steps", None) is not None:  # absent from the earlier digests
+        settings["wm_num_steps"] = args.wm_num_steps
     return fingerprint(settings)
 
 
@@ -669,6 +675,8 @@ def main(argv: list[str] | None = None) -> int:
             wm, wm_params = wm_lib.load(args.world_model)
         except (CheckpointError, ConfigError, ValueError) as e:
             raise SystemExit(f"--world-model: {e}") from e
+        if args.wm_num_steps is not None:
+            wm = wm_lib.with_sampler(wm, num_steps=args.wm_num_steps)
         history = wm.history
     if args.starts is not None:
         starts, res = file_starts(args, history if args.methods else None)
@@ -710,6 +718,8 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
+    if args.wm_num_steps is not None:
+        config["wm_num_steps"] = args.wm_num_steps
 
     def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
         """Everything so far (finished methods and the one in progress) to ``--out``."""

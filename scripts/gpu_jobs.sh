@@ -66,7 +66,10 @@
 #                 drawn from data/push_t_play): METHODS (default mcts_geometric), TUNE_SEED (8),
 #                 TUNE_STARTS (20), TUNE_BATCH (10), --max-replans REPLANS (9; the table's
 #                 budget has 4, and every table episode used all 5 plans) ->
-#                 OUT/tune_<method>_seed<seed>_r<replans>.json (resumable like table)
+#                 OUT/tune_<method>_seed<seed>_r<replans>.json (resumable like table);
+#                 WM_NUM_STEPS=N: the world model samples with N Euler steps
+#                 (push_t_table.py --wm-num-steps; 1: a third of the denoiser calls), file
+#                 suffix _eN
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
@@ -385,6 +388,9 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
                  [ -f "$f" ] && cp "$f" "$OUT/"; done
              fi ;;
     tune) r=${REPLANS:-9}; name=tune_${METHODS:-mcts_geometric}_seed${TUNE_SEED:-8}_r$r
+          # WM_NUM_STEPS=N: the world model samples with N Euler steps (its own file, _eN)
+          e=(); [ -n "${WM_NUM_STEPS:-}" ] && { e=(--wm-num-steps "$WM_NUM_STEPS")
+            name=${name}_e$WM_NUM_STEPS; }
           mkdir -p runs/tune
           # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz
@@ -392,7 +398,7 @@ for f in sorted(glob.glob('runs/mpcsweep/*.json')):
           mirror "runs/tune/$name.json"  # its slices come back as they land, as for table
           tl=$(cut 590)
           step tune "$tl" python3 eval/push_t_table.py "${src[@]}" --resume \
-            --time-limit $((tl > 35 ? tl - 5 : 30)) \
+            --time-limit $((tl > 35 ? tl - 5 : 30)) "${e[@]}" \
             --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \
             --num-starts "${TUNE_STARTS:-20}" --batch "${TUNE_BATCH:-10}" --max-replans "$r" \
             --figures 0 --no-step-progress --out "runs/tune/$name.json"

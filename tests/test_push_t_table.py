@@ -95,6 +95,10 @@ def test_settings_digest_and_resumable(tmp_path):
     assert d == table.settings_digest("mcts_geometric", _args(tmp_path), 100, 25)
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path), 100, 50)
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, plan_seed=2), 100, 25)
+    # the world model's sampler steps, when set (the digests of earlier runs stay the same)
+    assert d == table.settings_digest("mcts_geometric", _args(tmp_path, wm_num_steps=None),
+                                      100, 25)  # fmt: skip
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path, wm_num_steps=1), 100, 25)
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
     # a checkpoint added after the first runs is stamped only into its own method's digest
