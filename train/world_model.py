@@ -122,7 +122,8 @@ class Programs(NamedTuple):
 def distillation(wm: WorldModel, teacher_path: str, mesh: Any) -> tuple[Any, Any]:
     """``(loss_fn, params)`` to distil the checkpoint at ``teacher_path`` into ``wm``: the
     sampler-distillation loss with the teacher (replicated over ``mesh``) bound in, and the
-    teacher's parameters as the student's start (cast to ``wm``'s parameter layout)."""
+    teacher's parameters as the student's start (``wm.check_teacher`` ensures the same
+    network sizes)."""
     from wpjax import world_model as wm_lib
 
     try:

@@ -379,6 +379,7 @@ class WorldModel(StaticModel):
         frames, actions = jnp.asarray(batch["frames"]), jnp.asarray(batch["actions"])
         self._check_batch(frames, actions)
         keys = jax.random.split(key, frames.shape[0])
+
         def one(f, a, k):
             return self.example_distill_loss(params, f, a, k, teacher, teacher_params)
 
