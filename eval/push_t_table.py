@@ -8,7 +8,8 @@ on the same fixed starts, judged three ways.
 
 Methods (each one only when its checkpoint is there; every checkpoint defaults to the shipped
 one under ``checkpoints/``, and ``--prior none``, ``--progress none``, ``--progress-turns none``,
-``--progress-turns-any none``, ``--encoder none`` drop the methods that need it):
+``--progress-turns-any none``, ``--encoder none``, ``--encoder-turns-any none`` drop the
+methods that need it):
 ``mcts_geometric`` (pose tracker → pose cost), ``mcts_progress`` (the progress reward, start and
 goal frames), ``mcts_progress_turns`` (the same reward fine-tuned to rank the goal above the goal
 with the T turned, ``configs/progress_push_t_demos_turns.py``: the turned goals are rendered from
@@ -17,7 +18,9 @@ the demonstrations' states, so it has pose supervision that the plain video rewa
 each given the goal's yaw first, ``configs/progress_push_t_demos_turns_any.py``: more pose
 supervision),
 ``mcts_latent_masked`` (latent distance of object-masked frames, in-project
-encoder), and every ``--policy`` (Diffusion Policy, ACT, through the registry of
+encoder), ``mcts_latent_masked_turns_any`` (the same with the encoder fine-tuned on turned frames
+of the play data, ``configs/encoder_push_t_turns_any.py``: pose supervision, as for
+``mcts_progress_turns_any``), and every ``--policy`` (Diffusion Policy, ACT, through the registry of
 :mod:`wpjax.baselines.rollout`). The MCTS methods run :func:`wpjax.agent.run_agent`: MCTS over
 prior chunks in the world model, CEM-MPC tracking in the world model, execution on the MJX
 scene, re-planning on drift (budgets: the flags, defaults :data:`wpjax.agent.tasks.AGENT_BUDGETS`).
@@ -140,12 +143,13 @@ METHOD_REWARDS = {
     "mcts_progress_turns": ("progress", "progress_turns"),
     "mcts_progress_turns_any": ("progress", "progress_turns_any"),
     "mcts_latent_masked": ("latent_masked", "encoder"),
+    "mcts_latent_masked_turns_any": ("latent_masked", "encoder_turns_any"),
 }
 MCTS_METHODS = tuple(METHOD_REWARDS)
 # The checkpoints stamped into every method's settings digest. The first MCTS runs stamped all
 # of these, whichever reward a method uses; the list stays as it was so that their committed
 # slices can still be resumed. A checkpoint added later is stamped only into the digest of the
-# method that uses it (``progress_turns``, ``progress_turns_any``).
+# method that uses it (``progress_turns``, ``progress_turns_any``, ``encoder_turns_any``).
 DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
 START_HISTORY = tasks.START_HISTORY  # see --starts
 
@@ -177,6 +181,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "progress_push_t_demos_turns_any.py); 'none' drops mcts_progress_turns_any")
     p.add_argument("--encoder", type=Path, default=ROOT / "checkpoints/encoder_push_t",
                    help="latent encoder (train/encoder.py); 'none' drops mcts_latent_masked")
+    p.add_argument("--encoder-turns-any", type=Path,
+                   default=ROOT / "checkpoints/encoder_push_t_turns_any",
+                   help="latent encoder fine-tuned with turned frames (configs/"
+                   "encoder_push_t_turns_any.py); 'none' drops mcts_latent_masked_turns_any")
     p.add_argument("--policy", action="append", default=[], metavar="METHOD=PATH",
                    help=f"a BC baseline and its run directory; methods: {sorted(ro.LOADERS)}")
     p.add_argument("--methods", nargs="*", default=None,
@@ -215,7 +223,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
     args.mesh = mesh_from_args(p, args)
-    for name in ("prior", "progress", "progress_turns", "progress_turns_any", "encoder"):
+    for name in ("prior", "progress", "progress_turns", "progress_turns_any", "encoder",
+                 "encoder_turns_any"):  # fmt: skip
         if str(getattr(args, name)).lower() == "none":
             setattr(args, name, None)
     if args.num_starts is None:
@@ -259,7 +268,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             "the MCTS methods start from their frames" if args.methods
             else "without --merge there is no --out whose recorded starts could be used"))
     for name in ("data", "starts", "world_model", "prior", "tracker", "progress", "progress_turns",
-                 "progress_turns_any", "encoder"):  # fmt: skip
+                 "progress_turns_any", "encoder", "encoder_turns_any"):  # fmt: skip
         path = getattr(args, name)
         if path is not None and not path.exists():
             p.error(f"--{name.replace('_', '-')}: {path} does not exist")

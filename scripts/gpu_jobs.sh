@@ -42,7 +42,8 @@
 #                 of eval/starts/push_t_seed7.npz (no play data needed: regenerated play data
 #                 holds other states at the same episodes and steps):
 #                 METHODS (default mcts_progress; or mcts_geometric, mcts_progress_turns,
-#                 mcts_progress_turns_any, mcts_latent_masked), --batch TABLE_BATCH
+#                 mcts_progress_turns_any, mcts_latent_masked, mcts_latent_masked_turns_any),
+#                 --batch TABLE_BATCH
 #                 (default 20: two 217-s slices and the compile fit one call); the table
 #                 is runs/table/push_t_table.json (rewritten after every slice, so a call cut
 #                 off by its limit keeps what it finished and the next call continues it; a

@@ -277,3 +277,104 @@ def test_cli_bad_input(data, tmp_path):
                           "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "z")],
                          capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 2 and "error:" in res.stderr and "missing" in res.stderr
+
+
+# --------------------------------------------------------------------------- turned frames
+
+
+def test_turned_frames_term_is_the_bradley_terry_loss_of_log_distances():
+    """With no noise and no masking the term is computable by hand: embedding distances of
+    the turned frames to the pair's first frame, ranked by |δ| (smaller preferred)."""
+    encode, _ = pixel_encoder(4)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    turned = rng.integers(0, 256, (3, 4, 16, 16, 3), dtype=np.uint8)
+    turn = np.abs(rng.uniform(-np.pi, np.pi, (3, 4))).astype(np.float32)
+    turn[:, 0] = 0.0
+    base = ObjectiveConfig(kind="time_contrastive", mask_prob=0.0, noise_std=0.0)
+    obj = dataclasses.replace(base, turns=4, turn_weight=0.5, turn_temperature=0.2,
+                              turn_eps=0.01)
+    batch = {"frames": frames, "turned": turned, "turn": turn}
+    key = jax.random.key(0)
+    plain = float(pair_loss(encode, base)({}, {"frames": frames}, key))
+    total = float(pair_loss(encode, obj)({}, batch, key))
+    z = np.asarray(encode({}, jnp.asarray(turned.reshape(12, 16, 16, 3)))).reshape(3, 4, -1)
+    g = np.asarray(encode({}, jnp.asarray(frames[:, 0])))[:, None]
+    v = -np.log(np.linalg.norm(z - g, axis=-1) + 0.01) / 0.2  # [B, K]
+    want = []
+    for b in range(3):
+        pairs = [(i, j) for i in range(4) for j in range(4) if turn[b, i] > turn[b, j]]
+        want.append(np.mean([np.logaddexp(0.0, v[b, i] - v[b, j]) for i, j in pairs]))
+    assert total == pytest.approx(plain + 0.5 * np.mean(want), rel=1e-4)
+
+
+def test_turned_frames_config_errors():
+    with pytest.raises(ValueError, match="turns must be 0"):
+        ObjectiveConfig(turns=1)
+    with pytest.raises(ValueError, match="turn_at must be goal or any"):
+        ObjectiveConfig(turn_at="start")
+    with pytest.raises(ValueError, match="turn_temperature"):
+        ObjectiveConfig(turn_temperature=0.0)
+
+
+def test_turner_turns_the_first_frame_in_place_or_the_second_with_the_first_yaw(data):
+    from wpjax.agent.tasks import dataset_turner
+
+    ds = script.load_dataset(data, verify=False)
+    cfg = C.load_config(TINY)
+    q = np.asarray(ds["qpos"][[0, 5]], np.float32)[None]  # one pair [1, 2, nq]
+    offsets = np.array([[0.0, 1.0]], np.float32)
+    render = dataset_turner(ds, "test")
+    for at, want in [("goal", render(q[:, 0], offsets)),
+                     ("any", render(q[:, 1], offsets, yaw_from=q[:, 0]))]:
+        obj = dataclasses.replace(cfg.objective, turns=2, turn_at=at)
+        turner = script.make_turner(ds, dataclasses.replace(cfg, objective=obj))
+        np.testing.assert_array_equal(turner(q, offsets), want)
+    assert script.make_turner(ds, cfg) is None
+    batch = script.with_turns({"frames": np.zeros((1, 2, 16, 16, 3), np.uint8), "qpos": q},
+                              turner, 2, np.random.default_rng(0))
+    assert set(batch) == {"frames", "turned", "turn"} and batch["turn"][0, 0] == 0
+    assert batch["turned"].shape == (1, 2, 16, 16, 3)
+
+
+def test_cli_fine_tunes_with_turned_frames(data, tmp_path):
+    """A reconstruction run, then ``init=`` of its params with turned frames: at lr 1e-12 the
+    exported encoder is the initial one, so ``init`` was loaded; the decoder starts from the
+    least-squares fit, so its held-out loss is below a fresh decoder's."""
+    recon = ["objective.kind=reconstruction", "objective.recon_resolution=8"]
+    first = tmp_path / "first"
+    assert script.main(["--config", TINY, "--data", data, "--out", str(first), *recon]) == 0
+    tuned = tmp_path / "tuned"
+    args = ["--config", TINY, "--data", data, "--out", str(tuned), *recon, "objective.turns=3",
+            f"init={first / 'params'}", "optim.lr=1e-12"]
+    assert script.main(args) == 0
+    log = [json.loads(x) for x in (tuned / "metrics.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["loss"]) for r in log)
+    assert -1 <= log[1]["held_out_turn_spearman"] <= 1
+    _, want = load_encoder(first / "params")
+    _, got = load_encoder(tuned / "params")
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-7, rtol=0),
+                 nnx.to_pure_dict(got), nnx.to_pure_dict(want))
+    info = json.loads((tuned / "params" / "config.json").read_text())
+    assert info["objective"]["turns"] == 3
+    # The fitted decoder: the same run without init= starts from a random encoder and decoder.
+    fresh = tmp_path / "fresh"
+    assert script.main(["--config", TINY, "--data", data, "--out", str(fresh), *recon,
+                        "objective.turns=3", "optim.lr=1e-12"]) == 0
+    log_fresh = [json.loads(x) for x in (fresh / "metrics.jsonl").read_text().splitlines()]
+    assert log[1]["held_out_loss"] < log_fresh[1]["held_out_loss"]
+
+
+def test_cli_turned_frames_and_init_bad_input(data, tmp_path):
+    args = ["--config", TINY, "--out", str(tmp_path / "x")]
+    no_qpos = make_dataset(tmp_path / "no_qpos", episodes=2, steps=8, drop=("qpos",))
+    with pytest.raises(DatasetError, match="objective.turns=2 turns the T of a push_t dataset"):
+        script.main([*args, "--data", no_qpos, "objective.turns=2",
+                     "objective.kind=time_contrastive"])
+    with pytest.raises(CheckpointError, match="no such encoder checkpoint"):
+        script.main([*args, "--data", data, f"init={tmp_path / 'nothere'}"])
+    with pytest.raises(C.ConfigError, match="differs from this config's model"):
+        script.main([*args, "--data", data, f"init={ROOT / 'checkpoints/encoder_push_t'}"])
+    with pytest.raises(C.ConfigError, match="not a latent-encoder checkpoint"):
+        script.main([*args, "--data", data, f"init={ROOT / 'checkpoints/tracker_push_t'}"])
+    assert not (tmp_path / "x").exists()

@@ -83,7 +83,8 @@ def _args(tmp_path, **kw):
     data.mkdir(exist_ok=True)
     (data / "frames.npy").write_bytes(b"0" * 10)
     base = dict(data=data, world_model=None, prior=ckpt, tracker=None, progress=None,
-                progress_turns=None, progress_turns_any=None, encoder=None, start_seed=7,
+                progress_turns=None, progress_turns_any=None, encoder=None,
+                encoder_turns_any=None, start_seed=7,
                 held_out_fraction=0.1, split_seed=0, plan_seed=1,
                 budgets=table.tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     base.update(kw)
@@ -157,8 +158,9 @@ def test_the_shipped_checkpoints_are_the_defaults_and_none_drops_a_method(tmp_pa
     args = table.parse_args(["--data", str(data)])
     assert args.prior == table.ROOT / "checkpoints/prior_push_t"
     assert args.methods == list(table.MCTS_METHODS)  # every reward's checkpoint ships
-    args = table.parse_args(["--data", str(data), "--progress", "none", "--encoder", "None"])
-    assert args.progress is None and args.encoder is None
+    args = table.parse_args(["--data", str(data), "--progress", "none", "--encoder", "None",
+                             "--encoder-turns-any", "none"])
+    assert args.progress is None and args.encoder is None and args.encoder_turns_any is None
     assert args.methods == ["mcts_geometric", "mcts_progress_turns", "mcts_progress_turns_any"]
     with pytest.raises(SystemExit):  # a dropped checkpoint cannot be asked for
         table.parse_args(["--data", str(data), "--progress", "none", "--methods", "mcts_progress"])

@@ -10,14 +10,23 @@ held-out sets; training draws frame pairs from the training episodes (near: same
 ``data.max_offset`` steps apart; far: any two frames). The ``state_distance`` objective needs
 the dataset's ``poses`` and ``qpos`` fields; ``reconstruction`` treats both frames of a pair as
 examples of their own and trains its decoder alongside the encoder (in the checkpoints, not in
-``params/``). The run directory ``--out`` receives::
+``params/``). With ``objective.turns=K`` (push-T datasets with ``qpos``) each pair also brings
+K frames of a T turned by yaw offsets δ (the first 0, the others uniform in [−π, π)), rendered
+from the recorded states (:func:`wpjax.agent.tasks.dataset_turner`): the first frame's T in
+place (``objective.turn_at=goal``) or the second frame's T given the first frame's yaw
+(``any``); the objective ranks their embedding distances to the first frame by ``|δ|``.
+``init=PATH`` fine-tunes an encoder checkpoint (``params/``). The run directory ``--out``
+receives::
 
     config.json        the resolved config
     split.json         the dataset and its train / held-out episodes
     metrics.jsonl      step, loss, grad_norm, lr, steps_per_s, elapsed_s, and every eval_every
                        steps held_out_loss, held_out_spearman (embedding distance vs state
                        distance over fixed held-out pairs), held_out_spearman_masked (on
-                       object-masked frames vs object distance)
+                       object-masked frames vs object distance); with objective.turns also
+                       held_out_turn_spearman (mean over held-out pairs of the rank
+                       correlation of the masked embedding distance with |δ| over 13 turns,
+                       δ evenly spaced in [−π, π), placed as objective.turn_at says)
     checkpoints/<N>/   Orbax training checkpoints (the newest few)
     params/            inference-only parameters + config.json
                        (:func:`wpjax.rewards.encoders.load_encoder`)
@@ -36,24 +45,33 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import portable_path, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, read_params_config, save_params
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.rewards.encoders import (
     EncoderTrainConfig,
     ObjectiveConfig,
     checkpoint_info,
     conv_encoder,
+    downsample,
+    load_encoder,
     pair_loss,
     reconstruction_decoder,
     scene_info,
     state_distance,
     yaw_periods,
 )
-from wpjax.rewards.latent import colour_segmenter, l2_distance, mask_frames, spearman
+from wpjax.rewards.latent import (
+    colour_segmenter,
+    images_to_float,
+    l2_distance,
+    mask_frames,
+    spearman,
+)
 from wpjax.runs import (
     check_batch_size,
     cli,
@@ -75,8 +93,8 @@ class Pairs:
     randomness). ``pusher`` is the pusher's position of every step ``[N, 2]`` (or None)."""
 
     def __init__(self, ds: Dataset, episodes: np.ndarray, max_offset: int, far_fraction: float,
-                 pusher: np.ndarray | None, labels: bool):
-        self.ds, self.pusher, self.labels = ds, pusher, labels
+                 pusher: np.ndarray | None, labels: bool, qpos: bool = False):
+        self.ds, self.pusher, self.labels, self.qpos = ds, pusher, labels, qpos
         self.starts = ds.episode_starts[episodes]  # [E']
         self.lengths = ds.episode_lengths[episodes]  # [E']
         self.p = self.lengths / self.lengths.sum()
@@ -101,7 +119,8 @@ class Pairs:
         return i, j
 
     def gather(self, i: np.ndarray, j: np.ndarray) -> dict[str, np.ndarray]:
-        """``frames`` uint8 ``[B, 2, H, W, C]`` (+ ``poses [B, 2, n, 3]``, ``pusher [B, 2, 2]``)."""
+        """``frames`` uint8 ``[B, 2, H, W, C]`` (+ ``poses [B, 2, n, 3]``, ``pusher [B, 2, 2]``
+        with labels, ``qpos [B, 2, nq]`` with ``qpos``)."""
         index = np.stack([i, j], 1)  # [B, 2]
         unique, inverse = np.unique(index, return_inverse=True)
         inverse = inverse.reshape(index.shape)
@@ -109,6 +128,8 @@ class Pairs:
         if self.labels:
             out["poses"] = np.take(self.ds["poses"], unique, axis=0)[inverse]
             out["pusher"] = self.pusher[unique][inverse]
+        if self.qpos:
+            out["qpos"] = np.take(self.ds["qpos"], unique, axis=0)[inverse]
         return out
 
     def sample(self, rng: np.random.Generator, batch: int) -> dict[str, np.ndarray]:
@@ -134,6 +155,87 @@ def check_dataset(ds: Dataset, cfg: EncoderTrainConfig) -> None:
                 f"{ds.path}: objective.kind=state_distance needs the fields poses and qpos and "
                 f"metadata['scene'] (missing: {missing or ['metadata.scene']}); use a dataset "
                 "from wpjax.data.generate, or objective.kind=reconstruction")
+
+
+EVAL_TURNS = 13
+"""Evenly spaced turns per held-out pair in the ``held_out_turn_spearman`` evaluation."""
+
+
+def make_turner(ds: Dataset, cfg: EncoderTrainConfig):
+    """``None`` without ``objective.turns``, else ``turn(qpos [B, 2, nq], offsets [B, K]) ->
+    uint8 [B, K, H, W, C]``: the T of each pair turned by each offset, placed as
+    ``objective.turn_at`` says (module docstring).
+
+    Raises:
+        DatasetError: the dataset lacks ``qpos`` or its scene is not push-T.
+    """
+    o = cfg.objective
+    if not o.turns:
+        return None
+    from wpjax.agent.tasks import dataset_turner
+
+    render = dataset_turner(ds, f"objective.turns={o.turns}")
+
+    def turn(qpos, offsets):
+        if o.turn_at == "goal":
+            return render(qpos[:, 0], offsets)
+        return render(qpos[:, 1], offsets, yaw_from=qpos[:, 0])
+
+    return turn
+
+
+def with_turns(batch: dict, turner, turns: int, rng: np.random.Generator) -> dict:
+    """``batch`` without its ``qpos``, plus ``turned`` ``[B, K, H, W, C]`` and ``turn``
+    ``[B, K]`` (absolute offsets, the first 0) from ``turner`` (:func:`make_turner`'s)."""
+    from wpjax.agent.tasks import random_turns
+
+    batch = dict(batch)
+    qpos = batch.pop("qpos")
+    offsets = random_turns(rng, qpos.shape[0], turns)
+    return {**batch, "turned": turner(qpos, offsets), "turn": np.abs(offsets)}
+
+
+def check_init(cfg: EncoderTrainConfig) -> None:
+    """Checks that ``cfg.init`` is an encoder checkpoint of ``cfg.model``'s sizes.
+
+    Raises:
+        ConfigError: its model is not ``cfg.model``, or it is not an encoder checkpoint.
+        CheckpointError: it does not exist or cannot be read.
+    """
+    if not Path(cfg.init).exists():
+        raise CheckpointError(f"init={cfg.init}: no such encoder checkpoint")
+    info = read_params_config(cfg.init)
+    if info.get("kind") != "latent_encoder":
+        raise config_lib.ConfigError(f"init={cfg.init}: not a latent-encoder checkpoint (kind "
+                                     f"{info.get('kind')!r})")  # fmt: skip
+    saved = config_lib.from_dict(type(cfg.model), info["model"])
+    if saved != cfg.model:
+        raise config_lib.ConfigError(f"init={cfg.init}: its model {saved} differs from this "
+                                     f"config's model {cfg.model}")  # fmt: skip
+
+
+def initial_params(cfg: EncoderTrainConfig, params, pairs: Pairs, colours: tuple):
+    """The parameters of the checkpoint ``cfg.init`` (:func:`check_init` passed) in the
+    structure of ``params``; with a ``reconstruction`` objective its decoder is the
+    least-squares fit (with bias) of the clean low-resolution frames to the embeddings of
+    2,048 training frames, the second half of them object-masked."""
+    encode, loaded = load_encoder(cfg.init)
+    if cfg.objective.kind != "reconstruction":
+        return loaded
+    rng = np.random.default_rng([cfg.train.seed, 2])
+    frames = pairs.sample(rng, 1024)["frames"]
+    x = images_to_float(jnp.asarray(frames.reshape(-1, *frames.shape[2:])))
+    if colours:
+        half = x.shape[0] // 2
+        x = jnp.concatenate([x[:half], mask_frames(x[half:], colour_segmenter(colours)(x[half:]))])
+    z = np.asarray(jax.jit(encode)(loaded, x), np.float64)
+    y = np.asarray(downsample(x, cfg.objective.recon_resolution), np.float64)
+    y = y.reshape(y.shape[0], -1) - 0.5  # the decoder adds 0.5
+    sol = np.linalg.lstsq(np.concatenate([z, np.ones((len(z), 1))], 1), y, rcond=None)[0]
+    decoder = jax.tree.map(jnp.copy, params["decoder"])
+    nnx.replace_by_pure_dict(decoder, {"kernel": jnp.asarray(sol[:-1], jnp.float32),
+                                       "bias": jnp.asarray(sol[-1], jnp.float32)})
+    return {"encoder": loaded, "decoder": decoder}
 
 
 @functools.lru_cache(maxsize=2)
@@ -166,7 +268,7 @@ def build(cfg: EncoderTrainConfig, periods: tuple, colours: tuple, devices: tupl
         zm = encode(params, mask_frames(x, segment(x))).reshape(b, 2, -1)
         return plain, l2_distance(zm[:, 0], zm[:, 1])
 
-    return params, optimizer, mesh, train_step, eval_step, distances
+    return params, optimizer, mesh, train_step, eval_step, distances, encode
 
 
 def encoder_params(params, objective: ObjectiveConfig):
@@ -175,12 +277,33 @@ def encoder_params(params, objective: ObjectiveConfig):
     return params["encoder"] if objective.kind == "reconstruction" else params
 
 
-def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, distances, mesh):
-    """``evaluate(params)``: held-out loss and rank correlations on fixed held-out pairs."""
+def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, distances, mesh,
+                   turner=None, encode=None, colours: tuple = ()):  # fmt: skip
+    """``evaluate(params)``: held-out loss and rank correlations on fixed held-out pairs (and
+    with ``turner``, :func:`make_turner`'s, and ``encode``, the turned-frame correlation on the
+    first batch)."""
     rng = np.random.default_rng([cfg.train.seed, 1])
     b = cfg.train.batch_size
     batches = [pairs.sample(rng, b) for _ in range(max(1, cfg.data.held_out_pairs // b))]
     obj: ObjectiveConfig = cfg.objective
+    turn_eval = None
+    if turner is not None:
+        even = np.linspace(-np.pi, np.pi, EVAL_TURNS, endpoint=False, dtype=np.float32)
+        turned = turner(batches[0]["qpos"], np.broadcast_to(even, (b, EVAL_TURNS)))
+        turn_eval = jnp.asarray(batches[0]["frames"][:, 0]), jnp.asarray(turned), np.abs(even)
+        batches = [with_turns(x, turner, obj.turns, rng) for x in batches]
+        segment = colour_segmenter(colours) if colours else None
+
+        @jax.jit
+        def turn_distances(params, goal, turned):  # [B, H, W, C], [B, K, H, W, C] -> [B, K]
+            x = jnp.concatenate([goal[:, None], turned], 1).reshape(-1, *goal.shape[1:])
+            x = images_to_float(x)
+            if segment is not None:
+                x = mask_frames(x, segment(x))
+            z = encode(encoder_params(params, obj), x).reshape(goal.shape[0], -1, z_dim)
+            return l2_distance(z[:, 1:], z[:, :1])
+
+        z_dim = cfg.model.embed_dim
     targets = None
     if pairs.labels:
         poses = np.concatenate([x["poses"] for x in batches])
@@ -198,6 +321,10 @@ def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, di
             out["held_out_spearman"] = spearman(np.concatenate([x[0] for x in d]), targets[0])
             out["held_out_spearman_masked"] = spearman(np.concatenate([x[1] for x in d]),
                                                        targets[1])
+        if turn_eval is not None:
+            d = np.asarray(turn_distances(params, turn_eval[0], turn_eval[1]))
+            out["held_out_turn_spearman"] = float(np.mean(np.nan_to_num(
+                [spearman(x, turn_eval[2]) for x in d])))  # fmt: skip
         return out
 
     return evaluate
@@ -216,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     check_batch_size(c.batch_size)
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)
+    turner = make_turner(ds, cfg)  # before anything is written: it checks the dataset
+    if cfg.init:
+        check_init(cfg)
     out = Path(args.out)
     checkpointer, resume = open_checkpoints(out, c.keep_checkpoints, args.resume)
     out.mkdir(parents=True, exist_ok=True)
@@ -227,18 +357,25 @@ def main(argv: list[str] | None = None) -> int:
     far = cfg.data.far_fraction if cfg.objective.kind == "state_distance" else 0.0
     colours = tuple(tuple(scenes.OBJECT_COLOURS[n]) for n in objects
                     if n in scenes.OBJECT_COLOURS)
-    train_pairs = Pairs(ds, train_eps, cfg.data.max_offset, far, pusher, labels)
-    params, optimizer, mesh, train_step, eval_step, distances = build(
+    qpos = turner is not None
+    train_pairs = Pairs(ds, train_eps, cfg.data.max_offset, far, pusher, labels, qpos)
+    params, optimizer, mesh, train_step, eval_step, distances, encode = build(
         cfg, periods, colours, tuple(jax.local_devices()))
+    if cfg.init and not resume:
+        params = initial_params(cfg, params, train_pairs, colours)
     state, log = start_state(out, cfg, params, optimizer, mesh, checkpointer, resume)
     evaluate = None
     if held_out_eps.size:
-        held = Pairs(ds, held_out_eps, cfg.data.max_offset, far, pusher, labels)
-        evaluate = make_evaluator(held, cfg, periods, eval_step, distances, mesh)
+        held = Pairs(ds, held_out_eps, cfg.data.max_offset, far, pusher, labels, qpos)
+        evaluate = make_evaluator(held, cfg, periods, eval_step, distances, mesh, turner, encode,
+                                  colours)  # fmt: skip
     local_batch = c.batch_size // jax.process_count()
 
     def next_batch(rng):
-        return tl.shard_batch(train_pairs.sample(rng, local_batch), mesh)
+        batch = train_pairs.sample(rng, local_batch)
+        if turner is not None:
+            batch = with_turns(batch, turner, cfg.objective.turns, rng)
+        return tl.shard_batch(batch, mesh)
 
     state, reason = tl.fit(
         c, state, train_step, next_batch, checkpointer, log,

@@ -111,39 +111,17 @@ def check_dataset(ds: Dataset, cfg: ProgressTrainConfig) -> None:
 
 
 def make_turner(ds: Dataset, cfg: ProgressTrainConfig):
-    """``None`` without ``model.turns``, else ``turn(qpos [B, nq], offsets [B, K],
-    yaw_from=None) -> uint8 [B, K, H, W, C]``: each state's frame with the T turned by each
-    offset (jitted); with ``yaw_from`` ``[B, nq]`` the T is first given that state's yaw.
+    """``None`` without ``model.turns``, else :func:`wpjax.agent.tasks.dataset_turner`'s
+    ``turn(qpos [B, nq], offsets [B, K], yaw_from=None) -> uint8 [B, K, H, W, C]``.
 
     Raises:
         DatasetError: the dataset lacks ``qpos`` or its scene is not push-T.
     """
     if not cfg.model.turns:
         return None
-    scene_name = ds.metadata.get("scene")
-    if scene_name != "push_t" or not ds.has("qpos"):
-        raise DatasetError(f"{ds.path}: model.turns={cfg.model.turns} turns the T of a push_t "
-                           f"dataset with field 'qpos'; this one has scene {scene_name!r} and "
-                           f"fields {sorted(ds.fields)}")  # fmt: skip
-    from wpjax.agent.tasks import turned_goal_images
-    from wpjax.sim import make_scene
+    from wpjax.agent.tasks import dataset_turner
 
-    scene = make_scene("push_t", **ds.metadata["scene_config"])
-
-    def one(qpos, offsets, yaw_qpos):
-        state = scene.set_state(None, qpos)
-        poses = scene.poses(state)
-        poses = poses.at[0, 2].set(scene.poses(scene.set_state(None, yaw_qpos))[0, 2])
-        return turned_goal_images(scene, state, poses, offsets)
-
-    render = jax.jit(jax.vmap(one))
-
-    def turn(qpos, offsets, yaw_from=None):
-        qpos = np.asarray(qpos, np.float32)
-        yaw_qpos = qpos if yaw_from is None else np.asarray(yaw_from, np.float32)
-        return np.asarray(render(qpos, np.asarray(offsets, np.float32), yaw_qpos))
-
-    return turn
+    return dataset_turner(ds, f"model.turns={cfg.model.turns}")
 
 
 def initial_params(cfg: ProgressTrainConfig, like: Any) -> Any:
@@ -243,9 +221,10 @@ def turn_batch(turner, batch: dict, length: int, turns: int, rng: np.random.Gene
     ``qpos``): each goal turned by 0 and ``K − 1`` offsets uniform in [−π, π); with
     ``turn_at="any"`` a frame drawn uniformly from each chunk instead, its T given the goal's
     yaw first (``ProgressConfig.turn_at``)."""
+    from wpjax.agent.tasks import random_turns
+
     b = batch["qpos"].shape[0]
-    offsets = rng.uniform(-np.pi, np.pi, (b, turns)).astype(np.float32)
-    offsets[:, 0] = 0.0
+    offsets = random_turns(rng, b, turns)
     goal = goal_qpos(batch, length)
     if turn_at == "goal":
         return {"turned": turner(goal, offsets), "turn": np.abs(offsets)}

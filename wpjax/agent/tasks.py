@@ -292,6 +292,50 @@ def turned_goal_images(scene: Scene, start: SimState, goal: Array, turns: Array)
     return moved_goal_images(scene, start, goal, moves)
 
 
+def dataset_turner(ds: Dataset, option: str) -> Callable[..., np.ndarray]:
+    """``turn(qpos [B, nq], offsets [B, K], yaw_from=None) -> uint8 [B, K, H, W, C]`` for a
+    push-T dataset: each state's :func:`turned_goal_images` (the T turned about its centre of
+    mass by each yaw offset, rad; jitted), with ``yaw_from`` ``[B, nq]`` the T first given that
+    state's yaw. The training scripts' turned-frame objectives render with it.
+
+    Raises:
+        DatasetError: the dataset lacks ``qpos`` or its scene is not push-T (the message names
+            ``option``, the setting that asked for it).
+    """
+    from wpjax.data import DatasetError
+    from wpjax.sim import make_scene
+
+    scene_name = ds.metadata.get("scene")
+    if scene_name != "push_t" or not ds.has("qpos"):
+        raise DatasetError(f"{ds.path}: {option} turns the T of a push_t dataset with field "
+                           f"'qpos'; this one has scene {scene_name!r} and fields "
+                           f"{sorted(ds.fields)}")  # fmt: skip
+    scene = make_scene("push_t", **ds.metadata["scene_config"])
+
+    def one(qpos, offsets, yaw_qpos):
+        state = scene.set_state(None, qpos)
+        poses = scene.poses(state)
+        poses = poses.at[0, 2].set(scene.poses(scene.set_state(None, yaw_qpos))[0, 2])
+        return turned_goal_images(scene, state, poses, offsets)
+
+    render = jax.jit(jax.vmap(one))
+
+    def turn(qpos, offsets, yaw_from=None):
+        qpos = np.asarray(qpos, np.float32)
+        yaw_qpos = qpos if yaw_from is None else np.asarray(yaw_from, np.float32)
+        return np.asarray(render(qpos, np.asarray(offsets, np.float32), yaw_qpos))
+
+    return turn
+
+
+def random_turns(rng: np.random.Generator, batch: int, turns: int) -> np.ndarray:
+    """Yaw offsets ``[batch, turns]`` for the turned-frame objectives: the first 0, the others
+    uniform in [−π, π)."""
+    offsets = rng.uniform(-np.pi, np.pi, (batch, turns)).astype(np.float32)
+    offsets[:, 0] = 0.0
+    return offsets
+
+
 def moved_goal_images(scene: Scene, start: SimState, goal: Array, moves: Array) -> Array:
     """:func:`goal_image` of ``goal`` poses ``[n_objects, 3]`` with object 0 moved by each row
     ``(dx, dy, dyaw)`` of ``moves`` ``[K, 3]`` (m, m, rad; the turn about its centre of mass):
@@ -480,6 +524,7 @@ __all__ = [
     "RewardMethod",
     "StartSet",
     "check_start_file",
+    "dataset_turner",
     "geometric_method",
     "goal_image",
     "held_out_starts",
@@ -488,6 +533,7 @@ __all__ = [
     "load_starts",
     "moved_goal_images",
     "progress_method",
+    "random_turns",
     "run_method",
     "save_drawn_starts",
     "save_starts",

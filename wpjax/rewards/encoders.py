@@ -133,6 +133,20 @@ class ObjectiveConfig:
         mask_prob: probability that a pair is object-masked.
         noise_std: std of the pixel noise (images in [0, 1]).
         recon_resolution: side of the low-resolution image ``reconstruction`` decodes.
+        turns: *turned frames* term (0: off, else >= 2), for any ``kind``: each pair brings
+            ``turns`` frames with the T turned by yaw offsets δ (the first 0), and a
+            Bradley–Terry loss on ``−log(d + turn_eps) / turn_temperature``, with ``d`` the
+            embedding distance of each to the pair's first frame (the goal), prefers the
+            smaller ``|δ|``. All these frames are object-masked (when the scene has colours)
+            and noised, as the masked latent reward sees them (push-T datasets with ``qpos``;
+            ``train/encoder.py`` renders them).
+        turn_weight: weight of that term.
+        turn_at: which T is turned: ``"goal"`` (the goal frame's, in place) or ``"any"`` (the
+            pair's second frame's, first given the goal's yaw, so that the goal's yaw is
+            preferred wherever the T is).
+        turn_temperature: scale of the log distances in that term (0.1: distances 10% apart
+            score a logit of 1).
+        turn_eps: added to the distances before the log.
     """
 
     kind: str = "reconstruction"
@@ -143,8 +157,20 @@ class ObjectiveConfig:
     mask_prob: float = 0.5
     noise_std: float = 0.02
     recon_resolution: int = 16
+    turns: int = 0
+    turn_weight: float = 1.0
+    turn_at: str = "any"
+    turn_temperature: float = 0.1
+    turn_eps: float = 1e-3
 
     def __post_init__(self) -> None:
+        if self.turns == 1 or self.turns < 0:
+            raise ValueError(f"ObjectiveConfig.turns must be 0 (off) or >= 2: {self.turns}")
+        if self.turn_at not in ("goal", "any"):
+            raise ValueError(f"ObjectiveConfig.turn_at must be goal or any: {self.turn_at!r}")
+        if self.turn_weight < 0 or self.turn_temperature <= 0 or self.turn_eps <= 0:
+            raise ValueError("ObjectiveConfig.turn_weight must be >= 0, turn_temperature and "
+                             "turn_eps > 0")
         if self.kind not in OBJECTIVES:
             raise ValueError(f"ObjectiveConfig.kind must be one of {OBJECTIVES}, got {self.kind!r}")
         if min(self.pos_unit, self.yaw_unit, self.temperature) <= 0:
@@ -185,7 +211,13 @@ class PairDataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EncoderTrainConfig:
-    """Everything ``train/encoder.py`` needs besides the dataset and output paths."""
+    """Everything ``train/encoder.py`` needs besides the dataset and output paths.
+
+    ``init``: "" (a fresh encoder), or an encoder checkpoint (its ``params/`` directory, as
+    :func:`load_encoder` reads) that training starts from (fine-tuning); its model must equal
+    ``model``. A ``reconstruction`` objective's decoder, which checkpoints do not keep, then
+    starts from the least-squares fit to that encoder's embeddings.
+    """
 
     model: EncoderConfig = EncoderConfig()
     objective: ObjectiveConfig = ObjectiveConfig()
@@ -193,6 +225,7 @@ class EncoderTrainConfig:
     optim: OptimConfig = OptimConfig(lr=1e-3, weight_decay=1e-4, warmup_steps=100,
                                      schedule="cosine", final_lr_fraction=0.05)
     train: LoopConfig = LoopConfig()
+    init: str = ""
 
 
 # --------------------------------------------------------------------------- network
@@ -345,11 +378,14 @@ def pair_loss(encode: EncodeFn, config: ObjectiveConfig, periods: Sequence[float
             ``params`` is ``{"encoder": ..., "decoder": ...}``).
 
     The batch holds ``frames`` uint8 ``[B, 2, H, W, C]`` and, for ``state_distance``,
-    ``poses`` ``[B, 2, n, 3]`` and ``pusher`` ``[B, 2, 2]``.
+    ``poses`` ``[B, 2, n, 3]`` and ``pusher`` ``[B, 2, 2]``; with ``config.turns``, also
+    ``turned`` uint8 ``[B, K, H, W, C]`` and ``turn`` ``[B, K]`` (the absolute yaw offsets, rad).
 
     Raises:
         ValueError: ``decode`` given for another objective or missing for ``reconstruction``.
     """
+    from wpjax.rewards.progress import bradley_terry_loss  # progress imports this module
+
     segment = colour_segmenter(colours) if colours else None
     c = config
     if (decode is not None) != (c.kind == "reconstruction"):
@@ -357,6 +393,27 @@ def pair_loss(encode: EncodeFn, config: ObjectiveConfig, periods: Sequence[float
                          f"{'needs' if decode is None else 'takes no'} decoder")  # fmt: skip
 
     def loss_fn(params, batch: Mapping[str, jax.Array], key: jax.Array) -> jax.Array:
+        loss = main_loss(params, batch, key)
+        if not c.turns:
+            return loss
+        enc = params["encoder"] if c.kind == "reconstruction" else params
+        return loss + c.turn_weight * turn_loss(enc, batch, jax.random.fold_in(key, 2))
+
+    def turn_loss(params, batch, key):
+        turned, turn = batch["turned"], batch["turn"]
+        b, k = turned.shape[:2]
+        x = images_to_float(jnp.concatenate([batch["frames"][:, :1], turned], 1)
+                            .reshape(b * (k + 1), *turned.shape[2:]))  # fmt: skip
+        if segment is not None:
+            x = mask_frames(x, segment(x))
+        if c.noise_std > 0:
+            x = x + c.noise_std * jax.random.normal(key, x.shape)
+        z = encode(params, x).reshape(b, k + 1, -1)
+        d = l2_distance(z[:, 1:], z[:, :1])  # [B, K]
+        values = -jnp.log(d + c.turn_eps) / c.turn_temperature
+        return jnp.mean(jax.vmap(bradley_terry_loss)(values, -turn))
+
+    def main_loss(params, batch, key):
         frames = batch["frames"]
         b, shape = frames.shape[0], frames.shape[2:]
         k_mask, k_noise = jax.random.split(key)
