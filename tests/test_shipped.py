@@ -171,6 +171,40 @@ def test_shipped_turned_goals_reward_has_no_second_yaw_optimum_where_the_first_o
     assert old[far].max() > old[near & (np.abs(offsets) >= 0.5)].min()  # the second hill
 
 
+def test_shipped_turned_frames_encoder_has_no_second_yaw_optimum_where_the_first_one_has():
+    """At the goal position, the masked latent reward of the T turned by δ (as MCTS scores it,
+    for one start): the encoder fine-tuned with turned frames falls off with |δ| on both sides,
+    while the shipped encoder's rises again to a second maximum near 2.4 rad (the trap that
+    ``eval/reward_yaw_profile.py`` measures on the table's 100 starts)."""
+    import numpy as np
+
+    from wpjax.agent import tasks
+    from wpjax.rewards import spearman
+    from wpjax.sim import make_scene
+
+    info = json.loads((ROOT / "encoder_push_t_turns_any" / "config.json").read_text())
+    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
+    assert (info["objective"]["turns"], info["objective"]["turn_at"]) == (8, "any")
+    scene = make_scene("push_t")
+    start = scene.state_from_poses(jnp.asarray(scene.goal) + jnp.array([[-0.1, 0.08, -1.0]]),
+                                   jnp.array([0.15, -0.15]))  # fmt: skip
+    offsets = np.linspace(-np.pi, np.pi, 25)
+    frames = jax.jit(lambda s: tasks.turned_goal_images(scene, s, scene.goal, offsets))(start)
+    values = {}
+    for name in ("encoder_push_t", "encoder_push_t_turns_any"):
+        m = tasks.load_method("latent_masked", ROOT / name, scene)
+        goal = m.goal_fn(m.params, scene.render(start), tasks.goal_image(scene, start), scene.goal)
+        values[name] = np.asarray(jax.jit(m.value_fn)(m.params, frames, goal), np.float64)
+    near = np.abs(offsets) <= 1.0
+    far = np.abs(offsets) >= 1.5
+    v = values["encoder_push_t_turns_any"]
+    assert np.argmax(v) == np.argmin(np.abs(offsets))
+    assert spearman(v, -np.abs(offsets)) > 0.9
+    assert v[far].max() < v[near & (np.abs(offsets) >= 0.5)].min()  # nothing rises again
+    old = values["encoder_push_t"]
+    assert old[far].max() > old[near & (np.abs(offsets) >= 0.5)].min()  # the second hill
+
+
 def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
     tmp_path,
 ):

@@ -26,7 +26,8 @@ receives::
                        object-masked frames vs object distance); with objective.turns also
                        held_out_turn_spearman (mean over held-out pairs of the rank
                        correlation of the masked embedding distance with |δ| over 13 turns,
-                       δ evenly spaced in [−π, π), placed as objective.turn_at says)
+                       δ evenly spaced in [−π, π), placed as objective.turn_at says), and
+                       held_out_loss includes the turned-frames term
     checkpoints/<N>/   Orbax training checkpoints (the newest few)
     params/            inference-only parameters + config.json
                        (:func:`wpjax.rewards.encoders.load_encoder`)
@@ -300,10 +301,9 @@ def make_evaluator(pairs: Pairs, cfg: EncoderTrainConfig, periods, eval_step, di
             x = images_to_float(x)
             if segment is not None:
                 x = mask_frames(x, segment(x))
-            z = encode(encoder_params(params, obj), x).reshape(goal.shape[0], -1, z_dim)
+            z = encode(encoder_params(params, obj), x)
+            z = z.reshape(goal.shape[0], turned.shape[1] + 1, z.shape[-1])
             return l2_distance(z[:, 1:], z[:, :1])
-
-        z_dim = cfg.model.embed_dim
     targets = None
     if pairs.labels:
         poses = np.concatenate([x["poses"] for x in batches])
