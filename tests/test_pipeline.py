@@ -75,6 +75,8 @@ def test_the_table_runs_on_the_committed_starts_unless_told_otherwise(tmp_path):
     table = pp.parse_args(["--root", str(tmp_path)]).all[-1].command
     i = table.index("--starts")
     assert table[i + 1] == str(pp.STARTS) and "--data" not in table
+    for flag in ("--progress-turns", "--progress-turns-any", "--encoder-turns-any"):
+        assert table[table.index(flag) + 1] == "none"  # not trained by the pipeline
     assert (pp.ROOT / pp.STARTS).is_file()
     table = pp.parse_args(["--root", str(tmp_path), "--starts", "data"]).all[-1].command
     assert table[table.index("--data") + 1] == str(tmp_path / "data" / "push_t_play")

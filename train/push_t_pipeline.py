@@ -24,7 +24,11 @@ The table runs on the committed table's 100 starts (``eval/starts/push_t_seed7.n
 that its rows compare start by start with ``eval/results/push_t_table.json``: play data
 regenerated on another machine holds other states at the same episodes and steps.
 ``--starts data`` draws the starts from the pipeline's own held-out play data instead (as
-``--tiny`` does), ``--starts FILE`` takes another start file.
+``--tiny`` does), ``--starts FILE`` takes another start file. Its MCTS rows are those of
+the models it trains (geometric, progress, masked latent). The turned-frame fine-tunes of the
+progress reward and the encoder (``configs/progress_push_t_demos_turns*.py``,
+``configs/encoder_push_t_turns_any.py``) are not stages, and the table is told so
+(``--progress-turns none`` and the like) rather than let a shipped checkpoint stand in.
 
 Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
 H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5, progress 4, 100
@@ -117,6 +121,9 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float],
              "--tracker", str(root / "tracker" / "params"),
              "--progress", str(root / "progress" / "params"),
              "--encoder", str(root / "encoder" / "params"),
+             # the turned-frame fine-tunes are not trained here: no shipped one may stand in
+             "--progress-turns", "none", "--progress-turns-any", "none",
+             "--encoder-turns-any", "none",
              "--policy", f"diffusion_policy={root / 'dp'}", "--policy", f"act={root / 'act'}",
              "--out", str(root / "push_t_table.json"), "--resume"] + (
                  ["--tiny"] if tiny else [])  # fmt: skip
