@@ -11,7 +11,10 @@ trained on play, where the pusher is rarely at rest); the goal is the T at the b
 The agent (:mod:`wpjax.agent`) searches with MCTS over chunks of the shipped play prior in the
 shipped world model, scored by the shipped pose tracker's geometric reward (``--reward
 progress``: the shipped video reward instead, trained on the demonstrations, which compares
-every generated frame with the start frame and a rendered goal frame), and the plan's actions
+every generated frame with the start frame and a rendered goal frame; ``--reward
+latent_masked``: the masked latent distance to the goal frame with the shipped encoder, or with
+``--encoder checkpoints/encoder_push_t_turns_any``, the one fine-tuned with turned frames), and
+the plan's actions
 are executed open loop on the MJX scene. ``--closed-loop`` instead tracks the plan with
 CEM-MPC in the world model and re-plans on drift (:func:`wpjax.agent.run_agent`; much slower
 on a CPU).
@@ -40,7 +43,13 @@ import numpy as np
 
 from wpjax.agent.core import Agent, AgentConfig, AgentParams
 from wpjax.agent.episode import _replay, run_agent
-from wpjax.agent.tasks import AGENT_BUDGETS, geometric_method, goal_image, progress_method
+from wpjax.agent.tasks import (
+    AGENT_BUDGETS,
+    geometric_method,
+    goal_image,
+    load_method,
+    progress_method,
+)
 from wpjax.planning.mcts import plan as mcts_plan
 from wpjax.planning.oracle_settings import PlannerBudgets, planner_configs
 from wpjax.sim import make_scene
@@ -67,18 +76,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--world-model", type=Path, default=CKPT / "world_model_push_t")
     p.add_argument("--prior", type=Path, default=CKPT / "prior_push_t")
     p.add_argument("--tracker", type=Path, default=CKPT / "tracker_push_t")
-    p.add_argument("--reward", choices=("geometric", "progress"), default="geometric",
-                   help="the search's reward: the tracker's pose cost or the video reward")
+    p.add_argument("--reward", choices=("geometric", "progress", "latent_masked"),
+                   default="geometric", help="the search's reward: the tracker's pose cost, "
+                   "the video reward or the masked latent distance")
     p.add_argument("--progress", type=Path, default=CKPT / "progress_push_t",
                    help="progress (video) reward params, for --reward progress")
+    p.add_argument("--encoder", type=Path, default=CKPT / "encoder_push_t",
+                   help="latent encoder params, for --reward latent_masked")
     p.add_argument("--start-qpos", type=Path, help=".npy of the start's qpos (default: --seed)")
     p.add_argument("--goal-pose", type=float, nargs=3, metavar=("X", "Y", "YAW"))
     p.add_argument("--out", type=Path, default=Path("runs/plan"))
     args = p.parse_args(argv)
     if args.warmup < 4:
         p.error(f"--warmup must be >= 4 (the world model's history), got {args.warmup}")
-    for name in ("world_model", "prior", "tracker") + (("progress",) if (
-            args.reward == "progress") else ()):  # fmt: skip
+    own = {"progress": ("progress",), "latent_masked": ("encoder",)}.get(args.reward, ())
+    for name in ("world_model", "prior", "tracker", *own):
         if not (getattr(args, name) / "config.json").is_file():
             p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} is not a checkpoint "
                     f"(no config.json)")  # fmt: skip
@@ -143,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
 
         progress, p_params, _ = load_progress(args.progress)
         method = progress_method(progress, p_params)
+    elif args.reward == "latent_masked":
+        method = load_method("latent_masked", args.encoder, scene)
     else:
         method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
     agent = Agent(wm, prior, method.value_fn, AgentConfig(action_limit=limit))
