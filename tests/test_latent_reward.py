@@ -170,11 +170,14 @@ def _fd_check(f, x, key, h=1e-2, rtol=3e-2):
 
 @pytest.mark.parametrize("dist", ["l2", "cosine"])
 def test_gradients_match_finite_differences(scene16, tiny, dist):
+    """Away from the goal image: at it the L2 distance has a kink (a norm at 0, smoothed only
+    by ε = 1e-6), where the gradient's direction is the rounding noise between the goal's
+    embedding and the frame's, which differs across CPUs; finiteness there is the next test."""
     encode, params = tiny
-    frames, masks = render(scene16, [[0.0, 0.0, 0.1], [0.05, -0.05, 1.0], [-0.1, 0.1, 2.0]],
-                           [(0.1, 0.1)] * 3)
+    frames, masks = render(scene16, [[0.0, 0.0, 0.1], [0.05, -0.05, 1.0], [-0.1, 0.1, 2.0],
+                                     [0.08, 0.06, -0.7]], [(0.1, 0.1)] * 4)  # fmt: skip
+    goal, frames, masks = frames[0], frames[1:], masks[1:]
     x = jnp.asarray(frames, jnp.float32) / 255.0
-    goal = frames[0]
     acts = jnp.array([[0.1, -0.05], [0.02, 0.0], [-0.1, 0.15]])
     reward = latent_reward(encode, LatentRewardConfig(distance=dist, action_weight=0.5))
     keys = jax.random.split(jax.random.key(4), 3)
