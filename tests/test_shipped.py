@@ -140,41 +140,12 @@ def test_shipped_progress_reward_loads_and_ranks_an_approach_of_the_t_to_its_goa
     assert spearman(v, np.arange(12)) > 0.95 and v[-1] - v[0] > 10
 
 
-def test_shipped_turned_goals_reward_has_no_second_yaw_optimum_where_the_first_one_has():
-    """At the goal position, the reward of the T turned by δ (as MCTS scores it, for one start):
-    the turned-goals checkpoint falls off with |δ| on both sides, while the plain progress
-    reward rises again to a second maximum near 2 rad (the failure ``eval/reward_yaw_profile.py``
-    measures on the table's 100 starts)."""
-    import numpy as np
-
-    from wpjax.agent import tasks
-    from wpjax.rewards import spearman
-    from wpjax.sim import make_scene
-
-    scene = make_scene("push_t")
-    start = scene.state_from_poses(jnp.asarray(scene.goal) + jnp.array([[-0.1, 0.08, -1.0]]),
-                                   jnp.array([0.15, -0.15]))  # fmt: skip
-    offsets = np.linspace(-np.pi, np.pi, 25)
-    frames = jax.jit(lambda s: tasks.turned_goal_images(scene, s, scene.goal, offsets))(start)
-    values = {}
-    for name in ("progress_push_t", "progress_push_t_turns"):
-        m = tasks.load_method("progress", ROOT / name, scene)
-        goal = m.goal_fn(m.params, scene.render(start), tasks.goal_image(scene, start), scene.goal)
-        values[name] = np.asarray(jax.jit(m.value_fn)(m.params, frames, goal), np.float64)
-    near = np.abs(offsets) <= 1.0
-    far = (np.abs(offsets) >= 1.5) & (np.abs(offsets) <= 2.5)
-    v = values["progress_push_t_turns"]
-    assert np.argmax(v) == np.argmin(np.abs(offsets))
-    assert spearman(v, -np.abs(offsets)) > 0.9
-    assert v[far].max() < v[near & (np.abs(offsets) >= 0.5)].min()  # nothing rises again
-    old = values["progress_push_t"]
-    assert old[far].max() > old[near & (np.abs(offsets) >= 0.5)].min()  # the second hill
-
-
-def test_shipped_turned_frames_encoder_has_no_second_yaw_optimum_where_the_first_one_has():
-    """At the goal position, the masked latent reward of the T turned by δ (as MCTS scores it,
-    for one start): the encoder fine-tuned with turned frames falls off with |δ| on both sides,
-    while the shipped encoder's rises again to a second maximum near 2.4 rad (the trap that
+def _check_turned_fixes_the_second_yaw_optimum(reward: str, plain: str, turned: str,
+                                                far_max: float) -> None:
+    """At the goal position, the reward ``reward`` of the T turned by δ (as MCTS scores it, for
+    one start) from checkpoints ``plain`` and ``turned``: the turned one peaks at δ = 0 and
+    falls off with |δ| on both sides (nothing in 1.5 ≤ |δ| ≤ ``far_max`` scores as high as
+    0.5 ≤ |δ| ≤ 1), while the plain one rises again there to a second maximum (the failure
     ``eval/reward_yaw_profile.py`` measures on the table's 100 starts)."""
     import numpy as np
 
@@ -182,27 +153,41 @@ def test_shipped_turned_frames_encoder_has_no_second_yaw_optimum_where_the_first
     from wpjax.rewards import spearman
     from wpjax.sim import make_scene
 
-    info = json.loads((ROOT / "encoder_push_t_turns_any" / "config.json").read_text())
-    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
-    assert (info["objective"]["turns"], info["objective"]["turn_at"]) == (8, "any")
     scene = make_scene("push_t")
     start = scene.state_from_poses(jnp.asarray(scene.goal) + jnp.array([[-0.1, 0.08, -1.0]]),
                                    jnp.array([0.15, -0.15]))  # fmt: skip
     offsets = np.linspace(-np.pi, np.pi, 25)
     frames = jax.jit(lambda s: tasks.turned_goal_images(scene, s, scene.goal, offsets))(start)
     values = {}
-    for name in ("encoder_push_t", "encoder_push_t_turns_any"):
-        m = tasks.load_method("latent_masked", ROOT / name, scene)
+    for name in (plain, turned):
+        m = tasks.load_method(reward, ROOT / name, scene)
         goal = m.goal_fn(m.params, scene.render(start), tasks.goal_image(scene, start), scene.goal)
         values[name] = np.asarray(jax.jit(m.value_fn)(m.params, frames, goal), np.float64)
-    near = np.abs(offsets) <= 1.0
-    far = np.abs(offsets) >= 1.5
-    v = values["encoder_push_t_turns_any"]
+    near = (np.abs(offsets) <= 1.0) & (np.abs(offsets) >= 0.5)
+    far = (np.abs(offsets) >= 1.5) & (np.abs(offsets) <= far_max)
+    v = values[turned]
     assert np.argmax(v) == np.argmin(np.abs(offsets))
     assert spearman(v, -np.abs(offsets)) > 0.9
-    assert v[far].max() < v[near & (np.abs(offsets) >= 0.5)].min()  # nothing rises again
-    old = values["encoder_push_t"]
-    assert old[far].max() > old[near & (np.abs(offsets) >= 0.5)].min()  # the second hill
+    assert v[far].max() < v[near].min()  # nothing rises again
+    assert values[plain][far].max() > values[plain][near].min()  # the second hill
+
+
+def test_shipped_turned_goals_reward_has_no_second_yaw_optimum_where_the_first_one_has():
+    """The progress reward: the turned-goals checkpoint against the plain one (a second
+    maximum near 2 rad)."""
+    _check_turned_fixes_the_second_yaw_optimum("progress", "progress_push_t",
+                                               "progress_push_t_turns", far_max=2.5)
+
+
+def test_shipped_turned_frames_encoder_has_no_second_yaw_optimum_where_the_first_one_has():
+    """The masked latent reward: the encoder fine-tuned with turned frames
+    (``configs/encoder_push_t_turns_any.py``) against the shipped one (a second maximum near
+    2.4 rad)."""
+    info = json.loads((ROOT / "encoder_push_t_turns_any" / "config.json").read_text())
+    assert {"commands", "config", "git_commit", "device"} <= set(info["provenance"])
+    assert (info["objective"]["turns"], info["objective"]["turn_at"]) == (8, "any")
+    _check_turned_fixes_the_second_yaw_optimum("latent_masked", "encoder_push_t",
+                                               "encoder_push_t_turns_any", far_max=4.0)  # all
 
 
 def test_shipped_demonstration_rounds_write_successful_episodes_from_the_documented_starts(
