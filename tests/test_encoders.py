@@ -357,6 +357,10 @@ def test_cli_fine_tunes_with_turned_frames(data, tmp_path):
                  nnx.to_pure_dict(got), nnx.to_pure_dict(want))
     info = json.loads((tuned / "params" / "config.json").read_text())
     assert info["objective"]["turns"] == 3
+    # Resuming restores the checkpoint: init= is not read again (here it is gone).
+    (first / "params" / "config.json").unlink()
+    assert script.main(["--resume", *args, "train.steps=6"]) == 0
+    assert json.loads((tuned / "params" / "config.json").read_text())["step"] == 6
     # The fitted decoder: the same run without init= starts from a random encoder and decoder.
     fresh = tmp_path / "fresh"
     assert script.main(["--config", TINY, "--data", data, "--out", str(fresh), *recon,

@@ -344,10 +344,10 @@ def main(argv: list[str] | None = None) -> int:
     ds = load_dataset(args.data, verify=args.verify or cfg.data.verify)
     check_dataset(ds, cfg)
     turner = make_turner(ds, cfg)  # before anything is written: it checks the dataset
-    if cfg.init:
-        check_init(cfg)
     out = Path(args.out)
     checkpointer, resume = open_checkpoints(out, c.keep_checkpoints, args.resume)
+    if cfg.init and not resume:  # a resumed run restores its checkpoint instead
+        check_init(cfg)
     out.mkdir(parents=True, exist_ok=True)
     train_eps, held_out_eps = record_split(out, ds, cfg, resume)
 
