@@ -8,7 +8,9 @@ a second optimum about 2.4 rad from the goal's yaw (``eval/reward_yaw_profile.py
 that the table's ``mcts_latent_masked`` falls into; this is the fix that the progress reward's
 ``configs/progress_push_t_demos_turns_any.py`` applies to it. The turned frames are rendered
 from the play data's recorded states, so this encoder has pose supervision that a
-self-supervised encoder does not.
+self-supervised encoder does not. Sized for the 2-core CPU that made the shipped
+``checkpoints/encoder_push_t_turns_any``: batch 32, 1,500 steps planned, a 40-minute limit
+(1,446 steps ran, about 1.6 s each).
 
     python train/encoder.py --config configs/encoder_push_t_turns_any.py \
         --data data/push_t_play --out runs/encoder_push_t_turns_any
