@@ -8,17 +8,35 @@ from train import push_t_pipeline as pp
 def test_stages_run_in_dependency_order_with_their_documented_commands(tmp_path):
     st = pp.stages(tmp_path, tiny=False, minutes=pp.MINUTES)
     names = [s.name for s in st]
-    assert names == ["play", "world_model", "prior", "tracker", "encoder", "progress", "demos",
-                     "diffusion_policy", "act", "table"]  # fmt: skip
+    assert names == ["play", "world_model", "prior", "tracker", "encoder", "encoder_turns_any",
+                     "demos", "progress", "progress_turns_any", "diffusion_policy", "act",
+                     "table"]  # fmt: skip
     pos = {n: i for i, n in enumerate(names)}
     for s in st:
         assert all(pos[n] < pos[s.name] for n in s.needs), s.name
     wm = st[1].command
     assert wm[:3] == ["train/world_model.py", "--config", "configs/world_model_push_t.py"]
     assert "train.max_minutes=15.0" in wm and str(tmp_path / "data" / "push_t_play") in wm
+    by = {s.name: s.command for s in st}
+    # the progress reward learns from the demonstrations, as the shipped one did
+    assert by["progress"][2] == "configs/progress_push_t_demos.py"
+    assert str(tmp_path / "data" / "push_t_demos") in by["progress"]
+    # the turned-frame fine-tunes start from the pipeline's own runs, not the shipped ones
+    for name, base, config in [("encoder_turns_any", "encoder", "encoder_push_t_turns_any"),
+                               ("progress_turns_any", "progress", "progress_push_t_turns_any")]:
+        assert by[name][2] == f"configs/{config}.py"
+        assert by[name][-1] == f"init={tmp_path / base / 'params'}"
+        assert base in dict((s.name, s.needs) for s in st)[name]
+    table = by["table"]
+    for flag, out in [("--encoder-turns-any", "encoder_turns_any"),
+                      ("--progress-turns-any", "progress_turns_any")]:
+        assert table[table.index(flag) + 1] == str(tmp_path / out / "params")
     tiny = pp.stages(tmp_path, tiny=True, minutes=pp.TINY_MINUTES)
-    assert all("_push_t.py" not in " ".join(s.command) for s in tiny)
+    assert all("_push_t" not in " ".join(s.command) for s in tiny)
     assert "--tiny" in tiny[-1].command
+    for s in [*st, *tiny]:  # every config named exists
+        if "--config" in s.command:
+            assert (pp.ROOT / s.command[s.command.index("--config") + 1]).is_file(), s.name
 
 
 def test_dry_run_prints_and_complete_stages_are_skipped(tmp_path, capsys):
@@ -75,8 +93,8 @@ def test_the_table_runs_on_the_committed_starts_unless_told_otherwise(tmp_path):
     table = pp.parse_args(["--root", str(tmp_path)]).all[-1].command
     i = table.index("--starts")
     assert table[i + 1] == str(pp.STARTS) and "--data" not in table
-    for flag in ("--progress-turns", "--progress-turns-any", "--encoder-turns-any"):
-        assert table[table.index(flag) + 1] == "none"  # not trained by the pipeline
+    # the goal-only turned progress reward is not a stage: no shipped one stands in
+    assert table[table.index("--progress-turns") + 1] == "none"
     assert (pp.ROOT / pp.STARTS).is_file()
     table = pp.parse_args(["--root", str(tmp_path), "--starts", "data"]).all[-1].command
     assert table[table.index("--data") + 1] == str(tmp_path / "data" / "push_t_play")

@@ -10,7 +10,12 @@ Each stage is the documented command of its model (``train/<model>.py --config
 configs/<model>_push_t.py``, ``python -m wpjax.data.generate``, ``python -m
 wpjax.baselines.demos``, ``eval/push_t_table.py``), run as its own process, with its outputs
 under ``--root``: ``data/push_t_play``, ``data/push_t_demos``, ``wm``, ``prior``, ``tracker``,
-``encoder``, ``progress``, ``dp``, ``act`` and ``push_t_table.json``.
+``encoder``, ``encoder_turns_any``, ``progress``, ``progress_turns_any``, ``dp``, ``act`` and
+``push_t_table.json``. The progress reward is trained on the demonstrations
+(``configs/progress_push_t_demos.py``), as the shipped ``checkpoints/progress_push_t`` was.
+The two turned-frame fine-tunes start from the pipeline's own encoder and progress runs
+(``init=``): ``configs/encoder_push_t_turns_any.py`` and ``configs/progress_push_t_turns_any.py``,
+the recipes of the shipped ``checkpoints/*_turns_any``.
 
 Resumable: a stage whose output is complete (a dataset's ``meta.json``, a run's
 ``params/config.json``, the table's JSON with every method complete) is skipped; an
@@ -25,15 +30,17 @@ that its rows compare start by start with ``eval/results/push_t_table.json``: pl
 regenerated on another machine holds other states at the same episodes and steps.
 ``--starts data`` draws the starts from the pipeline's own held-out play data instead (as
 ``--tiny`` does), ``--starts FILE`` takes another start file. Its MCTS rows are those of
-the models it trains (geometric, progress, masked latent). The turned-frame fine-tunes of the
-progress reward and the encoder (``configs/progress_push_t_demos_turns*.py``,
-``configs/encoder_push_t_turns_any.py``) are not stages, and the table is told so
-(``--progress-turns none`` and the like) rather than let a shipped checkpoint stand in.
+the models it trains: geometric, progress, progress with turned frames anywhere, masked
+latent and masked latent with turned frames. The goal-only turned progress reward
+(``configs/progress_push_t_demos_turns.py``, the table's ``mcts_progress_turns``) is not a
+stage, and the table is told so (``--progress-turns none``) rather than let the shipped
+checkpoint stand in.
 
 Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
-H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5, progress 4, 100
-demonstrations ~14 (two rounds of 64 starts), Diffusion Policy 4, ACT 4, the table ~10: about
-an hour in all, most of it the world model and the demonstrations. Not measured as a whole
+H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5 and its fine-tune 3, 100
+demonstrations ~14 (two rounds of 64 starts), progress 2 and its fine-tune 2, Diffusion Policy
+4, ACT 4, the table ~10: about an hour in all, most of it the world model and the
+demonstrations. Not measured as a whole
 yet; each stage's own docstring gives its measured or estimated cost.
 """
 
@@ -87,8 +94,8 @@ class Stage:
         return all(t.get("complete", True) for t in doc.get("timing", []))
 
 
-MINUTES = dict(world_model=15.0, prior=4.0, tracker=4.0, encoder=5.0, progress=4.0,
-               diffusion_policy=4.0, act=4.0)  # fmt: skip
+MINUTES = dict(world_model=15.0, prior=4.0, tracker=4.0, encoder=5.0, encoder_turns_any=3.0,
+               progress=2.0, progress_turns_any=2.0, diffusion_policy=4.0, act=4.0)  # fmt: skip
 TINY_MINUTES = {k: 2.0 for k in MINUTES}
 
 
@@ -101,15 +108,18 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float],
     gen = (["--hours", "0.02", "--resolution", "16", "--envs", "2"] if tiny
            else ["--hours", "4", "--resolution", "64", "--envs", "64"])  # fmt: skip
 
-    def train(model: str, config: str, out: str, data: Path | None) -> list[str]:
-        cmd = [f"train/{model}.py", "--config", f"configs/{config}_{suffix}.py"]
+    def train(stage: str, model: str, config: str, out: str, data: Path | None,
+              init: str | None = None) -> list[str]:
+        cmd = [f"train/{model}.py", "--config", f"configs/{config.format(suffix)}.py"]
         if data is not None:
             cmd += ["--data", str(data)]
-        return cmd + ["--out", str(root / out), f"train.max_minutes={minutes[model]}"]
+        cmd += ["--out", str(root / out), f"train.max_minutes={minutes[stage]}"]
+        # a fine-tune starts from the pipeline's own run, never from a shipped checkpoint
+        return cmd + ([f"init={root / init / 'params'}"] if init else [])
 
-    def run(name, model, config, out, data, needs=()):
-        return Stage(name, train(model, config, out, data), root / out / "params" / "config.json",
-                     needs)  # fmt: skip
+    def run(name, model, config, out, data, needs=(), init=None):
+        return Stage(name, train(name, model, config, out, data, init),
+                     root / out / "params" / "config.json", needs)  # fmt: skip
 
     # Tiny budgets rarely reach 2.5 cm: the CPU check accepts any episode (it tests plumbing).
     demo_args = (["--tiny", "--num", "2", "--success-cm", "100", "--success-yaw", "4"] if tiny
@@ -120,28 +130,36 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float],
              "--prior", str(root / "prior" / "params"),
              "--tracker", str(root / "tracker" / "params"),
              "--progress", str(root / "progress" / "params"),
+             "--progress-turns-any", str(root / "progress_turns_any" / "params"),
              "--encoder", str(root / "encoder" / "params"),
-             # the turned-frame fine-tunes are not trained here: no shipped one may stand in
-             "--progress-turns", "none", "--progress-turns-any", "none",
-             "--encoder-turns-any", "none",
+             "--encoder-turns-any", str(root / "encoder_turns_any" / "params"),
+             # the goal-only turned progress reward is not trained here: the shipped one may
+             # not stand in
+             "--progress-turns", "none",
              "--policy", f"diffusion_policy={root / 'dp'}", "--policy", f"act={root / 'act'}",
              "--out", str(root / "push_t_table.json"), "--resume"] + (
                  ["--tiny"] if tiny else [])  # fmt: skip
     return [
         Stage("play", ["-m", "wpjax.data.generate", "--scene", "push_t", "--seed", "0", *gen,
                        "--out", str(play)], play / "meta.json"),  # fmt: skip
-        run("world_model", "world_model", "world_model", "wm", play, ("play",)),
-        run("prior", "prior", "prior", "prior", play, ("play",)),
-        run("tracker", "tracker", "tracker", "tracker", None),
-        run("encoder", "encoder", "encoder", "encoder", play, ("play",)),
-        run("progress", "progress", "progress", "progress", play, ("play",)),
+        run("world_model", "world_model", "world_model_{}", "wm", play, ("play",)),
+        run("prior", "prior", "prior_{}", "prior", play, ("play",)),
+        run("tracker", "tracker", "tracker_{}", "tracker", None),
+        run("encoder", "encoder", "encoder_{}", "encoder", play, ("play",)),
+        run("encoder_turns_any", "encoder", "encoder_{}_turns_any", "encoder_turns_any", play,
+            ("play", "encoder"), init="encoder"),
         Stage("demos", ["-m", "wpjax.baselines.demos", *demo_args, "--seed", "200",
                         "--out", str(demos)], demos / "meta.json"),  # fmt: skip
-        run("diffusion_policy", "diffusion_policy", "diffusion_policy", "dp", demos, ("demos",)),
-        run("act", "act", "act", "act", demos, ("demos",)),
+        run("progress", "progress", "progress_tiny" if tiny else "progress_push_t_demos",
+            "progress", demos, ("demos",)),
+        run("progress_turns_any", "progress", "progress_{}_turns_any", "progress_turns_any",
+            demos, ("demos", "progress"), init="progress"),
+        run("diffusion_policy", "diffusion_policy", "diffusion_policy_{}", "dp", demos,
+            ("demos",)),
+        run("act", "act", "act_{}", "act", demos, ("demos",)),
         Stage("table", table, root / "push_t_table.json",
-              ("play", "world_model", "prior", "tracker", "encoder", "progress",
-               "diffusion_policy", "act")),  # fmt: skip
+              ("play", "world_model", "prior", "tracker", "encoder", "encoder_turns_any",
+               "progress", "progress_turns_any", "diffusion_policy", "act")),  # fmt: skip
     ]
 
 
