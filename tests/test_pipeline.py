@@ -101,3 +101,29 @@ def test_the_table_runs_on_the_committed_starts_unless_told_otherwise(tmp_path):
     assert "--starts" not in table
     tiny = pp.parse_args(["--root", str(tmp_path), "--tiny"]).all[-1].command
     assert "--data" in tiny and "--starts" not in tiny
+
+
+@pytest.mark.slow
+def test_the_tiny_pipeline_runs_every_stage_and_a_second_run_skips_them(tmp_path, capsys):
+    """Every stage for real with the tiny configs (about 11 minutes on a 2-core CPU): the
+    fine-tunes start from the pipeline's own runs, the table has a complete row for every model
+    the pipeline trains, and a second run finds every stage complete."""
+    import json
+
+    root = tmp_path / "pp"
+    assert pp.main(["--root", str(root), "--tiny"]) == 0
+    st = pp.stages(root, tiny=True, minutes=pp.TINY_MINUTES)
+    assert all(s.complete() for s in st), [s.name for s in st if not s.complete()]
+    for run, base in [("encoder_turns_any", "encoder"), ("progress_turns_any", "progress")]:
+        config = json.loads((root / run / "config.json").read_text())
+        assert config["init"] == str(root / base / "params")
+    doc = json.loads((root / "push_t_table.json").read_text())
+    methods = [t["method"] for t in doc["timing"]]
+    assert methods == ["mcts_geometric", "mcts_progress", "mcts_progress_turns_any",
+                       "mcts_latent_masked", "mcts_latent_masked_turns_any",
+                       "diffusion_policy", "act"]  # fmt: skip
+    assert all(t["complete"] for t in doc["timing"])
+    capsys.readouterr()
+    assert pp.main(["--root", str(root), "--tiny"]) == 0
+    out = capsys.readouterr().out
+    assert all(f"{s.name}: complete" in out for s in st), out
