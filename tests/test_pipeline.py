@@ -127,3 +127,20 @@ def test_the_tiny_pipeline_runs_every_stage_and_a_second_run_skips_them(tmp_path
     assert pp.main(["--root", str(root), "--tiny"]) == 0
     out = capsys.readouterr().out
     assert all(f"{s.name}: complete" in out for s in st), out
+
+
+def test_the_progress_fine_tune_config_is_the_shipped_checkpoints_recipe():
+    """``configs/progress_push_t_turns_any.py`` is the command that made the shipped
+    ``checkpoints/progress_push_t_turns_any`` (its provenance), written as a config."""
+    import json
+    import shlex
+
+    from wpjax.config import apply_overrides, diff, load_config
+
+    prov = json.loads((pp.ROOT / "checkpoints/progress_push_t_turns_any/config.json")
+                      .read_text())["provenance"]  # fmt: skip
+    argv = shlex.split(prov["commands"][-1])
+    i = argv.index("--config")
+    made = apply_overrides(load_config(pp.ROOT / argv[i + 1]),
+                           [a for a in argv if "=" in a and not a.startswith("-")])
+    assert diff(made, load_config(pp.ROOT / "configs/progress_push_t_turns_any.py")) == []
