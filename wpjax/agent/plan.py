@@ -43,13 +43,7 @@ import numpy as np
 
 from wpjax.agent.core import Agent, AgentConfig, AgentParams
 from wpjax.agent.episode import _replay, run_agent
-from wpjax.agent.tasks import (
-    AGENT_BUDGETS,
-    geometric_method,
-    goal_image,
-    load_method,
-    progress_method,
-)
+from wpjax.agent.tasks import AGENT_BUDGETS, geometric_method, goal_image, load_method
 from wpjax.planning.mcts import plan as mcts_plan
 from wpjax.planning.oracle_settings import PlannerBudgets, planner_configs
 from wpjax.sim import make_scene
@@ -150,15 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         scene, start, args.warmup, jax.random.fold_in(key, 1), wm.history)
 
     limit = float(scene.action_limit)
-    if args.reward == "progress":
-        from wpjax.rewards.progress import load as load_progress
-
-        progress, p_params, _ = load_progress(args.progress)
-        method = progress_method(progress, p_params)
-    elif args.reward == "latent_masked":
-        method = load_method("latent_masked", args.encoder, scene)
-    else:
+    if args.reward == "geometric":  # the tracker loaded above
         method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
+    else:
+        checkpoint = {"progress": args.progress, "latent_masked": args.encoder}[args.reward]
+        method = load_method(args.reward, checkpoint, scene)
     agent = Agent(wm, prior, method.value_fn, AgentConfig(action_limit=limit))
     params = AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
     goal_arg = method.goal_fn(method.params, frames[-1], goal_image(scene, sim, goal), goal)
