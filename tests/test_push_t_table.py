@@ -311,3 +311,41 @@ def test_start_file_fixes_the_starts_for_every_later_run(tmp_path, capsys):
     with pytest.raises(SystemExit):
         table.parse_args(["--save-starts", str(f)])
     assert "draws the starts from --data" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_wm_num_steps_reaches_the_planner_and_keeps_its_own_slices(tmp_path, monkeypatch):
+    """``--wm-num-steps 1`` end to end (one start, tiny budgets, CPU ~4 min): the agent that
+    plans gets the world model with one Euler step (the shipped one has 3), the table records
+    it, and a later run without the flag does not take its slices as its own."""
+    import json
+
+    from wpjax.data.generate import generate_play
+
+    seen = []
+    real_agent = table.ag.Agent
+
+    def spy(wm, *a, **k):
+        seen.append(wm.config.edm.num_steps)
+        return real_agent(wm, *a, **k)
+
+    monkeypatch.setattr(table.ag, "Agent", spy)
+    data = generate_play("push_t", tmp_path / "play", hours=10 * 40 * 0.18 / 3600, seed=0,
+                         envs=10, progress=False)  # fmt: skip
+    out = tmp_path / "push_t_table.json"
+    argv = ["--tiny", "--data", str(data), "--methods", "mcts_geometric", "--num-starts", "1",
+            "--batch", "1", "--figures", "0", "--no-step-progress", "--out", str(out)]
+    assert table.main([*argv, "--wm-num-steps", "1"]) == 0
+    assert seen and set(seen) == {1}
+    doc = json.loads(out.read_text())
+    assert doc["config"]["wm_num_steps"] == 1
+    assert all(r["complete"] and r["starts"] == 1 for r in doc["rows"])
+    (t,) = doc["timing"]
+    # the same table resumed without the flag: the one-step slice is not reused
+    seen.clear()
+    assert table.main([*argv, "--resume"]) == 0
+    assert seen and set(seen) == {3}
+    again = json.loads(out.read_text())
+    assert "wm_num_steps" not in again["config"]
+    (t2,) = again["timing"]
+    assert t2["settings_digest"] != t["settings_digest"] and t2["complete"]
