@@ -76,8 +76,9 @@ a later process on the same machine loads that program from JAX's persistent cac
 compiling it again (same results; 24 s instead of 80 on the H100). ``--time-limit S`` stops
 before a slice that would not end within S seconds of the script's start (the slowest slice
 of the method so far, plus its recorded compile time if the program is not compiled yet, plus
-5%), so that a call under a time limit does not spend its last minutes on a slice it cannot
-finish; the table stays resumable.
+5%; a method with no slice timed yet goes by the slowest slice and quickest compile of the
+methods this process ran before it), so that a call under a time limit does not spend its
+last minutes on a slice it cannot finish; the table stays resumable.
 Figures beside it
 (``figures/push_t_table_<method>.png``, ``--figures`` starts): the first plan's world-model
 frames above the simulator's frames of its open-loop replay, every ``T_chunk`` steps. A
@@ -217,7 +218,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="do not start an MCTS slice that would end more than S seconds after "
                    "the script started (estimated from the method's slice and compile times "
-                   "so far); the methods' remaining slices are left for --resume")
+                   "so far, or, before its first slice, from the methods run before it); "
+                   "the methods' remaining slices are left for --resume")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     add_devices_flag(p)
     add_budget_flags(p, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
@@ -409,12 +411,22 @@ def check_kept_starts(name: str, records: list[dict], starts, out: Path) -> None
 
 
 def slice_time_short(limit: float | None, slice_wall: dict, compile_s: float | None,
-                     now: float | None = None) -> str | None:
+                     now: float | None = None, earlier: dict | None = None) -> str | None:
     """Why the next slice would not end within ``limit`` s of :data:`T0`, or ``None`` if it
     would (or no slice time is known yet, or there is no limit).
 
     The estimate is the slowest slice so far (``slice_wall``: slice -> s), plus ``compile_s``
-    (the recorded compile time; ``None`` once compiled), plus 5%."""
+    (the recorded compile time; ``None`` once compiled), plus 5%. A method with no slice timed
+    yet goes by ``earlier`` (:func:`run_mcts`'s record of the methods this process ran before
+    it: their slowest slice, ``"slice_s"``, and quickest compile, ``"compile_s"``, the one
+    counted when ``compile_s`` is 0, i.e. not yet compiled): every method's slice calls the
+    same world model and planner, so the second method of a call no longer starts a slice that
+    the time left cannot hold."""
+    earlier = earlier or {}
+    if not slice_wall and "slice_s" in earlier:
+        slice_wall = {0: earlier["slice_s"]}
+        if compile_s == 0.0:
+            compile_s = earlier.get("compile_s", 0.0)
     if limit is None or not slice_wall:
         return None
     need = 1.05 * (max(slice_wall.values()) + (compile_s or 0.0))
@@ -428,13 +440,16 @@ def slice_time_short(limit: float | None, slice_wall: dict, compile_s: float | N
 
 
 def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
-             old: dict | None, save) -> dict:
+             old: dict | None, save, earlier: dict | None = None) -> dict:
     """All starts of one MCTS method, slice by slice (``--batch`` problems per jitted call).
 
     After every slice the per-start records and the summary so far are written through
     ``save(rows, per_start, timing, figures)``, so a run cut off by a time limit keeps its
     finished slices; with ``--resume`` the slices already in ``old`` (same settings) are
-    kept and only the others run."""
+    kept and only the others run. ``earlier`` (a dict shared by the methods of one process)
+    gets the slowest slice and the quickest compile timed here, for the ``--time-limit``
+    estimate of the methods after this one (:func:`slice_time_short`)."""
+    earlier = {} if earlier is None else earlier
     from wpjax.rewards import load_tracker
 
     method = reward_method(name, args, scene)
@@ -506,7 +521,8 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     for s in range(num_slices):
         if s in slice_wall:
             continue
-        short = slice_time_short(args.time_limit, slice_wall, None if compiled else compile_s)
+        short = slice_time_short(args.time_limit, slice_wall, None if compiled else compile_s,
+                                 earlier=earlier)  # fmt: skip
         if short:
             print(f"  stopping before slice {s + 1}/{num_slices}: {short}; --resume runs the "
                   f"rest", flush=True)  # fmt: skip
@@ -525,11 +541,13 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
                                           else progress,
                                           mesh=args.mesh).compile()  # fmt: skip
             compile_s = time.perf_counter() - t0
+            earlier["compile_s"] = min(compile_s, earlier.get("compile_s", compile_s))
             print(f"  compiled in {compile_s:.1f} s", flush=True)
         progress.start(batch * runner.max_steps)
         t0 = time.perf_counter()
         ep = jax.device_get(jax.block_until_ready(compiled(params, env, k)))
         slice_wall[s] = time.perf_counter() - t0
+        earlier["slice_s"] = max(slice_wall[s], earlier.get("slice_s", 0.0))
         slice_prov[s] = {k: v for k, v in provenance().items() if k != "command"}
         ep = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], ep)
         judged = {
@@ -750,9 +768,10 @@ def main(argv: list[str] | None = None) -> int:
             from wpjax import prior as prior_lib
 
             prior, prior_params = prior_lib.load(args.prior)
+            earlier = {}  # the slice and compile times so far, for --time-limit
             for name in args.methods:
                 out = run_mcts(name, args, scene, wm, prior_params, prior, starts, wm_params,
-                               old, lambda *a: write(*a, echo=False))  # fmt: skip
+                               old, lambda *a: write(*a, echo=False), earlier)  # fmt: skip
                 rows += out["rows"]
                 per_start += out["per_start"]
                 timing.append(out["timing"])

@@ -135,6 +135,18 @@ def test_time_limit_skips_a_slice_that_cannot_finish(capsys):
     short = table.slice_time_short(300.0, walls, 40.0, now=t0 + 100)
     assert "compile 40 s" in short and "about 242 s" in short
     assert table.slice_time_short(300.0, walls, 40.0, now=t0 + 58) is None
+    # a method with no slice yet goes by the methods before it in the process: their slowest
+    # slice, and their quickest compile while this one has not compiled (compile_s 0)
+    earlier = {"slice_s": 190.0, "compile_s": 40.0}
+    short = table.slice_time_short(300.0, {}, 0.0, now=t0 + 100, earlier=earlier)
+    assert "compile 40 s" in short and "about 242 s" in short
+    assert table.slice_time_short(300.0, {}, 0.0, now=t0 + 58, earlier=earlier) is None
+    assert table.slice_time_short(300.0, {}, None, now=t0 + 100, earlier=earlier) is None
+    assert table.slice_time_short(300.0, {}, None, now=t0 + 101, earlier=earlier)
+    # its own slices, once it has some, count instead
+    assert table.slice_time_short(300.0, {0: 100.0}, None, now=t0 + 150,
+                                  earlier=earlier) is None  # fmt: skip
+    assert table.slice_time_short(100.0, {}, 0.0, now=t0 + 99, earlier={}) is None
     with pytest.raises(SystemExit):
         table.parse_args(["--starts", "x.npz", "--time-limit", "0"])
     assert "--time-limit must be > 0" in capsys.readouterr().err
