@@ -52,7 +52,8 @@
 #                 TABLE_LIMIT (s, default 590) ends it sooner, to leave the rest of the
 #                 budget to later steps when a slice would not fit anyway; within its limit
 #                 the table starts no slice that its earlier slice (and compile) times say
-#                 cannot end in time (push_t_table.py --time-limit), so such a call ends
+#                 cannot end in time (push_t_table.py --time-limit; a method's first slice
+#                 goes by the methods run before it in the call), so such a call ends
 #                 early instead of being cut off mid-slice
 #   SCENE (push_t, push_cubes or push_chain; default push_t) names the scene of the steps
 #   data, wm, prior, encoder and sceneeval; the others are push-T's.
