@@ -9,7 +9,9 @@ error (cm) and yaw error (rad) against ``scene.goal``, on the simulator's ground
 each method of ``--methods`` (default: all in the table's ``per_start`` records), under
 ``--protocol`` (default ``closed_loop``), the starts it has finished are put in bins of the
 start's yaw error (``--yaw-edges``, default 0 1 2 rad and up) and, separately, of its position
-error (``--pos-edges``, default 0 10 15 cm and up). Each row is one bin:
+error (``--pos-edges``, default 0 10 15 cm and up); with ``--common``, only the starts that
+every chosen method has finished (listed as ``common_starts``), for rows still partial. Each
+row is one bin:
 
 - ``by`` (``start_yaw_err_rad`` or ``start_pos_err_cm``), ``lo`` and ``hi`` (``null``: no
   upper edge), ``starts`` in the bin;
@@ -112,6 +114,9 @@ def main(argv=None):
                    help="lower edges of the start yaw-error bins, rad (default 0 1 2)")
     p.add_argument("--pos-edges", type=float, nargs="+", default=[0.0, 10.0, 15.0],
                    help="lower edges of the start position-error bins, cm (default 0 10 15)")
+    p.add_argument("--common", action="store_true",
+                   help="only the starts that every method of --methods has finished, so that "
+                   "methods whose rows are partial are compared on the same starts")
     p.add_argument("--out", type=Path, default=None,
                    help="default eval/results/push_t_table_breakdown.json for closed_loop, "
                         "push_t_table_breakdown_<protocol>.json for another protocol")
@@ -123,9 +128,15 @@ def main(argv=None):
     doc = load_table(args.table)
     methods = chosen_methods(p, doc, args.methods, args.protocol)
     pos_cm, yaw_rad = start_errors(doc, args.table)
+    by_method = {m: per_start(doc, m, args.protocol) for m in methods}
+    common = None
+    if args.common:
+        common = sorted(set.intersection(*(set(r) for r in by_method.values())))
+        if not common:
+            raise SystemExit(f"error: --common: no start is finished by all of {methods}")
+        by_method = {m: {s: r[s] for s in common} for m, r in by_method.items()}
     rows = []
-    for m in methods:
-        records = per_start(doc, m, args.protocol)
+    for m, records in by_method.items():
         if not records:
             print(f"skipped: {m} has no {args.protocol} records", file=sys.stderr)
             continue
@@ -138,7 +149,10 @@ def main(argv=None):
                      for r in bin_rows(records, values, edges, by)]  # fmt: skip
     if not rows:
         raise SystemExit("error: no method has records under that protocol")
-    write_results(out, rows, extra={"source": source_record(args.table, doc)})
+    extra = {"source": source_record(args.table, doc)}
+    if common is not None:
+        extra["common_starts"] = common
+    write_results(out, rows, extra=extra)
 
 
 if __name__ == "__main__":

@@ -92,3 +92,27 @@ def test_main_writes_both_breakdowns_and_refuses_bad_input(table_doc, tmp_path, 
     with pytest.raises(SystemExit, match="has start 7"):
         bd.main(["--table", str(table), "--out", str(tmp_path / "x.json")])
     assert not (tmp_path / "x.json").exists()
+
+
+def test_common_keeps_only_the_starts_every_method_finished(table_doc, tmp_path, capsys):
+    # method a finished all four starts, b (a partial row) only the first two
+    doc = dict(table_doc, per_start=[record("a", s, True) for s in range(4)]
+               + [record("b", s, False) for s in range(2)])
+    table, out = tmp_path / "t.json", tmp_path / "b.json"
+    table.write_text(json.dumps(doc))
+    bd.main(["--table", str(table), "--out", str(out), "--common"])
+    got = json.loads(out.read_text())
+    assert got["common_starts"] == [0, 1]
+    by_pos = {r["method"]: r for r in got["rows"]
+              if r["by"] == "start_pos_err_cm" and r["lo"] == 0}  # starts 0 (5 cm) and 3 (5 cm)
+    assert by_pos["a"]["starts"] == 1 and by_pos["a"]["successes_5cm"] == 1.0  # start 3 gone
+    assert by_pos["b"]["starts"] == 1 and by_pos["b"]["successes_5cm"] == 0.0
+    bd.main(["--table", str(table), "--out", str(out)])
+    full = json.loads(out.read_text())
+    assert "common_starts" not in full
+    assert [r["starts"] for r in full["rows"] if r["method"] == "a"
+            and r["by"] == "start_pos_err_cm"] == [2, 1, 1]
+    doc["per_start"] = [record("a", 0, True), record("b", 1, True)]  # nothing in common
+    table.write_text(json.dumps(doc))
+    with pytest.raises(SystemExit, match="no start is finished by all"):
+        bd.main(["--table", str(table), "--out", str(tmp_path / "x.json"), "--common"])
