@@ -25,6 +25,8 @@ the world model's history. Rows:
 ``--wm-num-steps N`` makes the world model generate with N Euler steps instead of its
 checkpoint's (3) in every row, a speed-for-fidelity trade (``wm_num_steps`` in each row; how
 well the model then predicts is measured by ``eval/world_model_fidelity.py --num-steps N``).
+``--fast-variance`` gives its group norms one-pass statistics (``fast_variance`` in each row):
+the same parameters, half the reduction kernels of a denoiser call, equal up to rounding.
 
 ``--profile DIR`` also runs one more one-problem MPC update under ``jax.profiler`` (a Perfetto
 trace under DIR) and adds ``profiles`` to the JSON: the device events (kernels) of the update
@@ -89,6 +91,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="run only the MCTS rows (mcts, mcts_split) or only the MPC rows")
     p.add_argument("--wm-num-steps", type=int, default=None,
                    help="the world model's sampler steps (default: its checkpoint's)")
+    p.add_argument("--fast-variance", action="store_true",
+                   help="the world model's group norms take one-pass statistics "
+                        "(wpjax.world_model.with_fast_variance; same parameters)")
     p.add_argument("--profile", type=Path, default=None,
                    help="also profile one update of the one-problem MPC row into this folder "
                         "(jax.profiler, Perfetto trace) and add where its device time went to "
@@ -155,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         wm = wm_lib.with_sampler(wm, num_steps=args.wm_num_steps)
     except ValueError as e:
         raise SystemExit(f"--wm-num-steps: {e}") from e
+    wm = wm_lib.with_fast_variance(wm, args.fast_variance)
     prior, prior_params = prior_lib.load(args.prior)
     tracker, t_params = load_tracker(args.tracker)
     scene = make_scene("push_t", resolution=int(tracker.image_shape[0]))
@@ -184,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
     for r in rows:
         r["wm_num_steps"] = int(wm.config.edm.num_steps)
+        r["fast_variance"] = bool(wm.config.denoiser.fast_variance)
     profiles = [dict(what=r["what"], batch=r["batch"], **r.pop("profile"))
                 for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=dict(

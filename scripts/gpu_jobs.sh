@@ -36,8 +36,12 @@
 #   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
 #                 mpc --batch 1 --profile) and world-model rollouts at batch 16 and 1024 in
 #                 bf16 (eval/bench_world_model.py --what generate --profile), each profiled
-#                 with jax.profiler -> OUT/profile.tgz (both JSONs with their kernel
-#                 summaries, and the Perfetto traces)
+#                 with jax.profiler -> OUT/bench_mpc_profile.json, bench_wm_profile.json
+#                 (kernel summaries by name and kind; eval/profile_summary.py turns them into
+#                 eval/results/profile_gpu.json); RETURN_TRACES=1 also returns the Perfetto
+#                 traces as OUT/profile.tgz; PROFILE_VARIANT=fastvar: the same with the world
+#                 model's one-pass group-norm statistics (--fast-variance), files suffixed
+#                 _fastvar
 #   table     7   eval/push_t_table.py --resume with the shipped models on the fixed starts
 #                 of eval/starts/push_t_seed7.npz (no play data needed: regenerated play data
 #                 holds other states at the same episodes and steps):
@@ -158,6 +162,10 @@ STEPS="bench data wm distill prior encoder sceneeval priorev demos progdemos pro
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
+case ${PROFILE_VARIANT:-} in
+  ""|fastvar) ;;
+  *) echo "unknown PROFILE_VARIANT=$PROFILE_VARIANT (known: fastvar)"; exit 2 ;;
+esac
 T0=$(date +%s)
 mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
@@ -352,13 +360,19 @@ for s in "$@"; do
 for f in sorted(glob.glob('runs/mpcsweep/*.json')):
     print(f, [round(r['ms_per_update'], 1) for r in json.load(open(f))['rows']], 'ms')"
               tar czf "$OUT/mpcsweep.tgz" -C runs mpcsweep ;;
-    profile) mkdir -p runs/profile
-             step profmpc 200 python3 eval/bench_planning.py --only mpc --batch 1 --repeats 10 \
-               --profile runs/profile/mpc --out runs/profile/bench_mpc_profile.json
-             step profwm 300 python3 eval/bench_world_model.py --what generate --batches 16,1024 \
-               --dtypes bfloat16 --repeats 2 --profile runs/profile/wm \
-               --out runs/profile/bench_wm_profile.json
-             tar czf "$OUT/profile.tgz" -C runs profile ;;
+    profile) pv=${PROFILE_VARIANT:-}; pa=()
+             [ "$pv" = fastvar ] && pa=(--fast-variance)
+             d=profile${pv:+_$pv}; mkdir -p "runs/$d"
+             step "profmpc${pv}" 200 python3 eval/bench_planning.py --only mpc --batch 1 \
+               --repeats 10 ${pa[@]+"${pa[@]}"} --profile "runs/$d/mpc" \
+               --out "runs/$d/bench_mpc_profile.json"
+             step "profwm${pv}" 300 python3 eval/bench_world_model.py --what generate \
+               --batches 16,1024 --dtypes bfloat16 --repeats 2 ${pa[@]+"${pa[@]}"} \
+               --profile "runs/$d/wm" --out "runs/$d/bench_wm_profile.json"
+             for f in "runs/$d"/bench_*_profile.json; do
+               [ -f "$f" ] && cp "$f" "$OUT/$(basename "$f" .json)${pv:+_$pv}.json"; done
+             # the Perfetto traces (about 16 MB gzipped) only on request
+             [ -z "${RETURN_TRACES:-}" ] || tar czf "$OUT/$d.tgz" -C runs "$d" ;;
     planbench) step planbench 590 python3 eval/bench_planning.py --repeats "${REPEATS:-1}" \
                  --out "$OUT/bench_planning.json" ;;
     table) mkdir -p runs/table

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from wpjax.bench import kernel_summary, profile_run
+from wpjax.bench import kernel_kind, kernel_summary, profile_run
 
 
 def meta(pid, name):
@@ -56,3 +56,82 @@ def test_bench_world_model_profiles_its_generate_rows(tmp_path):
     assert (prof["what"], prof["batch"], prof["dtype"]) == ("generate", 2, "float32")
     assert prof["kernels"] >= 0 and prof["trace"].endswith("perfetto_trace.json.gz")
     assert all("profile" not in r for r in doc["rows"])  # beside the rows, not in them
+
+
+def test_kernel_kinds_group_gpu_kernel_names():
+    names = {
+        "sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc_tilesize128x64x32"
+        "_warpgroupsize1x1x1_g1_execute_segment_k_off_kernel__5x_cudnn": "convolution",
+        "nvjet_sm90_tst_64x192_64x6_1x2_h_ssched_bz_bias_TNN": "matmul",
+        "void nhwcAddPaddingKernel<__nv_bfloat16, __nv_bfloat16, float, true, "
+        "(cudnnKernelDataType_t)0>(int, __nv_bfloat16 const*, cudnn::reduced_divisor)": "padding",
+        "input_reduce_fusion_84": "reduce fusion",
+        "input_add_reduce_fusion_2": "reduce fusion",
+        "input_concatenate_fusion_12": "concatenate",
+        "wrapped_convert": "convert",
+        "loop_convert_fusion_62": "convert",
+        "wrapped_transpose_3": "copy",
+        "loop_multiply_fusion_33": "elementwise fusion",
+        "sort_4_1": "other",
+    }  # fmt: skip
+    assert {n: kernel_kind(n) for n in names} == names
+    trace = {"traceEvents": [meta(1, "/device:GPU:0")] + [
+        {"ph": "X", "pid": 1, "name": n, "ts": 10 * i, "dur": d}
+        for i, (n, d) in enumerate([("input_reduce_fusion_1", 2), ("input_reduce_fusion_2", 4),
+                                    ("loop_add_fusion", 3), ("cudnn_conv", 1)])]}  # fmt: skip
+    kinds = {r["kind"]: (r["count"], r["total_us"]) for r in kernel_summary(trace)["kinds"]}
+    assert kinds == {"reduce fusion": (2, 6.0), "elementwise fusion": (1, 3.0),
+                     "convolution": (1, 1.0)}  # fmt: skip
+    assert [r["kind"] for r in kernel_summary(trace)["kinds"]][0] == "reduce fusion"
+    assert sum(r["frac"] for r in kernel_summary(trace)["kinds"]) == pytest.approx(1.0)
+
+
+def test_profile_summary_finds_the_traces_and_divides_by_the_calls(tmp_path):
+    import gzip
+
+    from scripts import load_script
+
+    ps = load_script("profile_summary", "eval/profile_summary.py")
+    events = [meta(1, "/device:GPU:0")] + [
+        {"ph": "X", "pid": 1, "name": n, "ts": 10 * i, "dur": 2}
+        for i, n in enumerate(["input_reduce_fusion", "loop_add_fusion"] * 4)]  # fmt: skip
+    recorded = "runs/profile/mpc/plugins/profile/2026_12_24_22_24_01/perfetto_trace.json.gz"
+    where = tmp_path / "unpacked" / recorded.removeprefix("runs/")
+    where.parent.mkdir(parents=True)
+    with gzip.open(where, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    bench = tmp_path / "bench_mpc_profile.json"
+    bench.write_text(json.dumps({
+        "provenance": {"device": "gpu: test"},
+        "rows": [{"what": "mpc", "batch": 1, "ms_per_update": 5.0}],
+        "profiles": [{"what": "mpc", "batch": 1, "kernels": 8, "denoiser_calls": 4,
+                      "trace": recorded}]}))  # fmt: skip
+    out = tmp_path / "profile.json"
+    assert ps.main([str(bench), "--traces", str(tmp_path / "unpacked"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (row,) = doc["rows"]
+    assert row["kernels_per_call"] == 2.0 and row["device_us_per_call"] == 4.0
+    assert {k["kind"]: k["per_call"] for k in row["kinds"]} == {"reduce fusion": 1.0,
+                                                               "elementwise fusion": 1.0}
+    assert row["timing"]["ms_per_update"] == 5.0
+    assert doc["sources"][0]["provenance"]["device"] == "gpu: test"
+    # a trace that is not there, or not the recorded one, is an error naming it; no output
+    empty, bad = tmp_path / "empty", tmp_path / "bad.json"
+    empty.mkdir()
+    with pytest.raises(SystemExit, match="ends like"):
+        ps.main([str(bench), "--traces", str(empty), "--out", str(bad)])
+    other = json.loads(bench.read_text())
+    other["profiles"][0]["kernels"] = 9
+    bench.write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="recorded 9"):
+        ps.main([str(bench), "--traces", str(tmp_path / "unpacked"), "--out", str(bad)])
+    assert not bad.exists()
+    # without --traces: the kinds the benchmark JSON holds (a run since kinds are counted)
+    with pytest.raises(SystemExit, match="predates kernel kinds"):
+        ps.main([str(bench), "--out", str(bad)])
+    with gzip.open(where, "rt") as f:
+        summary = kernel_summary(json.load(f))
+    other["profiles"][0] |= summary
+    bench.write_text(json.dumps(other))
+    assert ps.main([str(bench), "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["rows"][0]["kinds"] == row["kinds"]

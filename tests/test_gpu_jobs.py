@@ -3,6 +3,7 @@ run agree, and a mistyped step stops the call before anything runs."""
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 
@@ -31,5 +32,10 @@ def test_a_mistyped_step_stops_the_call_before_it_starts(tmp_path):
                        capture_output=True, text=True, cwd=ROOT)  # fmt: skip
     assert r.returncode == 2 and "unknown step tabel" in r.stdout
     assert not out.exists()  # nothing ran: no output folder, no install
+    r = subprocess.run(["bash", str(SCRIPT), str(out), "10", "profile"], capture_output=True,
+                       text=True, cwd=ROOT,
+                       env={**os.environ, "PROFILE_VARIANT": "fastvariance"})  # fmt: skip
+    assert r.returncode == 2 and "unknown PROFILE_VARIANT=fastvariance" in r.stdout
+    assert not out.exists()
     usage = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, cwd=ROOT)
     assert usage.returncode == 2 and "gpu_jobs.sh OUT BUDGET_S STEP" in usage.stdout

@@ -85,6 +85,21 @@ def test_step_shapes_dtypes_and_history_shift(model):
         wm.step(params, random_state(2, n=3), action, key(1))
 
 
+def test_with_fast_variance_serves_the_same_parameters(model):
+    wm, params, step, _ = model
+    fast = wm_lib.with_fast_variance(wm)
+    assert fast.config.denoiser.fast_variance and not wm.config.denoiser.fast_variance
+    assert wm_lib.with_fast_variance(wm, False) is wm
+    assert wm_lib.with_fast_variance(fast, False).config == wm.config
+    net = fast.network(params)  # the same parameter tree merges into the new graph
+    assert net.down[0][0].norm1.fast_variance and net.norm_out.fast_variance
+    state, action = random_state(3), jnp.array([0.2, 0.5])
+    # float32: one network up to rounding, so the sampled frames agree to a level or so
+    a = np.asarray(step(params, state, action, key(4))[1], np.int32)
+    b = np.asarray(jax.jit(fast.step)(params, state, action, key(4))[1], np.int32)
+    assert np.abs(a - b).max() <= 1
+
+
 def test_rollout_equals_manual_steps_and_vmaps(model):
     wm, params, step, rollout = model
     t_steps = 3

@@ -114,21 +114,52 @@ def _device_events(trace: dict | list) -> list[dict]:
             and str(procs.get(e.get("pid"), "")).startswith("/device:")]  # fmt: skip
 
 
+# Kinds of device events, by the kernel names XLA and the libraries it calls give them on
+# GPUs, first match wins: cuDNN's layout padding before a convolution (its name also holds
+# ``cudnn``), cuDNN convolutions (``sm90_xmma_fprop_implicit_gemm...``), matrix products
+# (cuBLAS / cuBLASLt ``nvjet...`` and ``gemm`` kernels),
+# XLA's fusions by their root (``input_reduce_fusion_12``, ``loop_multiply_fusion``,
+# ``input_concatenate_fusion``), converts, and copies.
+KERNEL_KINDS = (
+    ("padding", ("padding",)),
+    ("convolution", ("xmma_fprop", "xmma_dgrad", "xmma_wgrad", "cudnn", "conv_kernel")),
+    ("matmul", ("nvjet", "gemm", "cublas", "cutlass", "wrapped_dot", "_dot_")),
+    ("reduce fusion", ("reduce",)),
+    ("concatenate", ("concatenate",)),
+    ("convert", ("convert",)),
+    ("copy", ("copy", "memcpy", "memset", "transpose", "broadcast")),
+    ("elementwise fusion", ("fusion",)),
+)
+
+
+def kernel_kind(name: str) -> str:
+    """The kind of a device event by its name (:data:`KERNEL_KINDS`, matched without case),
+    ``"other"`` if none matches."""
+    low = name.lower()
+    for kind, keys in KERNEL_KINDS:
+        if any(k in low for k in keys):
+            return kind
+    return "other"
+
+
 def kernel_summary(trace: dict | list, top: int = 25) -> dict:
     """Where the device time of a profiled run went, from its Perfetto trace (the JSON that
     ``jax.profiler.trace(..., create_perfetto_trace=True)`` writes).
 
     Returns:
-        ``{"kernels", "kernel_us", "busy_us", "span_us", "busy_frac", "top"}``: the number of
-        device events, the sum of their durations, the time at least one was running (the
-        union of their intervals), the span from the first start to the last end, busy / span
-        (what is left is the device waiting: launches, host work, synchronisation), and the
-        ``top`` names by total time, each ``{"name", "count", "total_us", "mean_us", "frac"}``.
+        ``{"kernels", "kernel_us", "busy_us", "span_us", "busy_frac", "top", "kinds"}``: the
+        number of device events, the sum of their durations, the time at least one was
+        running (the union of their intervals), the span from the first start to the last
+        end, busy / span (what is left is the device waiting: launches, host work,
+        synchronisation), the ``top`` names by total time, each ``{"name", "count",
+        "total_us", "mean_us", "frac"}``, and every :func:`kernel_kind` that occurs, by total
+        time, each ``{"kind", "count", "total_us", "mean_us", "frac"}``.
         ``kernels == 0`` (and zeros) when the trace holds no device events (a CPU run).
     """
     ev = _device_events(trace)
     if not ev:
-        return dict(kernels=0, kernel_us=0.0, busy_us=0.0, span_us=0.0, busy_frac=None, top=[])
+        return dict(kernels=0, kernel_us=0.0, busy_us=0.0, span_us=0.0, busy_frac=None, top=[],
+                    kinds=[])  # fmt: skip
     spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in ev)
     busy, end = 0.0, -float("inf")
     for a, b in spans:
@@ -140,12 +171,19 @@ def kernel_summary(trace: dict | list, top: int = 25) -> dict:
     for e in ev:
         by.setdefault(str(e.get("name", "?")), []).append(float(e["dur"]))
     total = sum(sum(v) for v in by.values())
-    rows = sorted(by.items(), key=lambda kv: -sum(kv[1]))[:top]
+    kinds: dict[str, list[float]] = {}
+    for k, v in by.items():
+        kinds.setdefault(kernel_kind(k), []).extend(v)
+
+    def ranked(groups: dict[str, list[float]], key: str, n: int | None) -> list[dict]:
+        rows = sorted(groups.items(), key=lambda kv: -sum(kv[1]))[:n]
+        return [{key: k, "count": len(v), "total_us": sum(v), "mean_us": sum(v) / len(v),
+                 "frac": sum(v) / total if total > 0 else 0.0} for k, v in rows]  # fmt: skip
+
     return dict(
         kernels=len(ev), kernel_us=total, busy_us=busy, span_us=span,
         busy_frac=busy / span if span > 0 else None,
-        top=[dict(name=k, count=len(v), total_us=sum(v), mean_us=sum(v) / len(v),
-                  frac=sum(v) / total) for k, v in rows],
+        top=ranked(by, "name", top), kinds=ranked(kinds, "kind", None),
     )  # fmt: skip
 
 

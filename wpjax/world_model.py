@@ -438,6 +438,19 @@ def with_sampler(world_model: WorldModel, sampler: str | None = None,
                                config=dataclasses.replace(world_model.config, edm=edm))
 
 
+def with_fast_variance(world_model: WorldModel, on: bool = True) -> WorldModel:
+    """``world_model`` whose group norms take their statistics in one pass (``on``) or two
+    (:attr:`wpjax.nn.DenoiserConfig.fast_variance`); its parameters serve both unchanged. The
+    two are one network up to rounding, but rounding matters in bf16: over 16 steps of the
+    shipped model, 18-30% of a frame's pixels differ by a level of 256 or more."""
+    if world_model.config.denoiser.fast_variance == on:
+        return world_model
+    den = dataclasses.replace(world_model.config.denoiser, fast_variance=on)
+    cfg = dataclasses.replace(world_model.config, denoiser=den)
+    # The graph holds the flag, so it is built again (unsafe RBG, as in load: for structure).
+    return WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))[0]
+
+
 def load(path: str | os.PathLike) -> tuple[WorldModel, nnx.State]:
     """``(world_model, params)`` from an inference checkpoint written by
     ``train/world_model.py`` (``<run>/params``, or a shipped copy such as
