@@ -130,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder holding the Perfetto traces (the unpacked profile archive); "
                         "without it, the kernel kinds the benchmark JSONs hold")
     p.add_argument("--top", type=int, default=10, help="kernels kept by name per profile")
+    p.add_argument("--call", default=None,
+                   help="the GPU call that made the benchmark JSONs (e.g. the scripts/gpu_jobs.sh "
+                        "command), recorded with each source")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "profile_gpu.json")
     args = p.parse_args(argv)
     if args.traces is not None and not args.traces.is_dir():
@@ -143,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, FileNotFoundError, KeyError, json.JSONDecodeError) as e:
             raise SystemExit(f"{path}: {e}") from e
         rows += r
-        sources.append(src)
+        sources.append(src if args.call is None else {**src, "call": args.call})
     for r in rows:
         print(f"{r['what']} batch {r['batch']}: {r['kernels_per_call']:.0f} kernels and "
               f"{r['device_us_per_call']:.0f} us of device time a denoiser call, busy "

@@ -107,8 +107,10 @@ def test_profile_summary_finds_the_traces_and_divides_by_the_calls(tmp_path):
         "profiles": [{"what": "mpc", "batch": 1, "kernels": 8, "denoiser_calls": 4,
                       "trace": recorded}]}))  # fmt: skip
     out = tmp_path / "profile.json"
-    assert ps.main([str(bench), "--traces", str(tmp_path / "unpacked"), "--out", str(out)]) == 0
+    assert ps.main([str(bench), "--traces", str(tmp_path / "unpacked"), "--out", str(out),
+                    "--call", "bash scripts/gpu_jobs.sh $OUT 320 profile"]) == 0
     doc = json.loads(out.read_text())
+    assert doc["sources"][0]["call"] == "bash scripts/gpu_jobs.sh $OUT 320 profile"
     (row,) = doc["rows"]
     assert row["kernels_per_call"] == 2.0 and row["device_us_per_call"] == 4.0
     assert {k["kind"]: k["per_call"] for k in row["kinds"]} == {"reduce fusion": 1.0,
