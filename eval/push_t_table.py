@@ -345,9 +345,31 @@ def mcts_rows(name: str, records: list[dict], num_starts: int) -> list[dict]:
     return rows
 
 
-def markdown_table(rows: list[dict], num_starts: int) -> str:
+def longest_mcts_episode(timing: list[dict]) -> int | None:
+    """The most steps any MCTS episode of ``timing`` (the table's timing records) ran, or None
+    where no MCTS method has finished a slice."""
+    steps = [t["steps_max"] for t in timing
+             if t.get("method") in MCTS_METHODS and t.get("steps_max") is not None]  # fmt: skip
+    return max(steps, default=None)
+
+
+def short_bc_rows(timing: list[dict]) -> dict[str, int]:
+    """The BC methods of ``timing`` whose episodes are shorter than the longest MCTS episode
+    (the protocol runs them as long as it): method -> the steps they ran. A BC row goes stale
+    this way when MCTS slices added after it run longer episodes; ``--policy ... --merge``
+    runs it again at the new length."""
+    longest = longest_mcts_episode(timing)
+    if longest is None:
+        return {}
+    return {t["method"]: int(t["steps"]) for t in timing
+            if t.get("method") not in MCTS_METHODS and t.get("steps") is not None
+            and int(t["steps"]) < longest}  # fmt: skip
+
+
+def markdown_table(rows: list[dict], num_starts: int, timing: list[dict] | None = None) -> str:
     """The table as markdown (written next to the JSON): success per method and protocol, then
-    the published numbers, then the methods that do not have all ``num_starts`` starts yet."""
+    the published numbers, then the methods that do not have all ``num_starts`` starts yet and
+    the BC rows (from ``timing``) whose episodes are shorter than the longest MCTS episode."""
     if not rows:
         return "(no results)\n"
     lines = ro.summary_table(rows).splitlines()
@@ -360,6 +382,12 @@ def markdown_table(rows: list[dict], num_starts: int) -> str:
     if partial:
         lines += ["", "Not complete: " + "; ".join(f"{m}: {k} of {num_starts} starts"
                                                    for m, k in partial.items()) + "."]  # fmt: skip
+    short = short_bc_rows(timing or [])
+    if short:
+        longest = longest_mcts_episode(timing)
+        which = "; ".join(f"{m}: {k} steps" for m, k in short.items())
+        lines += ["", f"Shorter than the longest MCTS episode ({longest} steps), so to run again "
+                  f"with `--policy ... --merge`: {which}."]
     return "\n".join(lines) + "\n"
 
 
@@ -760,7 +788,7 @@ def main(argv: list[str] | None = None) -> int:
             extra["figures"] = sorted(set(old.get("figures", [])) | set(extra["figures"]))
         write_results(args.out, all_rows, extra=extra, echo=echo)
         with atomic_path(args.out.with_suffix(".md")) as tmp:
-            tmp.write_text(markdown_table(all_rows, len(starts)))
+            tmp.write_text(markdown_table(all_rows, len(starts), extra["timing"]))
         return all_rows
 
     try:
@@ -780,8 +808,7 @@ def main(argv: list[str] | None = None) -> int:
         # --out (a BC row added to a finished table runs as long as its MCTS rows did)
         kept = [t for t in (old or {}).get("timing", []) if t.get("method") in MCTS_METHODS
                 and t.get("method") not in args.methods]  # fmt: skip
-        longest = max((t["steps_max"] for t in timing + kept if t.get("steps_max") is not None),
-                      default=args.budgets.max_steps)  # fmt: skip
+        longest = longest_mcts_episode(timing + kept) or args.budgets.max_steps
         bc_steps = args.bc_steps or longest
         sims = SimState(qpos=jnp.asarray(starts.sim.qpos), qvel=jnp.asarray(starts.sim.qvel))
         for method, path in args.specs:

@@ -75,6 +75,25 @@ def test_markdown_table_has_every_row_the_published_numbers_and_flags_partial_me
     assert table.markdown_table([], n) == "(no results)\n"
 
 
+def test_bc_rows_shorter_than_the_longest_mcts_episode_are_flagged():
+    timing = [dict(method="mcts_geometric", steps_max=120),
+              dict(method="mcts_progress_turns", steps_max=None),  # no slice finished yet
+              dict(method="act", steps=144), dict(method="diffusion_policy", steps=120)]
+    assert table.longest_mcts_episode(timing) == 120
+    assert table.short_bc_rows(timing) == {}
+    timing.append(dict(method="mcts_progress", steps_max=150))  # a later slice ran longer
+    assert table.longest_mcts_episode(timing) == 150
+    assert table.short_bc_rows(timing) == {"act": 144, "diffusion_policy": 120}
+    assert table.longest_mcts_episode([dict(method="act", steps=144)]) is None
+    n = 5
+    rows = table.mcts_rows("mcts_progress", table.per_start_rows(
+        "mcts_progress", "closed_loop", _metrics(n, 1), _starts(n)), num_starts=n)
+    md = table.markdown_table(rows, n, timing).splitlines()
+    assert md[-1] == ("Shorter than the longest MCTS episode (150 steps), so to run again with "
+                      "`--policy ... --merge`: act: 144 steps; diffusion_policy: 120 steps.")
+    assert table.markdown_table(rows, n).splitlines()[-1].startswith("| ACT (published)")
+
+
 def _args(tmp_path, **kw):
     ckpt = tmp_path / "prior"
     ckpt.mkdir(exist_ok=True)
