@@ -13,7 +13,9 @@ r"""Adopt a result JSON that came back from the GPU machine into the repository.
   destination's ``figures/`` folder, and copies those figures there from ``--figures`` (the
   folder they came back in; every rewritten figure must be there, or nothing is written);
 - prefixes its provenance's ``command`` with ``--command``, the GPU call that ran it
-  (``"<call>, which ran: <command>"``), so the file says how to make it again;
+  (``"<call>, which ran: <command>"``), so the file says how to make it again; without
+  ``--command``, with the ``call`` its provenance recorded (``scripts/gpu_jobs.sh`` sets it,
+  :func:`wpjax.results.provenance`), and the call is then kept as it came back;
 - sets provenance notes given as ``--note KEY=TEXT`` (``status_note``, ``paths_note``), and
   keeps the notes of the file it replaces that neither the JSON nor ``--note`` sets (a GPU run
   writes no notes, so a ``paths_note`` written once stays);
@@ -112,6 +114,8 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
         md = md_src.read_text() if md_src.is_file() else None
     except (OSError, UnicodeDecodeError) as e:
         raise SystemExit(f"error: {md_src}: not a readable markdown file ({e})") from None
+    if command is None and isinstance(prov.get("call"), str):
+        command = prov["call"]
     if command and not prov["command"].startswith(command):
         prov["command"] = f"{command}, which ran: {prov['command']}"
     prov.update({k: v for k, v in kept_notes(dest).items() if k not in prov})
@@ -134,7 +138,8 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("src", type=Path, help="the JSON as it came back")
     p.add_argument("dest", type=Path, help="where the repository keeps it (eval/results/...)")
-    p.add_argument("--command", default=None, help="the GPU call that ran it")
+    p.add_argument("--command", default=None,
+                   help="the GPU call that ran it (default: the call its provenance recorded)")
     p.add_argument("--figures", type=Path, default=None,
                    help="the folder its figures came back in")
     p.add_argument("--note", action="append", default=[], metavar="KEY=TEXT",

@@ -17,6 +17,10 @@
 # must fit the device tool's 64 MiB: carry the MuJoCo pair slimmed by
 # `python scripts/slim_wheels.py .whl .whl_min` (11 MB instead of 33; WHEELS=.whl_min).
 # COMMIT=<sha> records that commit in the results' provenance when the checkout has no .git.
+# Every result written by a step also records this call (the settings below that are set, then
+# `bash scripts/gpu_jobs.sh $OUT BUDGET_S STEP...`, with this checkout's path written $PWD) as
+# its provenance's `call` (WPJAX_CALL; printed first), so a file that comes back, and every
+# entry merged into it on the machine, says which call made it.
 # RETURN_CACHE=1 also returns JAX's compilation cache (runs/jax_cache, every program compiled
 # on this machine: the table's slice program, ~80 s to compile) as OUT/jax_cache.tgz when it
 # is under 15 MiB; unpacked into runs/jax_cache here and carried (carry runs/jax_cache), a
@@ -167,6 +171,21 @@ case ${PROFILE_VARIANT:-} in
   *) echo "unknown PROFILE_VARIANT=$PROFILE_VARIANT (known: fastvar)"; exit 2 ;;
 esac
 T0=$(date +%s)
+# this call as the results' provenance records it (wpjax.results.provenance: `call`): the
+# settings of this header that are set, in this order, and the arguments
+call=() plain='^[A-Za-z0-9_./:=,+@%$-]*$'
+for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CACHE_DIR \
+         RETURN_CACHE RETURN_TRACES PROFILE_VARIANT REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
+         DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
+         DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS REPLANS \
+         TUNE_SEED TUNE_STARTS TUNE_BATCH XLA_FLAGS; do
+  [ -n "${!v:-}" ] || continue
+  q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
+  if [[ $q =~ $plain ]]; then call+=("$v=$q"); else call+=("$v=\"$q\""); fi
+done
+call+=(bash scripts/gpu_jobs.sh '$OUT' "$TOTAL" "$@")
+export WPJAX_CALL="${call[*]}"
+echo "call: $WPJAX_CALL"
 mkdir -p "$OUT"
 export MUJOCO_GL=${MUJOCO_GL:-disable} PYTHONUNBUFFERED=1
 # compiled programs kept for the next call on the same machine (the table's slice program

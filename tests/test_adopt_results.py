@@ -62,6 +62,22 @@ def test_adopt_moves_figures_and_names_the_gpu_call(tmp_path):
     assert later["paths_note"] == "copied from runs/table" and later["status_note"] == "slices 0-1"
 
 
+def test_without_command_the_recorded_call_names_it(tmp_path):
+    src, back, doc = returned(tmp_path)
+    call = "METHODS=mcts_a bash scripts/gpu_jobs.sh $OUT 585 table"
+    doc["provenance"]["call"] = call
+    src.write_text(json.dumps(doc))
+    dest = tmp_path / "eval" / "results" / "t.json"
+    adopt.adopt(src, dest, None, back, {}, tmp_path)
+    prov = json.loads(dest.read_text())["provenance"]
+    assert prov["command"] == f"{call}, which ran: {doc['provenance']['command']}"
+    assert prov["call"] == call
+    # --command, where given, still names it
+    adopt.adopt(src, dest, "bash scripts/gpu_jobs.sh $OUT 100 table", back, {}, tmp_path)
+    prov = json.loads(dest.read_text())["provenance"]
+    assert prov["command"].startswith("bash scripts/gpu_jobs.sh $OUT 100 table, which ran: ")
+
+
 def test_bad_input_is_refused_and_nothing_is_written(tmp_path, capsys):
     src, back, _ = returned(tmp_path)
     dest = tmp_path / "eval" / "results" / "t.json"

@@ -39,3 +39,34 @@ def test_a_mistyped_step_stops_the_call_before_it_starts(tmp_path):
     assert not out.exists()
     usage = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, cwd=ROOT)
     assert usage.returncode == 2 and "gpu_jobs.sh OUT BUDGET_S STEP" in usage.stdout
+
+
+def test_the_call_is_recorded_with_its_settings_and_without_machine_paths(tmp_path):
+    # run outside the checkout (nothing of the repository is touched); the call is printed
+    # before anything is installed or imported, whatever happens after
+    loop = re.search(r"^for v in (.*?); do$", SCRIPT.read_text(), re.M | re.S).group(1)
+    knobs = set(loop.replace("\\\n", " ").split())
+    # every setting the script reads from its environment is recorded
+    text = SCRIPT.read_text()
+    read = set(re.findall(r"\$\{([A-Z_][A-Z0-9_]*)", text)) - {"PYTHONPATH", "MUJOCO_GL"}
+    assert read <= knobs, read - knobs
+    assert {"COMMIT", "METHODS", "XLA_FLAGS", "DP_STEPS"} <= knobs
+    env = {k: v for k, v in os.environ.items() if k not in knobs}
+    env.update(METHODS="mcts_geometric mcts_progress", COMMIT="abc1234", DEMOS="100",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "runs" / "jc"))
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "10", "tablebc"],
+                       capture_output=True, text=True, cwd=tmp_path, env=env)  # fmt: skip
+    first = r.stdout.splitlines()[0]
+    assert first == ('call: COMMIT=abc1234 METHODS="mcts_geometric mcts_progress" '
+                     "JAX_COMPILATION_CACHE_DIR=$PWD/runs/jc DEMOS=100 "
+                     "bash scripts/gpu_jobs.sh $OUT 10 tablebc")
+    assert str(tmp_path) not in first
+
+
+def test_results_record_the_call_that_ran_them(monkeypatch):
+    from wpjax.results import provenance
+
+    monkeypatch.delenv("WPJAX_CALL", raising=False)
+    assert "call" not in provenance("python x.py")
+    monkeypatch.setenv("WPJAX_CALL", "bash scripts/gpu_jobs.sh $OUT 585 table")
+    assert provenance("python x.py")["call"] == "bash scripts/gpu_jobs.sh $OUT 585 table"

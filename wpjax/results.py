@@ -55,16 +55,24 @@ _COMMIT_AT_START: str | None = None
 
 def provenance(command: str | None = None) -> dict[str, str]:
     """Provenance of a result; the commit is the one checked out when this module was first
-    imported (the start of the run), not when the result is written."""
+    imported (the start of the run), not when the result is written.
+
+    ``WPJAX_CALL``, where set, is the outer command that ran this one, recorded as ``call``
+    (``scripts/gpu_jobs.sh`` sets it to its own call, so that results written on the GPU
+    machine, and the provenance entries merged into them there, say which call made them).
+    """
     import jax
 
-    return {
+    prov = {
         "command": command or " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
         "git_commit": _COMMIT_AT_START or git_commit(),
         "device": device_description(),
         "jax": jax.__version__,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
+    if os.environ.get("WPJAX_CALL"):
+        prov["call"] = os.environ["WPJAX_CALL"]
+    return prov
 
 
 def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
