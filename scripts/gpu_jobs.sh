@@ -34,7 +34,9 @@
 #                 default flags, with CUDA-graph command buffers extended to while loops
 #                 (cmdbuf_while) and switched off (cmdbuf_off), with 3 iterations (the
 #                 table's tracking), with one Euler step of the world model instead of 3
-#                 (euler1) and with a 2-step window (window2)
+#                 (euler1), with a 2-step window (window2), with one-pass group-norm
+#                 statistics (fastvar, --fast-variance) and with both of those cuts
+#                 (euler1_fastvar)
 #                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz: is the
 #                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
 #   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
@@ -362,12 +364,14 @@ for s in "$@"; do
     mpcsweep) cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE; mkdir -p runs/mpcsweep
               for v in "base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb" \
                        "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" \
-                       "window2:"; do
+                       "window2:" "fastvar:" "euler1_fastvar:"; do
                 name=${v%%:*} flags=${v#*:} extra=()
                 case $name in
                   iters3) extra=(--mpc-iterations 3) ;;
                   euler1) extra=(--wm-num-steps 1) ;;
                   window2) extra=(--mpc-window 2) ;;
+                  fastvar) extra=(--fast-variance) ;;
+                  euler1_fastvar) extra=(--wm-num-steps 1 --fast-variance) ;;
                 esac
                 # logs and results under runs/mpcsweep (OUT takes few files), one archive back
                 XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$flags" JAX_ENABLE_COMPILATION_CACHE=false \
