@@ -37,8 +37,13 @@
 #                 (euler1), with a 2-step window (window2), with one-pass group-norm
 #                 statistics (fastvar, --fast-variance) and with both of those cuts
 #                 (euler1_fastvar)
-#                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz: is the
+#                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz, with
+#                 eval/mpc_sweep_summary.py's bench_mpc_sweep.json of them all: is the
 #                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
+#                 Each variant is its own process (about 80 s on an H100: start-up and
+#                 compiles, the update's own 20 repeats are seconds), so all 8 need about
+#                 650 s, more than one call: MPC_VARIANTS="fastvar euler1_fastvar" runs
+#                 those only (a later call on the same machine adds to runs/mpcsweep)
 #   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
 #                 mpc --batch 1 --profile) and world-model rollouts at batch 16 and 1024 in
 #                 bf16 (eval/bench_world_model.py --what generate --profile), each profiled
@@ -172,12 +177,21 @@ case ${PROFILE_VARIANT:-} in
   ""|fastvar) ;;
   *) echo "unknown PROFILE_VARIANT=$PROFILE_VARIANT (known: fastvar)"; exit 2 ;;
 esac
+# the mpcsweep variants, name:XLA flags (the other flags each adds are in the step)
+cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
+mpc_sweep=("base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb"
+           "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" "window2:"
+           "fastvar:" "euler1_fastvar:")
+known=$(for v in "${mpc_sweep[@]}"; do printf '%s ' "${v%%:*}"; done)
+for m in ${MPC_VARIANTS:-}; do
+  [[ " $known" == *" $m "* ]] || { echo "unknown MPC_VARIANTS entry $m (known: ${known% })"; exit 2; }
+done
 T0=$(date +%s)
 # this call as the results' provenance records it (wpjax.results.provenance: `call`): the
 # settings of this header that are set, in this order, and the arguments
 call=() plain='^[A-Za-z0-9_./:=,+@%$-]*$'
 for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CACHE_DIR \
-         RETURN_CACHE RETURN_TRACES PROFILE_VARIANT REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
+         RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS REPLANS \
          TUNE_SEED TUNE_STARTS TUNE_BATCH XLA_FLAGS; do
@@ -361,11 +375,12 @@ for s in "$@"; do
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
-    mpcsweep) cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE; mkdir -p runs/mpcsweep
-              for v in "base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb" \
-                       "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" \
-                       "window2:" "fastvar:" "euler1_fastvar:"; do
+    mpcsweep) mkdir -p runs/mpcsweep
+              for v in "${mpc_sweep[@]}"; do
                 name=${v%%:*} flags=${v#*:} extra=()
+                # MPC_VARIANTS: only the variants it names (default: all, in this order)
+                [ -z "${MPC_VARIANTS:-}" ] || [[ " $MPC_VARIANTS " == *" $name "* ]] \
+                  || continue
                 case $name in
                   iters3) extra=(--mpc-iterations 3) ;;
                   euler1) extra=(--wm-num-steps 1) ;;
@@ -379,9 +394,9 @@ for s in "$@"; do
                     --only mpc --batch 1 --repeats 20 "${extra[@]}" \
                     --out "runs/mpcsweep/bench_mpc_$name.json"
               done
-              python3 -c "import glob, json
-for f in sorted(glob.glob('runs/mpcsweep/*.json')):
-    print(f, [round(r['ms_per_update'], 1) for r in json.load(open(f))['rows']], 'ms')"
+              # every variant this machine has run so far, side by side
+              python3 eval/mpc_sweep_summary.py runs/mpcsweep/bench_mpc_*.json \
+                --out runs/mpcsweep/bench_mpc_sweep.json
               tar czf "$OUT/mpcsweep.tgz" -C runs mpcsweep ;;
     profile) pv=${PROFILE_VARIANT:-}; pa=()
              [ "$pv" = fastvar ] && pa=(--fast-variance)

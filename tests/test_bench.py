@@ -137,3 +137,45 @@ def test_profile_summary_finds_the_traces_and_divides_by_the_calls(tmp_path):
     bench.write_text(json.dumps(other))
     assert ps.main([str(bench), "--out", str(out)]) == 0
     assert json.loads(out.read_text())["rows"][0]["kinds"] == row["kinds"]
+
+
+def test_mpc_sweep_summary_orders_the_variants_and_refuses_a_mixed_sweep(tmp_path):
+    from scripts import load_script
+
+    ms = load_script("mpc_sweep_summary", "eval/mpc_sweep_summary.py")
+
+    def bench(variant, ms_per_update, steps=3, device="gpu: H100 x1", out=None):
+        f = tmp_path / f"bench_mpc_{variant}.json"
+        cmd = f"python eval/bench_planning.py --only mpc --out {out or 'runs/mpcsweep/' + f.name}"
+        f.write_text(json.dumps({
+            "provenance": {"command": cmd, "git_commit": "abc", "device": device},
+            "rows": [{"what": "mpc", "batch": 1, "ms_per_update": ms_per_update,
+                      "compile_s": 9.0, "samples": 16, "iterations": 10, "window": 4,
+                      "target_ms": 50.0, "meets_target": ms_per_update <= 50,
+                      "wm_num_steps": steps, "fast_variance": False}],
+            "xla_flags": ""}))  # fmt: skip
+        return f
+
+    files = [bench("euler1", 80.0, steps=1), bench("base", 240.0),
+             bench("fastvar", 200.0, out="/root/out/bench_mpc_fastvar.json")]
+    out = tmp_path / "sweep.json"
+    assert ms.main([*map(str, files), "--out", str(out), "--note", "fastvar: by hand"]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["variant"] for r in doc["rows"]] == ["base", "euler1", "fastvar"]
+    base, euler1, _ = doc["rows"]
+    assert base["sequential_denoiser_calls"] == 120 and euler1["sequential_denoiser_calls"] == 40
+    assert euler1["vs_base"] == pytest.approx(1 / 3)
+    assert doc["measured_on"] == {"device": "gpu: H100 x1", "git_commit": "abc"}
+    assert doc["note"] == "fastvar: by hand"
+    cmds = {s["variant"]: s["command"] for s in doc["sources"]}
+    assert cmds["fastvar"].endswith("--out $OUT/bench_mpc_fastvar.json")  # no machine path
+    assert "/root" not in out.read_text()
+    # a variant from another machine kind is not one sweep: refused, nothing written
+    other = tmp_path / "b"
+    other.mkdir()
+    odd = bench("iters3", 70.0, device="gpu: H200 x1").rename(other / "bench_mpc_iters3.json")
+    with pytest.raises(SystemExit, match="bench_mpc_iters3.json: device 'gpu: H200 x1'"):
+        ms.main([str(files[1]), str(odd), "--out", str(tmp_path / "mixed.json")])
+    assert not (tmp_path / "mixed.json").exists()
+    with pytest.raises(SystemExit, match="expected bench_mpc_<variant>.json"):
+        ms.main([str(tmp_path / "sweep.json"), "--out", str(tmp_path / "x.json")])

@@ -37,6 +37,11 @@ def test_a_mistyped_step_stops_the_call_before_it_starts(tmp_path):
                        env={**os.environ, "PROFILE_VARIANT": "fastvariance"})  # fmt: skip
     assert r.returncode == 2 and "unknown PROFILE_VARIANT=fastvariance" in r.stdout
     assert not out.exists()
+    r = subprocess.run(["bash", str(SCRIPT), str(out), "10", "mpcsweep"], capture_output=True,
+                       text=True, cwd=ROOT,
+                       env={**os.environ, "MPC_VARIANTS": "fastvar euler1_fastvr"})  # fmt: skip
+    assert r.returncode == 2 and "unknown MPC_VARIANTS entry euler1_fastvr" in r.stdout
+    assert "known: base cmdbuf_while" in r.stdout and not out.exists()
     usage = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, cwd=ROOT)
     assert usage.returncode == 2 and "gpu_jobs.sh OUT BUDGET_S STEP" in usage.stdout
 
@@ -70,3 +75,12 @@ def test_results_record_the_call_that_ran_them(monkeypatch):
     assert "call" not in provenance("python x.py")
     monkeypatch.setenv("WPJAX_CALL", "bash scripts/gpu_jobs.sh $OUT 585 table")
     assert provenance("python x.py")["call"] == "bash scripts/gpu_jobs.sh $OUT 585 table"
+
+
+def test_the_mpc_sweep_variants_are_the_ones_its_summary_describes():
+    from scripts import load_script
+
+    ms = load_script("mpc_sweep_summary", "eval/mpc_sweep_summary.py")
+    block = re.search(r"^mpc_sweep=\((.*?)\)$", SCRIPT.read_text(), re.M | re.S).group(1)
+    names = [v.split(":")[0] for v in re.findall(r'"([a-z0-9_]+:[^"]*)"', block)]
+    assert names == list(ms.CHANGES)  # the same variants, in the same order
