@@ -42,6 +42,8 @@ CHANGES = {
     "window2": "2-step MPC window instead of 4",
     "fastvar": "one-pass group-norm statistics (DenoiserConfig.fast_variance), same parameters",
     "euler1_fastvar": "1 Euler step and one-pass group-norm statistics",
+    "euler1_window2": "1 Euler step and a 2-step window",
+    "euler1_window2_fastvar": "1 Euler step, a 2-step window and one-pass group-norm statistics",
 }
 NAME = re.compile(r"^bench_mpc_(.+)\.json$")
 # an absolute --out path of the machine (the device tool's output folder), written $OUT

@@ -24,6 +24,9 @@ of the play data, ``configs/encoder_push_t_turns_any.py``: pose supervision, as 
 :mod:`wpjax.baselines.rollout`). The MCTS methods run :func:`wpjax.agent.run_agent`: MCTS over
 prior chunks in the world model, CEM-MPC tracking in the world model, execution on the MJX
 scene, re-planning on drift (budgets: the flags, defaults :data:`wpjax.agent.tasks.AGENT_BUDGETS`).
+``--wm-num-steps N`` makes the world model sample with N Euler steps for search and MPC alike;
+``--mpc-wm-num-steps N`` only for the MPC (:attr:`wpjax.agent.Agent.tracking_model`), which
+makes each control update cheaper while the search keeps the checkpoint's sampler.
 
 Starts: ``--num-starts`` (100) states of held-out play episodes
 (:func:`wpjax.agent.tasks.held_out_starts`: the world model's episode split,
@@ -215,6 +218,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="the world model samples with N Euler steps instead of its "
                    "checkpoint's (3), for MCTS and MPC alike; part of the settings digest. "
                    "Write such runs to their own --out: the table's config records one value")
+    p.add_argument("--mpc-wm-num-steps", type=int, default=None, metavar="N",
+                   help="the MPC tracks in the world model sampling with N Euler steps, "
+                   "the search keeps its own (--wm-num-steps, else the checkpoint's): a "
+                   "faster control update for less fidelity over the MPC's window; part of "
+                   "the settings digest; write such runs to their own --out")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="do not start an MCTS slice that would end more than S seconds after "
                    "the script started (estimated from the method's slice and compile times "
@@ -233,7 +241,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.num_starts = 2 if args.tiny else 100
     if args.runs is None:
         args.runs = 2 if args.tiny else ro.NUM_RUNS
-    for name in ("num_starts", "runs", "batch", "bc_steps", "wm_num_steps"):
+    for name in ("num_starts", "runs", "batch", "bc_steps", "wm_num_steps", "mpc_wm_num_steps"):
         v = getattr(args, name)
         if v is not None and v < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
@@ -406,8 +414,9 @@ def settings_digest(name: str, args, n: int, batch: int) -> str:
                     start_seed=args.start_seed, held_out_fraction=args.held_out_fraction,
                     split_seed=args.split_seed, plan_seed=args.plan_seed,
                     budgets=dataclasses.asdict(args.budgets))  # fmt: skip
-    if getattr(args, "wm_num_steps", None) is not None:  # absent from the earlier digests
-        settings["wm_num_steps"] = args.wm_num_steps
+    for k in ("wm_num_steps", "mpc_wm_num_steps"):  # absent from the earlier digests
+        if getattr(args, k, None) is not None:
+            settings[k] = getattr(args, k)
     return fingerprint(settings)
 
 
@@ -481,8 +490,14 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     from wpjax.rewards import load_tracker
 
     method = reward_method(name, args, scene)
+    tracking = None
+    if getattr(args, "mpc_wm_num_steps", None) is not None:
+        from wpjax import world_model as wm_lib
+
+        tracking = wm_lib.with_sampler(wm, num_steps=args.mpc_wm_num_steps)
     agent = ag.Agent(wm, prior, method.value_fn,
-                     ag.AgentConfig(action_limit=float(scene.action_limit)))  # fmt: skip
+                     ag.AgentConfig(action_limit=float(scene.action_limit)),
+                     tracking_model=tracking)  # fmt: skip
     params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
     mcts, runner = planner_configs(args.budgets, float(scene.action_limit))
     tracker, t_params = load_tracker(args.tracker)
@@ -773,8 +788,9 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
-    if args.wm_num_steps is not None:
-        config["wm_num_steps"] = args.wm_num_steps
+    for k in ("wm_num_steps", "mpc_wm_num_steps"):
+        if getattr(args, k) is not None:
+            config[k] = getattr(args, k)
 
     def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
         """Everything so far (finished methods and the one in progress) to ``--out``."""

@@ -35,14 +35,15 @@
 #                 (cmdbuf_while) and switched off (cmdbuf_off), with 3 iterations (the
 #                 table's tracking), with one Euler step of the world model instead of 3
 #                 (euler1), with a 2-step window (window2), with one-pass group-norm
-#                 statistics (fastvar, --fast-variance) and with both of those cuts
-#                 (euler1_fastvar)
+#                 statistics (fastvar, --fast-variance), with both of those cuts
+#                 (euler1_fastvar), with one Euler step and a 2-step window (euler1_window2)
+#                 and with that and one-pass statistics (euler1_window2_fastvar)
 #                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz, with
 #                 eval/mpc_sweep_summary.py's bench_mpc_sweep.json of them all: is the
 #                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
 #                 Each variant is its own process (about 80 s on an H100: start-up and
-#                 compiles, the update's own 20 repeats are seconds), so all 8 need about
-#                 650 s, more than one call: MPC_VARIANTS="fastvar euler1_fastvar" runs
+#                 compiles, the update's own 20 repeats are seconds), so all 10 need about
+#                 820 s, more than one call: MPC_VARIANTS="fastvar euler1_fastvar" runs
 #                 those only (a later call on the same machine adds to runs/mpcsweep)
 #   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
 #                 mpc --batch 1 --profile) and world-model rollouts at batch 16 and 1024 in
@@ -86,7 +87,10 @@
 #                 OUT/tune_<method>_seed<seed>_r<replans>.json (resumable like table);
 #                 WM_NUM_STEPS=N: the world model samples with N Euler steps
 #                 (push_t_table.py --wm-num-steps; 1: a third of the denoiser calls), file
-#                 suffix _eN
+#                 suffix _eN; the MPC alone, for the 50 ms control update:
+#                 MPC_WM_NUM_STEPS=N (--mpc-wm-num-steps, the search keeps 3 steps; _mN),
+#                 MPC_ITERATIONS=N (--mpc-iterations, the table's 3; _iN), MPC_WINDOW=N
+#                 (--mpc-window, the table's 4; _wN)
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
@@ -181,7 +185,7 @@ esac
 cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
 mpc_sweep=("base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb"
            "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" "window2:"
-           "fastvar:" "euler1_fastvar:")
+           "fastvar:" "euler1_fastvar:" "euler1_window2:" "euler1_window2_fastvar:")
 known=$(for v in "${mpc_sweep[@]}"; do printf '%s ' "${v%%:*}"; done)
 for m in ${MPC_VARIANTS:-}; do
   [[ " $known" == *" $m "* ]] || { echo "unknown MPC_VARIANTS entry $m (known: ${known% })"; exit 2; }
@@ -193,7 +197,8 @@ call=() plain='^[A-Za-z0-9_./:=,+@%$-]*$'
 for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CACHE_DIR \
          RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
-         DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS REPLANS \
+         DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
+         MPC_ITERATIONS MPC_WINDOW REPLANS \
          TUNE_SEED TUNE_STARTS TUNE_BATCH XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
@@ -387,6 +392,8 @@ for s in "$@"; do
                   window2) extra=(--mpc-window 2) ;;
                   fastvar) extra=(--fast-variance) ;;
                   euler1_fastvar) extra=(--wm-num-steps 1 --fast-variance) ;;
+                  euler1_window2) extra=(--wm-num-steps 1 --mpc-window 2) ;;
+                  euler1_window2_fastvar) extra=(--wm-num-steps 1 --mpc-window 2 --fast-variance) ;;
                 esac
                 # logs and results under runs/mpcsweep (OUT takes few files), one archive back
                 XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$flags" JAX_ENABLE_COMPILATION_CACHE=false \
@@ -445,6 +452,13 @@ for s in "$@"; do
           # WM_NUM_STEPS=N: the world model samples with N Euler steps (its own file, _eN)
           e=(); [ -n "${WM_NUM_STEPS:-}" ] && { e=(--wm-num-steps "$WM_NUM_STEPS")
             name=${name}_e$WM_NUM_STEPS; }
+          # the MPC's own settings, each with its file suffix
+          [ -n "${MPC_WM_NUM_STEPS:-}" ] && { e+=(--mpc-wm-num-steps "$MPC_WM_NUM_STEPS")
+            name=${name}_m$MPC_WM_NUM_STEPS; }
+          [ -n "${MPC_ITERATIONS:-}" ] && { e+=(--mpc-iterations "$MPC_ITERATIONS")
+            name=${name}_i$MPC_ITERATIONS; }
+          [ -n "${MPC_WINDOW:-}" ] && { e+=(--mpc-window "$MPC_WINDOW")
+            name=${name}_w$MPC_WINDOW; }
           mkdir -p runs/tune
           # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz

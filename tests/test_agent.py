@@ -214,3 +214,31 @@ def test_external_environment_reproduces_the_sim_episode(setup):
     assert int(log.num_plans) == int(ep.log.num_plans[0])
     with pytest.raises(RuntimeError, match="call reset"):
         External(env).render(None)
+
+
+def test_the_mpc_can_track_in_a_cheaper_sampler_of_the_same_network(setup):
+    from wpjax.world_model import with_sampler
+
+    agent, params = setup["agent"], setup["params"]
+    wm = agent.world_model
+    one_step = with_sampler(wm, num_steps=1)
+    cheap = Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=one_step)
+    plain_1 = Agent(one_step, agent.prior, agent.value_fn, agent.config)
+    state = jax.tree.map(lambda x: x[0], setup["starts"].agent)
+    action, key = jnp.array([0.05, -0.03]), jax.random.PRNGKey(4)
+
+    def frame(step_fn):
+        return np.asarray(step_fn(params, state, action, key)[1].image)
+
+    tracked = frame(cheap.tracking_problem(params).step_fn)
+    np.testing.assert_array_equal(tracked, frame(plain_1.tracking_problem(params).step_fn))
+    # the search keeps the 3-step sampler; the two samplers give other frames
+    searched = frame(cheap.planning_problem(params, state).step_fn)
+    np.testing.assert_array_equal(searched, frame(agent.planning_problem(params, state).step_fn))
+    assert not np.array_equal(tracked, searched)
+    assert agent.fns["tracking_step_fn"] is agent.fns["step_fn"]  # no tracking model: the same
+    # another network cannot take the world model's parameters
+    other, _ = WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
+        history=H, levels=(8, 16), res_blocks=1, cond_dim=16)), jax.random.key(1))  # fmt: skip
+    with pytest.raises(ValueError, match="tracking_model must be world_model's network"):
+        Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=other)

@@ -119,6 +119,11 @@ def test_settings_digest_and_resumable(tmp_path):
     assert d == table.settings_digest("mcts_geometric", _args(tmp_path, wm_num_steps=None),
                                       100, 25)  # fmt: skip
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, wm_num_steps=1), 100, 25)
+    # and the MPC's own, likewise
+    assert d == table.settings_digest("mcts_geometric", _args(tmp_path, mpc_wm_num_steps=None),
+                                      100, 25)  # fmt: skip
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path, mpc_wm_num_steps=1),
+                                      100, 25)  # fmt: skip
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
     # a checkpoint added after the first runs is stamped only into its own method's digest
@@ -380,3 +385,33 @@ def test_wm_num_steps_reaches_the_planner_and_keeps_its_own_slices(tmp_path, mon
     assert "wm_num_steps" not in again["config"]
     (t2,) = again["timing"]
     assert t2["settings_digest"] != t["settings_digest"] and t2["complete"]
+
+
+@pytest.mark.slow
+def test_mpc_wm_num_steps_reaches_the_tracker_only(tmp_path, monkeypatch):
+    """``--mpc-wm-num-steps 1`` end to end (one start, tiny budgets, CPU ~4 min): the agent
+    searches with the shipped 3-step world model and tracks with its 1-step sampler, and the
+    table records the setting."""
+    import json
+
+    from wpjax.data.generate import generate_play
+
+    seen = []
+    real_agent = table.ag.Agent
+
+    def spy(wm, *a, **k):
+        tm = k.get("tracking_model")
+        seen.append((wm.config.edm.num_steps, None if tm is None else tm.config.edm.num_steps))
+        return real_agent(wm, *a, **k)
+
+    monkeypatch.setattr(table.ag, "Agent", spy)
+    data = generate_play("push_t", tmp_path / "play", hours=10 * 40 * 0.18 / 3600, seed=0,
+                         envs=10, progress=False)  # fmt: skip
+    out = tmp_path / "push_t_table.json"
+    assert table.main(["--tiny", "--data", str(data), "--methods", "mcts_geometric",
+                       "--num-starts", "1", "--batch", "1", "--figures", "0",
+                       "--no-step-progress", "--mpc-wm-num-steps", "1", "--out", str(out)]) == 0
+    assert seen and set(seen) == {(3, 1)}
+    doc = json.loads(out.read_text())
+    assert doc["config"]["mpc_wm_num_steps"] == 1 and "wm_num_steps" not in doc["config"]
+    assert all(r["complete"] and r["starts"] == 1 for r in doc["rows"])

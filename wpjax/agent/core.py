@@ -181,14 +181,29 @@ class Agent:
         prior: the play action prior (its chunks are the tree's edges).
         value_fn: ``φ`` (see :func:`state_value`).
         config: the shaped reward's settings.
+        tracking_model: the world model the MPC tracks in (:meth:`tracking_problem`), with
+            the parameters of ``world_model``: the same network, another sampler (e.g. one
+            Euler step, :func:`wpjax.world_model.with_sampler`) or group-norm statistics
+            (:func:`wpjax.world_model.with_fast_variance`), to trade the MPC's fidelity for
+            its latency while the search keeps its own. ``None``: ``world_model``.
     """
 
     world_model: WorldModel
     prior: ActionPrior
     value_fn: ValueFn
     config: AgentConfig = AgentConfig()
+    tracking_model: WorldModel | None = None
 
     def __post_init__(self) -> None:
+        if self.tracking_model is not None:
+            mine, theirs = self.world_model.config, self.tracking_model.config
+            same = dataclasses.replace(theirs.denoiser, fast_variance=mine.denoiser.fast_variance)
+            if same != mine.denoiser:
+                raise ValueError(
+                    "tracking_model must be world_model's network (it takes world_model's "
+                    f"parameters); only its sampler or group-norm statistics may differ: "
+                    f"{theirs.denoiser} against {mine.denoiser}"
+                )
         wm, pr = self.world_model.config.denoiser, self.prior.config.net
         if pr.context > wm.history:
             raise ValueError(
@@ -211,17 +226,27 @@ class Agent:
         """``T_chunk``, steps per prior chunk (one tree edge)."""
         return self.prior.chunk
 
-    @functools.cached_property
-    def fns(self) -> dict[str, Callable]:
-        """The agent's pure functions (built once)."""
-        wm, prior, value_fn = self.world_model, self.prior, self.value_fn
-        w_a, a_max = self.config.action_weight, self.config.action_limit
+    def _step_fn(self, wm: WorldModel) -> Callable:
+        """One agent step in world model ``wm``: the next frame and its value."""
+        value_fn = self.value_fn
 
         def step_fn(params: AgentParams, state: AgentState, action: Array, key: Array):
             model, image = wm.step(params.world_model, state.model, action, key)
             value = value_fn(params.reward, image[None], state.goal)[0]
             frame = AgentFrame(image=image, value=value, prev_value=state.value)
             return AgentState(model=model, value=value, goal=state.goal), frame
+
+        return step_fn
+
+    @functools.cached_property
+    def fns(self) -> dict[str, Callable]:
+        """The agent's pure functions (built once); ``tracking_step_fn`` is ``step_fn`` in
+        :attr:`tracking_model` (the same function without one)."""
+        prior = self.prior
+        w_a, a_max = self.config.action_weight, self.config.action_limit
+        step_fn = self._step_fn(self.world_model)
+        tracking_step_fn = (step_fn if self.tracking_model is None
+                            else self._step_fn(self.tracking_model))  # fmt: skip
 
         def prior_fn(params: PyTree, state: AgentState, key: Array, num: int) -> Array:
             return prior.sample(params, state.model, key, num)
@@ -231,7 +256,8 @@ class Agent:
             a = jnp.asarray(actions, jnp.float32) / a_max
             return frames.value - frames.prev_value - w_a * jnp.sum(a * a, axis=-1)
 
-        return dict(step_fn=step_fn, prior_fn=prior_fn, reward_fn=reward_fn)
+        return dict(step_fn=step_fn, prior_fn=prior_fn, reward_fn=reward_fn,
+                    tracking_step_fn=tracking_step_fn)
 
     def initial_state(
         self, params: AgentParams, frames: Array, actions: Array, goal: PyTree
@@ -261,10 +287,11 @@ class Agent:
         )
 
     def tracking_problem(self, params: AgentParams) -> TrackingProblem:
-        """The MPC's problem: world-model steps, :func:`image_distance`, the shaped reward."""
+        """The MPC's problem: steps in :attr:`tracking_model` (or the world model),
+        :func:`image_distance`, the shaped reward."""
         f = self.fns
         return TrackingProblem(
-            step_fn=f["step_fn"],
+            step_fn=f["tracking_step_fn"],
             distance_fn=image_distance,
             reward_fn=f["reward_fn"],
             model_params=params,
