@@ -35,7 +35,9 @@ rest is the device waiting), and the kernels that took the most time
 (:func:`wpjax.bench.kernel_summary`). A CPU run records no device events.
 
 Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
-ahead-of-time compiled computation; the compile is timed apart (``compile_s``).
+ahead-of-time compiled computation; the compile is timed apart (``compile_s``), and so is
+what comes before the rows (``setup_s``: loading the models, simulating the starts and
+compiling that), which dominates a one-row run such as ``--only mpc --batch 1``.
 Output: ``eval/results/bench_planning.json`` (DESIGN §5 shape) and a markdown table.
 """
 
@@ -151,6 +153,7 @@ def stand_in(agent: ag.Agent) -> ag.Agent:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    t_start = time.perf_counter()
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
     from wpjax.rewards import GeometricRewardConfig, load_tracker
@@ -176,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     warm = jax.jit(jax.vmap(lambda k: warm_start(scene, scene.reset(k), 8, k, wm.history)))
     sims, frames, actions = warm(keys)
     roots = jax.vmap(lambda f, a: agent.initial_state(params, f, a, scene.goal))(frames, actions)
+    setup_s = time.perf_counter() - t_start  # models loaded, starts simulated (compiles too)
+    print(f"  set up in {setup_s:.1f} s (models, {b} simulated starts)", flush=True)
 
     def search_fn(a: ag.Agent, mesh=None):
         def one(root, key):
@@ -194,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     profiles = [dict(what=r["what"], batch=r["batch"], **r.pop("profile"))
                 for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=dict(
-        budgets=dataclasses.asdict(args.budgets), only=args.only,
+        budgets=dataclasses.asdict(args.budgets), only=args.only, setup_s=setup_s,
         xla_flags=os.environ.get("XLA_FLAGS", ""),
         **({"profiles": profiles} if profiles else {})))  # fmt: skip
     return 0
