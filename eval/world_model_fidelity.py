@@ -32,7 +32,8 @@ data, split 0.1 / seed 0).
 Each window starts the model from its first ``h`` ground-truth frames (and the actions that led
 to them), then ``jit(vmap(WorldModel.rollout))`` generates ``--steps`` frames with the recorded
 actions (with the checkpoint's sampler, or the one ``--sampler`` and ``--num-steps`` name; the
-JSON's ``sampler`` records which). Step ``k`` (1-based) is the ``k``-th generated frame,
+JSON's ``sampler`` records which; ``--fast-variance`` gives its group norms one-pass
+statistics, recorded as ``fast_variance``). Step ``k`` (1-based) is the ``k``-th generated frame,
 compared with the true frame at the same time. Per step: PSNR (dB, 8-bit frames, capped at 100
 dB) and the T's position (cm) and wrap-aware yaw (rad) errors between
 :func:`wpjax.segment.t_pose_from_frame` of the generated and of the true frame (first view);
@@ -80,7 +81,7 @@ from wpjax.runs import read_split
 from wpjax.segment import pose_errors, t_pose_from_frame
 from wpjax.sim import make_scene
 from wpjax.world_model import load as load_world_model
-from wpjax.world_model import recorded_rollout, with_sampler
+from wpjax.world_model import recorded_rollout, with_fast_variance, with_sampler
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "world_model_fidelity.json"
 # step -> {statistic: maximum}: the targets.
@@ -335,6 +336,9 @@ def parse_args(argv):
                    "'sigma_max' σ_max·N(0, I) (EDM; default: the checkpoint's own)")
     p.add_argument("--sigma-min", type=float, default=None,
                    help="override the schedule's smallest non-zero σ (default: the checkpoint's)")
+    p.add_argument("--fast-variance", action="store_true",
+                   help="the group norms take one-pass statistics (DenoiserConfig."
+                   "fast_variance; the same parameters, fewer reduction kernels on a GPU)")
     p.add_argument("--min-coverage", type=float, default=0.0,
                    help="leave pixels covered by the T's colour no more than this out of the "
                    "pose measurement (0: weigh every pixel by its coverage; 0.2 ignores a "
@@ -386,6 +390,7 @@ def main(argv=None) -> int:
         wm = with_sampler(wm, args.sampler, args.num_steps, args.init_noise, args.sigma_min)
     except ValueError as e:
         raise SystemExit(f"--sampler/--num-steps/--init-noise/--sigma-min: {e}") from e
+    wm = with_fast_variance(wm, args.fast_variance)
     h, steps = wm.history, args.steps
     if args.windows is not None:
         w, wmeta = load_windows(args.windows, h, steps, args.episodes)
@@ -522,6 +527,7 @@ def main(argv=None) -> int:
         "sampler": {"sampler": wm.config.edm.sampler, "num_steps": wm.config.edm.num_steps,
                     "init_noise": wm.config.edm.init_noise,
                     "sigma_min": wm.config.edm.sigma_min},
+        "fast_variance": bool(wm.config.denoiser.fast_variance),
         "min_coverage": args.min_coverage,
         "rollout_s": rollout_s,
         "figures": [str(fig_dir / f"{stem}_error.png")]

@@ -99,6 +99,15 @@ def test_fixed_windows_file_gives_the_same_result_as_the_data(play64, tmp_path, 
                           "--min-coverage", "0.2", "--out", str(cut)]) == 0  # fmt: skip
     c = json.loads(cut.read_text())
     assert b["min_coverage"] == 0.0 and c["min_coverage"] == 0.2
+    fv = tmp_path / "fv.json"  # one-pass group-norm statistics: the same network, recorded
+    assert fidelity.main(["--params", "checkpoints/world_model_push_t", "--windows", str(f),
+                          "--episodes", "2", "--steps", "2", "--gif-episodes", "0",
+                          "--fast-variance", "--out", str(fv)]) == 0  # fmt: skip
+    v = json.loads(fv.read_text())
+    assert b["fast_variance"] is False and v["fast_variance"] is True
+    first = [next(r for r in d["rows"] if r["what"] == "step" and r["step"] == 1)
+             for d in (b, v)]  # fmt: skip
+    assert abs(first[0]["psnr_db_median"] - first[1]["psnr_db_median"]) < 3.0
     steps = [[r["psnr_db_median"] for r in d["rows"] if r["what"] == "step"] for d in (b, c)]
     assert steps[0] == steps[1]
     from wpjax.data import load_dataset, train_test_split_episodes
