@@ -144,3 +144,51 @@ def test_the_progress_fine_tune_config_is_the_shipped_checkpoints_recipe():
     made = apply_overrides(load_config(pp.ROOT / argv[i + 1]),
                            [a for a in argv if "=" in a and not a.startswith("-")])
     assert diff(made, load_config(pp.ROOT / "configs/progress_push_t_turns_any.py")) == []
+
+
+def _fake_stages(root, commands):
+    return [pp.Stage(name, ["-c", code], root / f"{name}.done") for name, code in commands]
+
+
+def test_every_stage_run_is_timed_in_a_file(tmp_path, monkeypatch):
+    """Each stage run lands in ``pipeline_timing.json``: done and failed ones with their exit
+    status, and the sums by stage over runs (a stage resumed over several calls)."""
+    import json
+
+    ok = f"open({str(tmp_path / 'a.done')!r}, 'w').write('x')"
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: _fake_stages(
+        root, [("a", ok), ("b", "raise SystemExit(3)")]))  # fmt: skip
+    assert pp.main(["--root", str(tmp_path)]) == 3
+    doc = json.loads((tmp_path / "pipeline_timing.json").read_text())
+    assert [(r["stage"], r["status"], r["exit"]) for r in doc["runs"]] == [("a", "done", 0),
+                                                                           ("b", "failed", 3)]
+    assert all(r["minutes"] >= 0 and r["started"] <= r["ended"] for r in doc["runs"])
+    assert pp.main(["--root", str(tmp_path)]) == 3  # a is complete and skipped: b again
+    doc = json.loads((tmp_path / "pipeline_timing.json").read_text())
+    assert [r["stage"] for r in doc["runs"]] == ["a", "b", "b"]
+    runs_b = [r["minutes"] for r in doc["runs"] if r["stage"] == "b"]
+    assert doc["minutes_by_stage"]["b"] == pytest.approx(sum(runs_b))
+    assert doc["minutes_total"] == pytest.approx(sum(doc["minutes_by_stage"].values()))
+
+
+def test_a_terminated_pipeline_records_the_stage_it_stopped(tmp_path, monkeypatch):
+    """SIGTERM (what ``timeout`` sends) during a stage kills the stage, records it as
+    interrupted with the minutes it ran, and exits 143, so the next run resumes it."""
+    import json
+    import os
+    import signal
+    import threading
+
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: _fake_stages(
+        root, [("slow", "import time; time.sleep(60)")]))  # fmt: skip
+    before = signal.getsignal(signal.SIGTERM)
+    timer = threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        assert pp.main(["--root", str(tmp_path)]) == 143
+    finally:
+        timer.cancel()
+    (run,) = json.loads((tmp_path / "pipeline_timing.json").read_text())["runs"]
+    assert run["stage"] == "slow" and run["status"] == "interrupted"
+    assert 0 < run["minutes"] < 0.5
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler is restored

@@ -39,16 +39,27 @@ checkpoint stand in.
 Budgets (``train.max_minutes`` of each trainer, ``--minutes stage=M`` overrides), sized for one
 H100: play data ~1, world model 15, prior 4, tracker 4, encoder 5 and its fine-tune 3, 100
 demonstrations ~14 (two rounds of 64 starts), progress 2 and its fine-tune 2, Diffusion Policy
-4, ACT 4, the table ~10: about an hour in all, most of it the world model and the
-demonstrations. Not measured as a whole
-yet; each stage's own docstring gives its measured or estimated cost.
+4, ACT 4: 58 minutes of training budgets, plus each stage's start-up, compiles and export
+(estimated at about a minute a stage), most of it the world model and the demonstrations.
+The table comes on top and is the longest stage: each of its five MCTS methods takes about
+19 minutes on 100 starts on an H100 (5 slices of 20 starts at 213-220 s, plus an 80-s compile;
+measured for ``mcts_progress_turns`` in ``eval/results/push_t_table.json``) and the two BC
+policies about 3, so about 100 minutes. The pipeline has not been run as a whole on a GPU:
+one lent device session (30 minutes, 10 a call, the machine and its files gone afterwards)
+cannot hold it. Each stage's own docstring gives its measured or estimated cost, and every
+stage run is timed in ``--root``/``pipeline_timing.json`` (stage, status ``done``,
+``failed`` or ``interrupted`` by SIGTERM, minutes, command, commit, start and end), with the
+minutes summed by stage over the runs of a pipeline resumed across calls.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import json
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -85,8 +96,6 @@ class Stage:
             return False
         if self.name != "table":
             return True
-        import json
-
         try:
             doc = json.loads(self.done.read_text())
         except (OSError, ValueError):
@@ -208,11 +217,64 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def now() -> str:
+    """The time in UTC, ISO 8601 to the second."""
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+class Interrupted(Exception):
+    """The pipeline was sent SIGTERM (e.g. by ``timeout``) while a stage ran."""
+
+
+def record_stage(root: Path, entry: dict) -> Path:
+    """Append ``entry`` (a stage run: name, status, minutes, command, dates) to
+    ``root/pipeline_timing.json``, rewritten atomically; a missing or unreadable file starts
+    a new one. Every run of a stage is kept, so the time of a stage run over several calls
+    (interrupted, then resumed) is the sum of its entries."""
+    from wpjax.fileio import atomic_path
+    from wpjax.results import git_commit
+
+    path = root / "pipeline_timing.json"
+    try:
+        doc = json.loads(path.read_text())
+        runs = list(doc["runs"])
+    except (OSError, ValueError, KeyError, TypeError):
+        runs = []
+    entry = dict(entry, git_commit=git_commit(),
+                 ended=now())
+    runs.append(entry)
+    total: dict[str, float] = {}
+    for r in runs:
+        total[r["stage"]] = total.get(r["stage"], 0.0) + float(r["minutes"])
+    root.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump({"note": "one entry per stage run of train/push_t_pipeline.py (status done, "
+                           "failed or interrupted); minutes_by_stage sums a stage's runs",
+                   "minutes_by_stage": total, "minutes_total": sum(total.values()),
+                   "runs": runs}, f, indent=2)  # fmt: skip
+        f.write("\n")
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     chosen = set(args.stages) if args.stages is not None else {s.name for s in args.all}
     by_name = {s.name: s for s in args.all}
     t_start = time.monotonic()
+
+    def on_term(signum, frame):
+        raise Interrupted()
+
+    old_handler = signal.signal(signal.SIGTERM, on_term)
+    try:
+        return run_stages(args, chosen, by_name, t_start)
+    finally:
+        signal.signal(signal.SIGTERM, old_handler)
+
+
+def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float) -> int:
+    """The chosen stages in order (see :func:`main`); each run is recorded in
+    ``pipeline_timing.json`` under ``--root``."""
     for stage in args.all:
         if stage.name not in chosen:
             continue
@@ -233,8 +295,18 @@ def main(argv: list[str] | None = None) -> int:
         if stage.name == "table" and stage.name in args.redo:
             cmd.remove("--resume")  # every slice again
         t0 = time.monotonic()
-        rc = subprocess.run(cmd, cwd=ROOT).returncode
+        entry = dict(stage=stage.name, command=shlex.join(cmd[1:]), started=now())
+        try:
+            rc = subprocess.run(cmd, cwd=ROOT).returncode  # the stage is killed on SIGTERM
+        except (Interrupted, KeyboardInterrupt):
+            took = (time.monotonic() - t0) / 60
+            record_stage(args.root, dict(entry, status="interrupted", minutes=took))
+            print(f"[pipeline] {stage.name}: interrupted after {took:.1f} min; run the "
+                  f"pipeline again to resume", file=sys.stderr, flush=True)  # fmt: skip
+            return 143
         took = (time.monotonic() - t0) / 60
+        record_stage(args.root, dict(entry, status="done" if rc == 0 else "failed",
+                                     minutes=took, exit=rc))  # fmt: skip
         if rc != 0:
             print(f"[pipeline] {stage.name}: failed (exit {rc}) after {took:.1f} min; fix it and "
                   f"run the pipeline again: finished stages are skipped", file=sys.stderr)
