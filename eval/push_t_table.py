@@ -26,7 +26,8 @@ prior chunks in the world model, CEM-MPC tracking in the world model, execution 
 scene, re-planning on drift (budgets: the flags, defaults :data:`wpjax.agent.tasks.AGENT_BUDGETS`).
 ``--wm-num-steps N`` makes the world model sample with N Euler steps for search and MPC alike;
 ``--mpc-wm-num-steps N`` only for the MPC (:attr:`wpjax.agent.Agent.tracking_model`), which
-makes each control update cheaper while the search keeps the checkpoint's sampler.
+makes each control update cheaper while the search keeps the checkpoint's sampler, and
+``--mpc-fast-variance`` gives the MPC's model one-pass group-norm statistics.
 
 Starts: ``--num-starts`` (100) states of held-out play episodes
 (:func:`wpjax.agent.tasks.held_out_starts`: the world model's episode split,
@@ -223,6 +224,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "the search keeps its own (--wm-num-steps, else the checkpoint's): a "
                    "faster control update for less fidelity over the MPC's window; part of "
                    "the settings digest; write such runs to their own --out")
+    p.add_argument("--mpc-fast-variance", action="store_true",
+                   help="the MPC's world model takes one-pass group-norm statistics "
+                   "(DenoiserConfig.fast_variance: the same parameters, fewer kernels a "
+                   "call); part of the settings digest when set")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="do not start an MCTS slice that would end more than S seconds after "
                    "the script started (estimated from the method's slice and compile times "
@@ -417,6 +422,8 @@ def settings_digest(name: str, args, n: int, batch: int) -> str:
     for k in ("wm_num_steps", "mpc_wm_num_steps"):  # absent from the earlier digests
         if getattr(args, k, None) is not None:
             settings[k] = getattr(args, k)
+    if getattr(args, "mpc_fast_variance", False):
+        settings["mpc_fast_variance"] = True
     return fingerprint(settings)
 
 
@@ -491,10 +498,11 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
 
     method = reward_method(name, args, scene)
     tracking = None
-    if getattr(args, "mpc_wm_num_steps", None) is not None:
+    steps, fast = getattr(args, "mpc_wm_num_steps", None), getattr(args, "mpc_fast_variance", False)
+    if steps is not None or fast:
         from wpjax import world_model as wm_lib
 
-        tracking = wm_lib.with_sampler(wm, num_steps=args.mpc_wm_num_steps)
+        tracking = wm_lib.with_fast_variance(wm_lib.with_sampler(wm, num_steps=steps), fast)
     agent = ag.Agent(wm, prior, method.value_fn,
                      ag.AgentConfig(action_limit=float(scene.action_limit)),
                      tracking_model=tracking)  # fmt: skip
@@ -791,6 +799,8 @@ def main(argv: list[str] | None = None) -> int:
     for k in ("wm_num_steps", "mpc_wm_num_steps"):
         if getattr(args, k) is not None:
             config[k] = getattr(args, k)
+    if args.mpc_fast_variance:
+        config["mpc_fast_variance"] = True
 
     def write(new_rows, new_per_start, new_timing, new_figures, echo=True):
         """Everything so far (finished methods and the one in progress) to ``--out``."""

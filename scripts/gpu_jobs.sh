@@ -90,7 +90,8 @@
 #                 suffix _eN; the MPC alone, for the 50 ms control update:
 #                 MPC_WM_NUM_STEPS=N (--mpc-wm-num-steps, the search keeps 3 steps; _mN),
 #                 MPC_ITERATIONS=N (--mpc-iterations, the table's 3; _iN), MPC_WINDOW=N
-#                 (--mpc-window, the table's 4; _wN)
+#                 (--mpc-window, the table's 4; _wN), MPC_FAST_VARIANCE=1 (--mpc-fast-variance,
+#                 one-pass group-norm statistics in the MPC's model; _fv)
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
@@ -198,7 +199,7 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
-         MPC_ITERATIONS MPC_WINDOW REPLANS \
+         MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
          TUNE_SEED TUNE_STARTS TUNE_BATCH XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
@@ -459,6 +460,7 @@ for s in "$@"; do
             name=${name}_i$MPC_ITERATIONS; }
           [ -n "${MPC_WINDOW:-}" ] && { e+=(--mpc-window "$MPC_WINDOW")
             name=${name}_w$MPC_WINDOW; }
+          [ -n "${MPC_FAST_VARIANCE:-}" ] && { e+=(--mpc-fast-variance); name=${name}_fv; }
           mkdir -p runs/tune
           # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz

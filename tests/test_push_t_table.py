@@ -124,6 +124,10 @@ def test_settings_digest_and_resumable(tmp_path):
                                       100, 25)  # fmt: skip
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, mpc_wm_num_steps=1),
                                       100, 25)  # fmt: skip
+    assert d == table.settings_digest("mcts_geometric", _args(tmp_path, mpc_fast_variance=False),
+                                      100, 25)  # fmt: skip
+    assert d != table.settings_digest("mcts_geometric", _args(tmp_path, mpc_fast_variance=True),
+                                      100, 25)  # fmt: skip
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
     # a checkpoint added after the first runs is stamped only into its own method's digest
@@ -389,9 +393,9 @@ def test_wm_num_steps_reaches_the_planner_and_keeps_its_own_slices(tmp_path, mon
 
 @pytest.mark.slow
 def test_mpc_wm_num_steps_reaches_the_tracker_only(tmp_path, monkeypatch):
-    """``--mpc-wm-num-steps 1`` end to end (one start, tiny budgets, CPU ~4 min): the agent
-    searches with the shipped 3-step world model and tracks with its 1-step sampler, and the
-    table records the setting."""
+    """``--mpc-wm-num-steps 1 --mpc-fast-variance`` end to end (one start, tiny budgets, CPU
+    ~4 min): the agent searches with the shipped 3-step world model and tracks with its 1-step
+    sampler and one-pass statistics, and the table records the settings."""
     import json
 
     from wpjax.data.generate import generate_play
@@ -401,7 +405,8 @@ def test_mpc_wm_num_steps_reaches_the_tracker_only(tmp_path, monkeypatch):
 
     def spy(wm, *a, **k):
         tm = k.get("tracking_model")
-        seen.append((wm.config.edm.num_steps, None if tm is None else tm.config.edm.num_steps))
+        seen.append((wm.config.edm.num_steps, wm.config.denoiser.fast_variance,
+                     tm.config.edm.num_steps, tm.config.denoiser.fast_variance))
         return real_agent(wm, *a, **k)
 
     monkeypatch.setattr(table.ag, "Agent", spy)
@@ -410,8 +415,10 @@ def test_mpc_wm_num_steps_reaches_the_tracker_only(tmp_path, monkeypatch):
     out = tmp_path / "push_t_table.json"
     assert table.main(["--tiny", "--data", str(data), "--methods", "mcts_geometric",
                        "--num-starts", "1", "--batch", "1", "--figures", "0",
-                       "--no-step-progress", "--mpc-wm-num-steps", "1", "--out", str(out)]) == 0
-    assert seen and set(seen) == {(3, 1)}
+                       "--no-step-progress", "--mpc-wm-num-steps", "1", "--mpc-fast-variance",
+                       "--out", str(out)]) == 0  # fmt: skip
+    assert seen and set(seen) == {(3, False, 1, True)}
     doc = json.loads(out.read_text())
     assert doc["config"]["mpc_wm_num_steps"] == 1 and "wm_num_steps" not in doc["config"]
+    assert doc["config"]["mpc_fast_variance"] is True
     assert all(r["complete"] and r["starts"] == 1 for r in doc["rows"])
