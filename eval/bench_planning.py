@@ -34,6 +34,10 @@ and per sequential denoiser call, their summed and busy time against the update'
 rest is the device waiting), and the kernels that took the most time
 (:func:`wpjax.bench.kernel_summary`). A CPU run records no device events.
 
+``--mpc-variants V ...`` (with ``--only mpc``) times the MPC rows once per variant of
+:data:`MPC_VARIANTS` in one process, which sets up once for all of them (each row names its
+``variant``; the search's model and the flags' settings are the base each changes).
+
 Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
 ahead-of-time compiled computation; the compile is timed apart (``compile_s``), and so is
 what comes before the rows (``setup_s``: loading the models, simulating the starts and
@@ -75,6 +79,19 @@ from wpjax.world_model import WorldModelState  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_BUDGETS = dataclasses.replace(AGENT_BUDGETS, mpc_samples=16, mpc_zero_mean=0,
                                     mpc_iterations=10)  # the issue's MPC update: 16 × 10
+# --mpc-variants: what each changes from the flags' settings, in the MPC's world model
+# (wm_num_steps, fast_variance) or its budgets (mpc_*); the mpcsweep variants of
+# scripts/gpu_jobs.sh that need no XLA flags of their own (eval/mpc_sweep_summary.py CHANGES)
+MPC_VARIANTS = {
+    "base": {},
+    "iters3": dict(mpc_iterations=3),
+    "euler1": dict(wm_num_steps=1),
+    "window2": dict(mpc_window=2),
+    "fastvar": dict(fast_variance=True),
+    "euler1_fastvar": dict(wm_num_steps=1, fast_variance=True),
+    "euler1_window2": dict(wm_num_steps=1, mpc_window=2),
+    "euler1_window2_fastvar": dict(wm_num_steps=1, mpc_window=2, fast_variance=True),
+}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -100,9 +117,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also profile one update of the one-problem MPC row into this folder "
                         "(jax.profiler, Perfetto trace) and add where its device time went to "
                         "the JSON (profiles)")
+    p.add_argument("--mpc-variants", nargs="+", default=None, choices=list(MPC_VARIANTS),
+                   metavar="VARIANT",
+                   help="with --only mpc: the MPC rows once per variant, in one process "
+                        "(one set-up for all; each row names its variant): "
+                        + ", ".join(MPC_VARIANTS))
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "bench_planning.json")
     add_budget_flags(p, BENCH_BUDGETS, TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
+    if args.mpc_variants is not None:
+        if args.only != "mpc":
+            p.error("--mpc-variants needs --only mpc")
+        if args.profile is not None:
+            p.error("--mpc-variants: profile one variant at a time (without --mpc-variants)")
+        if len(set(args.mpc_variants)) != len(args.mpc_variants):
+            p.error(f"--mpc-variants: a variant is named twice in {args.mpc_variants}")
     args.batch = args.batch or (2 if args.tiny else 100)
     args.repeats = args.repeats or (1 if args.tiny else 3)
     if min(args.batch, args.repeats) < 1:
@@ -191,11 +220,22 @@ def main(argv: list[str] | None = None) -> int:
     pkeys = jax.random.split(jax.random.PRNGKey(1), b)
     if args.only != "mpc":
         rows += mcts_rows(args, agent, search_fn, roots, pkeys, mcts)
-    if args.only != "mcts":
-        rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
     for r in rows:
         r["wm_num_steps"] = int(wm.config.edm.num_steps)
         r["fast_variance"] = bool(wm.config.denoiser.fast_variance)
+    if args.only != "mcts" and args.mpc_variants is None:
+        rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
+    for v in args.mpc_variants or []:
+        spec = MPC_VARIANTS[v]
+        tm = wm_lib.with_sampler(wm, num_steps=spec.get("wm_num_steps"))
+        fast = spec.get("fast_variance", tm.config.denoiser.fast_variance)
+        tm = wm_lib.with_fast_variance(tm, fast)
+        a_v = ag.Agent(wm, prior, method.value_fn, agent.config, tracking_model=tm)
+        bu = dataclasses.replace(args.budgets, **{k: x for k, x in spec.items()
+                                                  if k.startswith("mpc_")})  # fmt: skip
+        print(f"  variant {v}", flush=True)
+        rows += [dict(variant=v, **r)
+                 for r in mpc_rows(args, a_v, params, roots, frames, pkeys, limit, bu)]
     profiles = [dict(what=r["what"], batch=r["batch"], **r.pop("profile"))
                 for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=dict(
@@ -231,9 +271,11 @@ def mcts_rows(args, agent, search_fn, roots, pkeys, mcts) -> list[dict]:
     return rows
 
 
-def mpc_rows(args, agent, params, roots, frames, pkeys, limit) -> list[dict]:
-    """One ``mpc`` row for one problem and, with ``--batch`` > 1, one for the batch."""
-    b, bu, rows = args.batch, args.budgets, []
+def mpc_rows(args, agent, params, roots, frames, pkeys, limit, budgets=None) -> list[dict]:
+    """One ``mpc`` row for one problem and, with ``--batch`` > 1, one for the batch, in the
+    agent's tracking model, at ``budgets`` (default: the flags')."""
+    b, bu, rows = args.batch, budgets or args.budgets, []
+    tm = agent.tracking_model or agent.world_model
     cem = CEMConfig(window=bu.mpc_window, num_knots=bu.mpc_knots, num_samples=bu.mpc_samples,
                     num_zero_mean=bu.mpc_zero_mean, num_elites=bu.mpc_elites,
                     num_iterations=bu.mpc_iterations, sigma_init=bu.mpc_sigma,
@@ -254,7 +296,9 @@ def mpc_rows(args, agent, params, roots, frames, pkeys, limit) -> list[dict]:
         rows.append(dict(what="mpc", batch=n, wall_s=t, ms_per_update=1000 * t,
                          compile_s=c, samples=cem.num_samples + cem.num_zero_mean,
                          iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
-                         meets_target=bool(1000 * t <= 50.0) if n == 1 else None))  # fmt: skip
+                         meets_target=bool(1000 * t <= 50.0) if n == 1 else None,
+                         wm_num_steps=int(tm.config.edm.num_steps),
+                         fast_variance=bool(tm.config.denoiser.fast_variance)))  # fmt: skip
         print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)
         if n == 1 and args.profile is not None:
             rows[-1]["profile"] = mpc_profile(fn, sub, args.profile, cem, agent)
@@ -266,7 +310,8 @@ def mpc_profile(fn, args, trace_dir: Path, cem: CEMConfig, agent: ag.Agent) -> d
     device events per sequential denoiser call (iterations × window × sampler steps)."""
     jax.block_until_ready(fn(*args))
     prof = profile_run(lambda: fn(*args), str(trace_dir))
-    calls = cem.num_iterations * cem.window * int(agent.world_model.config.edm.num_steps)
+    tm = agent.tracking_model or agent.world_model
+    calls = cem.num_iterations * cem.window * int(tm.config.edm.num_steps)
     prof.update(denoiser_calls=calls, kernels_per_call=prof["kernels"] / calls,
                 trace=portable_path(prof["trace"]))  # fmt: skip
     print(f"  mpc profile: {prof['kernels']} device events ({prof['kernels_per_call']:.0f} a "

@@ -1,14 +1,16 @@
 r"""One file for a sweep of CEM-MPC update timings: the variants side by side, each with its source.
 
     tar xzf RETURNED/mpcsweep.tgz -C runs/sweep          # scripts/gpu_jobs.sh step mpcsweep
+    # (which writes this summary there too, as runs/mpcsweep/mpc_sweep.json)
     python eval/mpc_sweep_summary.py runs/sweep/mpcsweep/bench_mpc_*.json \
         --out eval/results/bench_mpc_sweep_h100.json
 
-Each input is a JSON that ``eval/bench_planning.py --only mpc`` wrote, one variant each, named
-``bench_mpc_<variant>.json`` as ``scripts/gpu_jobs.sh mpcsweep`` names them. A row per input
-gives the variant, what it changes (:data:`CHANGES`), how many denoiser calls run one after
-another in an update (iterations × window × Euler steps: the update's time is close to
-proportional to it), the benchmark's own timing row (one problem) and the XLA flags it ran
+Each input is a JSON that ``eval/bench_planning.py --only mpc`` wrote: one variant named by
+the file (``bench_mpc_<variant>.json``, as ``scripts/gpu_jobs.sh mpcsweep`` names the variants
+with XLA flags of their own), or, from ``--mpc-variants``, several whose rows name them. A row
+per variant gives the variant, what it changes (:data:`CHANGES`), how many denoiser calls run
+one after another in an update (iterations × window × Euler steps: the update's time is close
+to proportional to it), the benchmark's own timing row (one problem) and the XLA flags it ran
 with. Rows follow :data:`CHANGES`' order, so the baseline comes first; ``vs_base`` is each
 variant's time over the ``base`` row's, where there is one.
 
@@ -16,8 +18,9 @@ A timing compares only with timings of the same machine kind, so every input mus
 same ``device`` and ``git_commit`` (else this stops and names the odd file); a sweep that ran
 in several calls on one warm machine is one sweep. Provenance: this run's (which only reads
 files); the machine and commit the timings come from are ``measured_on``, and each input's
-provenance (its command, call and date) is under ``sources``. In each recorded command the machine's
-absolute output folder is written ``$OUT``, so that no machine's path lands in the repository.
+provenance (its command, call and date) is under ``sources``. In each recorded command the
+machine's absolute output folder is written ``$OUT``, so that no machine's path lands in the
+repository.
 """
 
 from __future__ import annotations
@@ -60,17 +63,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def load(path: Path) -> tuple[str, dict]:
-    """The variant named by ``path`` and its JSON.
+def load(path: Path) -> list[tuple[str, dict, dict]]:
+    """``(variant, one-problem mpc row, JSON)`` for each variant ``path`` holds: the rows of
+    an ``eval/bench_planning.py --mpc-variants`` run name their variants, any other file is
+    one variant named by the file (``bench_mpc_<variant>.json``).
 
     Raises:
-        SystemExit: naming the file, if its name is not ``bench_mpc_<variant>.json`` for a
-            known variant, it cannot be read, or it holds no one-problem ``mpc`` row.
+        SystemExit: naming the file, if it cannot be read, holds no one-problem ``mpc`` row,
+            names an unknown variant, or is a one-variant file with another name.
     """
-    m = NAME.match(path.name)
-    if m is None or m.group(1) not in CHANGES:
-        raise SystemExit(f"{path}: expected bench_mpc_<variant>.json with a variant of "
-                         f"{', '.join(CHANGES)}")
     try:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -79,15 +80,25 @@ def load(path: Path) -> tuple[str, dict]:
     if "provenance" not in doc or not rows:
         raise SystemExit(f"{path}: no provenance or no one-problem mpc row; is it an "
                          f"eval/bench_planning.py --only mpc result?")
-    return m.group(1), doc
+    if all("variant" in r for r in rows):
+        named = [(r["variant"], r) for r in rows]
+    else:
+        m = NAME.match(path.name)
+        if m is None or len(rows) != 1:
+            raise SystemExit(f"{path}: expected bench_mpc_<variant>.json with one one-problem "
+                             f"mpc row, or rows that name their variants")
+        named = [(m.group(1), rows[0])]
+    for v, _ in named:
+        if v not in CHANGES:
+            raise SystemExit(f"{path}: unknown variant {v!r}; known: {', '.join(CHANGES)}")
+    return [(v, r, doc) for v, r in named]
 
 
-def summarise(docs: dict[str, dict]) -> list[dict]:
-    """The sweep's rows, in :data:`CHANGES`' order."""
+def summarise(entries: dict[str, tuple[dict, dict]]) -> list[dict]:
+    """The sweep's rows from ``variant -> (row, its JSON)``, in :data:`CHANGES`' order."""
     rows = []
-    for v in (v for v in CHANGES if v in docs):
-        doc = docs[v]
-        r = next(r for r in doc["rows"] if r.get("what") == "mpc" and r.get("batch") == 1)
+    for v in (v for v in CHANGES if v in entries):
+        r, doc = entries[v]
         steps = int(r.get("wm_num_steps", 3))
         rows.append(dict(variant=v, change=CHANGES[v], ms_per_update=r["ms_per_update"],
                          sequential_denoiser_calls=r["iterations"] * r["window"] * steps,
@@ -104,32 +115,32 @@ def summarise(docs: dict[str, dict]) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    docs: dict[str, dict] = {}
+    entries: dict[str, tuple[dict, dict]] = {}
     paths: dict[str, Path] = {}
     for path in args.inputs:
-        v, doc = load(path)
-        if v in docs:
-            raise SystemExit(f"{path}: variant {v} given twice (also {paths[v]})")
-        docs[v], paths[v] = doc, path
-    first = next(iter(docs))
+        for v, row, doc in load(path):
+            if v in entries:
+                raise SystemExit(f"{path}: variant {v} given twice (also in {paths[v]})")
+            entries[v], paths[v] = (row, doc), path
+    first = next(iter(entries))
     for key in ("device", "git_commit"):
-        want = docs[first]["provenance"].get(key)
-        for v, doc in docs.items():
+        want = entries[first][1]["provenance"].get(key)
+        for v, (_, doc) in entries.items():
             if doc["provenance"].get(key) != want:
                 raise SystemExit(f"{paths[v]}: {key} {doc['provenance'].get(key)!r}, but "
                                  f"{paths[first]} has {want!r}; a sweep compares timings "
                                  f"of one machine kind and one commit")
     sources = []
-    for v in (v for v in CHANGES if v in docs):
-        p = dict(docs[v]["provenance"])
+    for v in (v for v in CHANGES if v in entries):
+        p = dict(entries[v][1]["provenance"])
         p["command"] = ABS_OUT.sub(r"\1$OUT/\2", p.get("command", ""))
         sources.append(dict(variant=v, **p))
-    first_p = docs[first]["provenance"]
+    first_p = entries[first][1]["provenance"]
     measured_on = dict(device=first_p["device"], git_commit=first_p["git_commit"])
     extra = dict(measured_on=measured_on, sources=sources)
     if args.note:
         extra["note"] = args.note
-    write_results(args.out, summarise(docs), extra=extra)
+    write_results(args.out, summarise(entries), extra=extra)
     return 0
 
 

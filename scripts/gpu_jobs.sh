@@ -38,13 +38,15 @@
 #                 statistics (fastvar, --fast-variance), with both of those cuts
 #                 (euler1_fastvar), with one Euler step and a 2-step window (euler1_window2)
 #                 and with that and one-pass statistics (euler1_window2_fastvar)
-#                 -> bench_mpc_<variant>.json and its log in OUT/mpcsweep.tgz, with
-#                 eval/mpc_sweep_summary.py's bench_mpc_sweep.json of them all: is the
-#                 219 ms update bound by kernel launches, and which cut reaches 50 ms?
-#                 Each variant is its own process (about 80 s on an H100: start-up and
-#                 compiles, the update's own 20 repeats are seconds), so all 10 need about
-#                 820 s, more than one call: MPC_VARIANTS="fastvar euler1_fastvar" runs
-#                 those only (a later call on the same machine adds to runs/mpcsweep)
+#                 -> in OUT/mpcsweep.tgz: bench_mpc_<variant>.json for the two with XLA
+#                 flags of their own (each its own process, about 80 s on an H100, most of it
+#                 set-up), bench_mpc_variants_<time>.json for the others (eval/bench_planning.py
+#                 --mpc-variants: one process, one set-up, then the update's compile and 20
+#                 timed repeats a variant), their logs, and eval/mpc_sweep_summary.py's
+#                 mpc_sweep.json of all the variants this machine has run: is the 219 ms
+#                 update bound by kernel launches, and which cut reaches 50 ms?
+#                 MPC_VARIANTS="euler1_window2 euler1_window2_fastvar" runs those only (a
+#                 later call on the same machine adds to runs/mpcsweep)
 #   profile   3,7 where the device time goes: one MPC update (eval/bench_planning.py --only
 #                 mpc --batch 1 --profile) and world-model rollouts at batch 16 and 1024 in
 #                 bf16 (eval/bench_world_model.py --what generate --profile), each profiled
@@ -381,30 +383,29 @@ for s in "$@"; do
               && cp eval/results/baselines_push_t.json "$OUT/" && args+=(--merge)
             step bceval 590 python3 eval/baselines_push_t.py "${args[@]}" --policy zero \
               --out "$OUT/baselines_push_t.json" ;;
-    mpcsweep) mkdir -p runs/mpcsweep
+    mpcsweep) mkdir -p runs/mpcsweep; group=()
               for v in "${mpc_sweep[@]}"; do
-                name=${v%%:*} flags=${v#*:} extra=()
+                name=${v%%:*} flags=${v#*:}
                 # MPC_VARIANTS: only the variants it names (default: all, in this order)
                 [ -z "${MPC_VARIANTS:-}" ] || [[ " $MPC_VARIANTS " == *" $name "* ]] \
                   || continue
-                case $name in
-                  iters3) extra=(--mpc-iterations 3) ;;
-                  euler1) extra=(--wm-num-steps 1) ;;
-                  window2) extra=(--mpc-window 2) ;;
-                  fastvar) extra=(--fast-variance) ;;
-                  euler1_fastvar) extra=(--wm-num-steps 1 --fast-variance) ;;
-                  euler1_window2) extra=(--wm-num-steps 1 --mpc-window 2) ;;
-                  euler1_window2_fastvar) extra=(--wm-num-steps 1 --mpc-window 2 --fast-variance) ;;
-                esac
+                # a variant with XLA flags of its own runs in its own process; the others
+                # (eval/bench_planning.py MPC_VARIANTS) in one, after one set-up for all
+                if [ -z "$flags" ]; then group+=("$name"); continue; fi
                 # logs and results under runs/mpcsweep (OUT takes few files), one archive back
                 XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$flags" JAX_ENABLE_COMPILATION_CACHE=false \
                   OUT=runs/mpcsweep step "mpc_$name" 150 python3 eval/bench_planning.py \
-                    --only mpc --batch 1 --repeats 20 "${extra[@]}" \
-                    --out "runs/mpcsweep/bench_mpc_$name.json"
+                    --only mpc --batch 1 --repeats 20 --out "runs/mpcsweep/bench_mpc_$name.json"
               done
+              if [ ${#group[@]} -gt 0 ]; then
+                t=$(date +%H%M%S)  # a later call on this machine adds its own file
+                JAX_ENABLE_COMPILATION_CACHE=false OUT=runs/mpcsweep step "mpc_variants_$t" 590 \
+                  python3 eval/bench_planning.py --only mpc --batch 1 --repeats 20 \
+                    --mpc-variants "${group[@]}" --out "runs/mpcsweep/bench_mpc_variants_$t.json"
+              fi
               # every variant this machine has run so far, side by side
               python3 eval/mpc_sweep_summary.py runs/mpcsweep/bench_mpc_*.json \
-                --out runs/mpcsweep/bench_mpc_sweep.json
+                --out runs/mpcsweep/mpc_sweep.json
               tar czf "$OUT/mpcsweep.tgz" -C runs mpcsweep ;;
     profile) pv=${PROFILE_VARIANT:-}; pa=()
              [ "$pv" = fastvar ] && pa=(--fast-variance)

@@ -177,5 +177,21 @@ def test_mpc_sweep_summary_orders_the_variants_and_refuses_a_mixed_sweep(tmp_pat
     with pytest.raises(SystemExit, match="bench_mpc_iters3.json: device 'gpu: H200 x1'"):
         ms.main([str(files[1]), str(odd), "--out", str(tmp_path / "mixed.json")])
     assert not (tmp_path / "mixed.json").exists()
-    with pytest.raises(SystemExit, match="expected bench_mpc_<variant>.json"):
+    with pytest.raises(SystemExit, match="no provenance or no one-problem mpc row"):
         ms.main([str(tmp_path / "sweep.json"), "--out", str(tmp_path / "x.json")])
+    # a --mpc-variants file: its rows name their variants, beside a one-variant file
+    many = json.loads(files[1].read_text())
+    many["rows"] = [dict(many["rows"][0], variant="iters3", iterations=3),
+                    dict(many["rows"][0], variant="window2", window=2)]  # fmt: skip
+    group = tmp_path / "b" / "bench_mpc_variants_0101.json"
+    group.write_text(json.dumps(many))
+    assert ms.main([str(files[1]), str(group), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [(r["variant"], r["sequential_denoiser_calls"]) for r in doc["rows"]] == [
+        ("base", 120), ("iters3", 36), ("window2", 60)]
+    many["rows"][1]["variant"] = "window3"
+    group.write_text(json.dumps(many))
+    with pytest.raises(SystemExit, match="unknown variant 'window3'"):
+        ms.main([str(group), "--out", str(tmp_path / "y.json")])
+    with pytest.raises(SystemExit, match="variant base given twice"):
+        ms.main([str(files[1]), str(files[1]), "--out", str(tmp_path / "y.json")])

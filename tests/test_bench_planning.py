@@ -37,3 +37,28 @@ def test_bad_sampler_steps_exit_naming_the_flag(tmp_path):
     with pytest.raises(SystemExit, match="--wm-num-steps.*num_steps"):
         bench.main(["--tiny", "--only", "mpc", "--wm-num-steps", "0", "--out", str(out)])
     assert not out.exists()
+
+
+@pytest.mark.slow  # two variants x (compile + ten timed updates) at the tiny budget, one set-up
+def test_mpc_variants_run_in_one_process_and_name_their_rows(tmp_path):
+    out = tmp_path / "bench_mpc_variants.json"
+    assert bench.main(["--tiny", "--only", "mpc", "--batch", "1", "--mpc-variants", "base",
+                       "euler1_window2_fastvar", "--out", str(out)]) == 0  # fmt: skip
+    doc = json.loads(out.read_text())
+    base, cheap = doc["rows"]
+    assert (base["variant"], cheap["variant"]) == ("base", "euler1_window2_fastvar")
+    assert (base["wm_num_steps"], base["window"], base["fast_variance"]) == (3, 4, False)
+    assert (cheap["wm_num_steps"], cheap["window"], cheap["fast_variance"]) == (1, 2, True)
+    assert doc["setup_s"] > 0 and all(r["ms_per_update"] > 0 for r in doc["rows"])
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--mpc-variants", "base"], "needs --only mpc"),
+    (["--only", "mpc", "--mpc-variants", "base", "base"], "named twice"),
+    (["--only", "mpc", "--mpc-variants", "base", "--profile", "p"], "one variant at a time"),
+    (["--only", "mpc", "--mpc-variants", "window3"], "invalid choice"),
+])  # fmt: skip
+def test_bad_mpc_variants_are_named(tmp_path, capsys, argv, match):
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--tiny", *argv, "--out", str(tmp_path / "x.json")])
+    assert match in capsys.readouterr().err

@@ -82,5 +82,60 @@ def test_the_mpc_sweep_variants_are_the_ones_its_summary_describes():
 
     ms = load_script("mpc_sweep_summary", "eval/mpc_sweep_summary.py")
     block = re.search(r"^mpc_sweep=\((.*?)\)$", SCRIPT.read_text(), re.M | re.S).group(1)
-    names = [v.split(":")[0] for v in re.findall(r'"([a-z0-9_]+:[^"]*)"', block)]
-    assert names == list(ms.CHANGES)  # the same variants, in the same order
+    entries = [v.split(":", 1) for v in re.findall(r'"([a-z0-9_]+:[^"]*)"', block)]
+    assert [n for n, _ in entries] == list(ms.CHANGES)  # the same variants, in the same order
+    # those without XLA flags of their own run in one process: bench_planning knows them all
+    bp = load_script("bench_planning", "eval/bench_planning.py")
+    assert [n for n, flags in entries if not flags] == list(bp.MPC_VARIANTS)
+    assert {n for n, flags in entries if flags} == {"cmdbuf_while", "cmdbuf_off"}
+
+
+def test_mpcsweep_runs_the_flagged_variants_apart_and_the_others_in_one_process(tmp_path):
+    """The step's shell logic with a stand-in python3 whose eval/bench_planning.py writes a
+    result of the shape the script writes (every other command runs for real): the variants
+    with XLA flags get a process and a file each, the others one process, and the summary
+    covers them all."""
+    import json
+    import sys
+    import tarfile
+
+    fake = tmp_path / "bin" / "python3"
+    fake.parent.mkdir()
+    fake.write_text(f"""#!{sys.executable}
+import json, os, sys
+if len(sys.argv) > 1 and sys.argv[1] == "eval/bench_planning.py":
+    a = sys.argv[2:]
+    out = a[a.index("--out") + 1]
+    vs = a[a.index("--mpc-variants") + 1:a.index("--out")] if "--mpc-variants" in a else [None]
+    row = dict(what="mpc", batch=1, ms_per_update=100.0, compile_s=1.0, samples=16,
+               iterations=10, window=4, target_ms=50.0, meets_target=False, wm_num_steps=3,
+               fast_variance=False)
+    rows = [dict(row, **({{}} if v is None else {{"variant": v}})) for v in vs]
+    json.dump(dict(provenance=dict(command=" ".join(sys.argv), git_commit="abc",
+                                   device="gpu: test"),
+                   rows=rows, xla_flags=os.environ.get("XLA_FLAGS", "")), open(out, "w"))
+    with open(os.path.join(os.path.dirname(out), "calls.txt"), "a") as f:
+        f.write(" ".join(vs if vs != [None] else ["one"]) + "\\n")
+    sys.exit(0)
+os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
+""")
+    fake.chmod(0o755)
+    work = tmp_path / "work"
+    work.mkdir()
+    for d in ("eval", "wpjax", "scripts"):  # the step runs in the checkout it is given
+        (work / d).symlink_to(ROOT / d)
+    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}",
+           "MPC_VARIANTS": "base cmdbuf_off euler1_window2"}
+    env.pop("WHEELS", None)
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "mpcsweep"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    sweep = work / "runs" / "mpcsweep"
+    assert (sweep / "calls.txt").read_text().splitlines() == ["one", "base euler1_window2"]
+    assert (sweep / "bench_mpc_cmdbuf_off.json").is_file()
+    cmdbuf = json.loads((sweep / "bench_mpc_cmdbuf_off.json").read_text())
+    assert "--xla_gpu_enable_command_buffer=" in cmdbuf["xla_flags"]
+    doc = json.loads((sweep / "mpc_sweep.json").read_text())
+    assert [r["variant"] for r in doc["rows"]] == ["base", "cmdbuf_off", "euler1_window2"]
+    with tarfile.open(tmp_path / "out" / "mpcsweep.tgz") as t:
+        assert "mpcsweep/mpc_sweep.json" in t.getnames()
