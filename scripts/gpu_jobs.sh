@@ -184,7 +184,8 @@ case ${PROFILE_VARIANT:-} in
   ""|fastvar) ;;
   *) echo "unknown PROFILE_VARIANT=$PROFILE_VARIANT (known: fastvar)"; exit 2 ;;
 esac
-# the mpcsweep variants, name:XLA flags (the other flags each adds are in the step)
+# the mpcsweep variants, name:XLA flags; what the flag-less ones change is eval/bench_planning.py's
+# MPC_VARIANTS (tests/test_gpu_jobs.py checks that the two lists agree)
 cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
 mpc_sweep=("base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb"
            "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" "window2:"
