@@ -157,7 +157,7 @@ def test_mpc_sweep_summary_orders_the_variants_and_refuses_a_mixed_sweep(tmp_pat
         return f
 
     files = [bench("euler1", 80.0, steps=1), bench("base", 240.0),
-             bench("fastvar", 200.0, out="/root/out/bench_mpc_fastvar.json")]
+             bench("fastvar", 200.0, out="/abs/out/bench_mpc_fastvar.json")]
     out = tmp_path / "sweep.json"
     assert ms.main([*map(str, files), "--out", str(out), "--note", "fastvar: by hand"]) == 0
     doc = json.loads(out.read_text())
@@ -169,7 +169,7 @@ def test_mpc_sweep_summary_orders_the_variants_and_refuses_a_mixed_sweep(tmp_pat
     assert doc["note"] == "fastvar: by hand"
     cmds = {s["variant"]: s["command"] for s in doc["sources"]}
     assert cmds["fastvar"].endswith("--out $OUT/bench_mpc_fastvar.json")  # no machine path
-    assert "/root" not in out.read_text()
+    assert "/abs/out" not in out.read_text()
     # a variant from another machine kind is not one sweep: refused, nothing written
     other = tmp_path / "b"
     other.mkdir()
