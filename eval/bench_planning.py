@@ -275,7 +275,7 @@ def mpc_rows(args, agent, params, roots, frames, pkeys, limit, budgets=None) -> 
     """One ``mpc`` row for one problem and, with ``--batch`` > 1, one for the batch, in the
     agent's tracking model, at ``budgets`` (default: the flags')."""
     b, bu, rows = args.batch, budgets or args.budgets, []
-    tm = agent.tracking_model or agent.world_model
+    tm = agent.mpc_model
     cem = CEMConfig(window=bu.mpc_window, num_knots=bu.mpc_knots, num_samples=bu.mpc_samples,
                     num_zero_mean=bu.mpc_zero_mean, num_elites=bu.mpc_elites,
                     num_iterations=bu.mpc_iterations, sigma_init=bu.mpc_sigma,
@@ -310,7 +310,7 @@ def mpc_profile(fn, args, trace_dir: Path, cem: CEMConfig, agent: ag.Agent) -> d
     device events per sequential denoiser call (iterations × window × sampler steps)."""
     jax.block_until_ready(fn(*args))
     prof = profile_run(lambda: fn(*args), str(trace_dir))
-    tm = agent.tracking_model or agent.world_model
+    tm = agent.mpc_model
     calls = cem.num_iterations * cem.window * int(tm.config.edm.num_steps)
     prof.update(denoiser_calls=calls, kernels_per_call=prof["kernels"] / calls,
                 trace=portable_path(prof["trace"]))  # fmt: skip

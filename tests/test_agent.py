@@ -237,6 +237,7 @@ def test_the_mpc_can_track_in_a_cheaper_sampler_of_the_same_network(setup):
     np.testing.assert_array_equal(searched, frame(agent.planning_problem(params, state).step_fn))
     assert not np.array_equal(tracked, searched)
     assert agent.fns["tracking_step_fn"] is agent.fns["step_fn"]  # no tracking model: the same
+    assert agent.mpc_model is wm and cheap.mpc_model is one_step
     # another network cannot take the world model's parameters
     other, _ = WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
         history=H, levels=(8, 16), res_blocks=1, cond_dim=16)), jax.random.key(1))  # fmt: skip

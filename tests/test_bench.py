@@ -193,5 +193,9 @@ def test_mpc_sweep_summary_orders_the_variants_and_refuses_a_mixed_sweep(tmp_pat
     group.write_text(json.dumps(many))
     with pytest.raises(SystemExit, match="unknown variant 'window3'"):
         ms.main([str(group), "--out", str(tmp_path / "y.json")])
+    odd_name = tmp_path / "b" / "other.json"  # one unnamed row: the file must name it
+    odd_name.write_text(files[1].read_text())
+    with pytest.raises(SystemExit, match="expected bench_mpc_<variant>.json"):
+        ms.main([str(odd_name), "--out", str(tmp_path / "y.json")])
     with pytest.raises(SystemExit, match="variant base given twice"):
         ms.main([str(files[1]), str(files[1]), "--out", str(tmp_path / "y.json")])

@@ -230,7 +230,9 @@ def record_stage(root: Path, entry: dict) -> Path:
     """Append ``entry`` (a stage run: name, status, minutes, command, dates) to
     ``root/pipeline_timing.json``, rewritten atomically; a missing or unreadable file starts
     a new one. Every run of a stage is kept, so the time of a stage run over several calls
-    (interrupted, then resumed) is the sum of its entries."""
+    (interrupted, then resumed) is the sum of its entries. Not through
+    :func:`wpjax.results.write_results`: its provenance starts JAX, which on a GPU would take
+    the device's memory in this process while the stages run in theirs."""
     from wpjax.fileio import atomic_path
     from wpjax.results import git_commit
 
@@ -240,8 +242,7 @@ def record_stage(root: Path, entry: dict) -> Path:
         runs = list(doc["runs"])
     except (OSError, ValueError, KeyError, TypeError):
         runs = []
-    entry = dict(entry, git_commit=git_commit(),
-                 ended=now())
+    entry = dict(entry, git_commit=git_commit(), ended=now())
     runs.append(entry)
     total: dict[str, float] = {}
     for r in runs:
@@ -265,6 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     def on_term(signum, frame):
         raise Interrupted()
 
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():  # no signals there
+        return run_stages(args, chosen, by_name, t_start)
     old_handler = signal.signal(signal.SIGTERM, on_term)
     try:
         return run_stages(args, chosen, by_name, t_start)
@@ -298,12 +303,12 @@ def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float
         entry = dict(stage=stage.name, command=shlex.join(cmd[1:]), started=now())
         try:
             rc = subprocess.run(cmd, cwd=ROOT).returncode  # the stage is killed on SIGTERM
-        except (Interrupted, KeyboardInterrupt):
+        except (Interrupted, KeyboardInterrupt) as e:
             took = (time.monotonic() - t0) / 60
             record_stage(args.root, dict(entry, status="interrupted", minutes=took))
             print(f"[pipeline] {stage.name}: interrupted after {took:.1f} min; run the "
                   f"pipeline again to resume", file=sys.stderr, flush=True)  # fmt: skip
-            return 143
+            return 143 if isinstance(e, Interrupted) else 130  # as a shell reports them
         took = (time.monotonic() - t0) / 60
         record_stage(args.root, dict(entry, status="done" if rc == 0 else "failed",
                                      minutes=took, exit=rc))  # fmt: skip

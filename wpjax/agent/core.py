@@ -226,6 +226,11 @@ class Agent:
         """``T_chunk``, steps per prior chunk (one tree edge)."""
         return self.prior.chunk
 
+    @property
+    def mpc_model(self) -> WorldModel:
+        """The world model the MPC tracks in: :attr:`tracking_model`, else the world model."""
+        return self.world_model if self.tracking_model is None else self.tracking_model
+
     def _step_fn(self, wm: WorldModel) -> Callable:
         """One agent step in world model ``wm``: the next frame and its value."""
         value_fn = self.value_fn
@@ -245,8 +250,7 @@ class Agent:
         prior = self.prior
         w_a, a_max = self.config.action_weight, self.config.action_limit
         step_fn = self._step_fn(self.world_model)
-        tracking_step_fn = (step_fn if self.tracking_model is None
-                            else self._step_fn(self.tracking_model))  # fmt: skip
+        tracking_step_fn = step_fn if self.tracking_model is None else self._step_fn(self.mpc_model)
 
         def prior_fn(params: PyTree, state: AgentState, key: Array, num: int) -> Array:
             return prior.sample(params, state.model, key, num)
