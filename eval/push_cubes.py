@@ -39,6 +39,17 @@ plan's world-model frames over the simulator's open-loop replay). The tasks run 
 ``--out`` (same settings), for a machine whose time limit one batch of both would exceed
 (each task's planner keys then differ from those of the joint batch).
 
+Slices: ``--batch B`` runs the problems (every task's, in task order) ``B`` at a time, one
+compiled program for all slices; slice ``s`` plans with key ``fold_in(PRNGKey(--plan-seed),
+s)``. The results are written after every slice (a task's row says how many of its problems
+are done: ``problems``, ``complete``), and ``--merge`` skips the slices whose problems are all
+in ``--out`` already (same settings, models included by content), so a run cut off by a time
+limit continues where it stopped. ``--time-limit S`` starts no slice that would end more than
+S seconds after the script started (the slowest slice so far, plus the compile time until
+the program is compiled, plus 5%; :func:`push_t_table.slice_time_short`). On an H100 a
+push-T problem takes about 10 s at the agent's budgets, batch 20 or more, so the 100
+problems of both tasks take about 17 minutes.
+
 Problem file: ``--data D --save-starts FILE.npz`` draws the starts (``--num-problems``, seed
 ``--start-seed``, histories as long as ``--world-model``'s if given, else 4 frames) and
 writes them with the dataset's record
@@ -54,11 +65,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+T0 = time.monotonic()  # --time-limit counts from here, before JAX is imported
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
@@ -128,21 +142,30 @@ def reward_method(args, scene) -> tasks.RewardMethod:
     return tasks.RewardMethod("latent_masked", ag.state_value(reward, 2), params, goal_fn)
 
 
-def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key):
+def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key,
+             compiled: dict | None = None):
     """Problems in one batch: problem ``b`` is about the cubes ``cubes[b]`` (its reward's
-    mask selects them); ``wall`` excludes compilation."""
+    mask selects them). ``compiled`` (a dict kept across the slices of a run) holds the
+    compiled agent, so that a later batch of the same size does not compile it again.
+
+    Returns:
+        ``(episode, free, compile_s, wall_s, chunk)``: ``free`` of :func:`contact_moves`,
+        ``compile_s`` 0 when the program was compiled already, ``wall_s`` without
+        compilation, ``chunk`` the prior's T_chunk (for the figure).
+    """
     select = np.zeros((len(cubes), len(scene.object_names)), np.float32)
     for b, c in enumerate(cubes):
         select[b, c] = 1.0
     method = reward_method(args, scene)
     ep, compile_s, wall = tasks.run_method(
         scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets,
-        key, min_plan_return=args.min_plan_return, goal_extra=select, mesh=args.mesh)  # fmt: skip
+        key, min_plan_return=args.min_plan_return, goal_extra=select, mesh=args.mesh,
+        compiled=compiled)  # fmt: skip
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
         jnp.asarray(ep.log.num_steps)))  # fmt: skip
-    return ep, free, wall, prior.chunk  # T_chunk, for the figure
+    return ep, free, compile_s, wall, prior.chunk
 
 
 def problem_records(task, cubes_of, goals, starts, ep, free) -> list[dict]:
@@ -170,10 +193,14 @@ def problem_records(task, cubes_of, goals, starts, ep, free) -> list[dict]:
     return out
 
 
-def summary(task: str, records: list[dict], wall: float) -> dict:
+def summary(task: str, records: list[dict], num_problems: int) -> dict:
+    """The row of ``task`` over its problems done so far (``records``); ``wall_s`` sums each
+    problem's share of its slice's run time."""
     r = records
     steps = sum(x["steps"] for x in r)
+    wall = float(sum(x["wall_s"] for x in r))
     return dict(scene="push_cubes", task=task, problems=len(r),
+                complete=len(r) == num_problems,
                 success_final=float(np.mean([x["success_final"] for x in r])),
                 success_any=float(np.mean([x["success_any"] for x in r])),
                 final_err_cm_median=float(np.median([x["final_err_cm"] for x in r])),
@@ -196,17 +223,40 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--goal-seed", type=int, default=12)
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
+    p.add_argument("--batch", type=int, default=None,
+                   help="problems per jitted call (default: every task's problems in one); "
+                   "the results are written after each slice")  # fmt: skip
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="start no slice that would end more than S seconds after the script "
+                   "started (from the slice and compile times so far); --merge continues")
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
     args = p.parse_args(argv)
     args.num_problems = args.num_problems or (3 if args.tiny else 50)
     if args.num_problems < 1:
         p.error(f"--num-problems must be >= 1, got {args.num_problems}")
+    if args.batch is not None and args.batch < 1:
+        p.error(f"--batch must be >= 1, got {args.batch}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     agent_common.check_model_flags(p, args)
     return args
 
 
+def models_record(args) -> dict:
+    """The models' files by content (the world model, the prior and a trained encoder), so
+    that ``--merge`` keeps only results of the same models."""
+    from wpjax.results import files_digest
+
+    paths = dict(world_model=args.world_model, prior=args.prior)
+    if str(args.encoder) != "pixel":
+        paths["encoder"] = Path(args.encoder)
+    return {k: files_digest(Path(v), content=True) for k, v in paths.items()}
+
+
 def main(argv=None) -> int:
-    from push_t_table import plan_figure  # the same figure as the push-T table's
+    from push_t_table import plan_figure, slice_time_short  # the push-T table's
+
+    from wpjax.results import provenance
 
     args = parse_args(argv)
     n = args.num_problems
@@ -216,10 +266,14 @@ def main(argv=None) -> int:
                                        agent_common.saved_history(args),
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
         return agent_common.save_problems(args, starts, ds, "push-cubes starts")
+    total = n * len(args.tasks)
+    batch = total if args.batch is None else min(args.batch, total)
     config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
-                  min_goal_shift_m=MIN_GOAL_SHIFT_M)  # fmt: skip
+                  min_goal_shift_m=MIN_GOAL_SHIFT_M, models=models_record(args))  # fmt: skip
+    if args.batch is not None:
+        config["batch"] = batch
     if args.held_out_fraction != 0.1 or args.split_seed != 0:
         config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
     if args.starts is not None:
@@ -235,30 +289,77 @@ def main(argv=None) -> int:
                                        args.held_out_fraction, args.split_seed)  # fmt: skip
     scene = make_scene("push_cubes", resolution=int(starts.frames.shape[2]))
     poses0 = np.asarray(jax.jit(jax.vmap(scene.poses))(jax.tree.map(jnp.asarray, starts.sim)))
-    rows, records, figures = [], [], []
-    key = jax.random.PRNGKey(args.plan_seed)
     made = [(task, i) + goal_poses(scene, poses0[i], task, i, args.goal_seed)
-            for task in args.tasks for i in range(n)]  # every task's problems, one batch
+            for task in args.tasks for i in range(n)]  # every task's problems, in task order
     goals = np.stack([g for _, _, g, _ in made])
     cubes = [c for _, _, _, c in made]
     both = starts.take(np.tile(np.arange(n), len(args.tasks)))
-    print(f"tasks {args.tasks}: {len(made)} problems in one batch", flush=True)
-    ep, free, wall, chunk = run_task(args, scene, wm, wm_params, prior, prior_params, both,
-                                     goals, cubes, key)  # fmt: skip
-    for k, task in enumerate(args.tasks):
-        idx = np.arange(k * n, (k + 1) * n)
-        part = jax.tree.map(lambda x, i=idx: x[i], ep)
-        task_records = problem_records(task, [cubes[i] for i in idx], goals[idx],
-                                       both.take(idx), part, free[idx])  # fmt: skip
-        if args.figures > 0:
-            path = args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
-            plan_figure(path, scene, part, chunk, args.figures)
-            figures.append(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path))
-        records += task_records
-        rows.append(summary(task, task_records, wall * n / len(made)))
-    extra = dict(per_problem=records, figures=figures, config=config)
-    rows, extra = agent_common.merge_earlier(old, rows, extra, "task")
-    write_results(args.out, rows, extra=extra)
+    num_slices = -(-total // batch)
+    # --merge: the problems of this run already in --out (same settings) are kept, and a slice
+    # whose problems are all there is not run again
+    kept = {(r["task"], r["problem"]): r for r in (old or {}).get("per_problem", [])}
+    figures = set((old or {}).get("figures", []))
+    fig_path = {task: args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
+                for task in args.tasks}  # fmt: skip
+    rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
+    slices = dict((old or {}).get("slices", {}))
+    compiled: dict = {}
+    # until the program is compiled, the next slice's estimate adds the quickest compile on
+    # record (a machine's compilation cache can make it much quicker; the estimate errs long)
+    compile_s = min((v["compile_s"] for v in slices.values() if v.get("compile_s")),
+                    default=None)  # fmt: skip
+    ran = 0
+    print(f"tasks {args.tasks}: {total} problems in {num_slices} slice(s) of {batch}",
+          flush=True)  # fmt: skip
+
+    def write():
+        records = sorted(kept.values(), key=lambda r: (TASKS.index(r["task"]), r["problem"]))
+        rows = [summary(task, [r for r in records if r["task"] == task], n)
+                for task in TASKS if any(r["task"] == task for r in records)]  # fmt: skip
+        extra = dict(per_problem=records, figures=sorted(figures), config=config,
+                     slices=slices)  # fmt: skip
+        if old is not None:
+            extra["merged"] = old.get("merged", []) + [{"provenance": old.get("provenance")}]
+        write_results(args.out, rows, extra=extra)
+
+    for s in range(num_slices):
+        idx = np.arange(s * batch, min((s + 1) * batch, total))
+        if all((made[i][0], made[i][1]) in kept for i in idx):
+            continue
+        slice_s = {k: v["wall_s"] for k, v in slices.items() if "wall_s" in v}
+        short = slice_time_short(args.time_limit, slice_s, compile_s, start=T0)
+        if short:
+            print(f"stopping before slice {s + 1}/{num_slices}: {short}; the same command "
+                  f"with --merge runs the rest", flush=True)  # fmt: skip
+            break
+        run = np.concatenate([idx, np.full(batch - len(idx), idx[-1])])  # pad the last slice
+        key = jax.random.PRNGKey(args.plan_seed)
+        key = key if num_slices == 1 else jax.random.fold_in(key, s)
+        print(f"slice {s + 1}/{num_slices}: problems {idx[0]}-{idx[-1]}", flush=True)
+        ep, free, c_s, wall, chunk = run_task(
+            args, scene, wm, wm_params, prior, prior_params, both.take(run), goals[run],
+            [cubes[i] for i in run], key, compiled)  # fmt: skip
+        compile_s, ran = None, ran + 1
+        slices[str(s)] = dict(problems=[int(idx[0]), int(idx[-1])], wall_s=wall,
+                              compile_s=c_s, provenance={k: v for k, v in provenance().items()
+                                                         if k != "command"})  # fmt: skip
+        for task in args.tasks:
+            sel = [k for k, i in enumerate(idx) if made[i][0] == task]
+            if not sel:
+                continue
+            part = jax.tree.map(lambda x, sel=sel: np.asarray(x)[sel], ep)
+            for k, rec in zip(sel, problem_records(
+                    task, [cubes[idx[k]] for k in sel], goals[idx[sel]],
+                    both.take(idx[sel]), part, free[sel]), strict=True):  # fmt: skip
+                rec["problem"] = int(made[idx[k]][1])
+                rec["slice"], rec["wall_s"] = s, wall / len(idx)
+                kept[(task, rec["problem"])] = rec
+            if args.figures > 0 and made[idx[sel[0]]][1] == 0:  # the task's first problems
+                plan_figure(fig_path[task], scene, part, chunk, args.figures)
+                figures.add(rel(fig_path[task]))
+        write()
+    if ran == 0:
+        print(f"nothing run: {len(kept)} problems kept in {args.out}", flush=True)
     return 0
 
 

@@ -455,8 +455,10 @@ def check_kept_starts(name: str, records: list[dict], starts, out: Path) -> None
 
 
 def slice_time_short(limit: float | None, slice_wall: dict, compile_s: float | None,
-                     now: float | None = None, earlier: dict | None = None) -> str | None:
-    """Why the next slice would not end within ``limit`` s of :data:`T0`, or ``None`` if it
+                     now: float | None = None, earlier: dict | None = None,
+                     start: float | None = None) -> str | None:
+    """Why the next slice would not end within ``limit`` s of ``start`` (a
+    ``time.monotonic()`` reading; default :data:`T0`, this script's start), or ``None`` if it
     would (or no slice time is known yet, or there is no limit).
 
     The estimate is the slowest slice so far (``slice_wall``: slice -> s), plus ``compile_s``
@@ -474,7 +476,8 @@ def slice_time_short(limit: float | None, slice_wall: dict, compile_s: float | N
     if limit is None or not slice_wall:
         return None
     need = 1.05 * (max(slice_wall.values()) + (compile_s or 0.0))
-    left = limit - ((time.monotonic() if now is None else now) - T0)
+    start = T0 if start is None else start
+    left = limit - ((time.monotonic() if now is None else now) - start)
     if need <= left:
         return None
     what = f"slice {max(slice_wall.values()):.0f} s" + (

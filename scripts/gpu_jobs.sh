@@ -119,11 +119,20 @@
 #                 as OUT/prior_<scene>_run.tgz
 #   encoder   6,8 train/encoder.py configs/encoder_push_t.py (any scene) into
 #                 runs/encoder_<scene>, returned likewise
+#   models    3-8 the trainers of wm, prior and encoder at once on the one GPU (each with its
+#                 share of the GPU's memory: .5, .2, .2), each to its own budget (WM_MINUTES
+#                 for the world model, the configs' 4 and 5 minutes for the others; sharing
+#                 the GPU, each makes fewer steps in its minutes than alone: their
+#                 metrics.jsonl say how many), returned as those steps return them: the
+#                 three models of a scene in one call after its data step
 #   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs and
-#                 --merge, EVAL_ARGS appended: one part of the evaluation per call if all of
-#                 it exceeds a call's limit (push-cubes: "--tasks all", then "--tasks one";
-#                 push-chain: "--lengths 8 16 --multimodal-length 0", then "--lengths 32 64"),
-#                 merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
+#                 --merge, EVAL_ARGS appended. Push-cubes runs in slices of SCENE_BATCH (20)
+#                 problems, each written as it ends (and mirrored to OUT), with
+#                 --time-limit, so a call starts no slice it cannot finish and the next call
+#                 continues (100 problems, about 10 s each on an H100: two or three calls).
+#                 Push-chain runs one part of the evaluation per call if all of it exceeds
+#                 a call's limit ("--lengths 8 16 --multimodal-length 0", then "--lengths 32
+#                 64"); merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
 #                 the problems come from the committed problem file
 #                 (eval/starts/push_cubes_seed11.npz, push_chain_seed13.npz: the same states
 #                 on every machine, so this step needs no play data), else from the data
@@ -176,7 +185,7 @@ if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 # every step named is checked before anything runs (a typo would otherwise stop the call
 # only after the steps before it)
-STEPS="bench data wm distill prior encoder sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
+STEPS="bench data wm distill prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
@@ -199,7 +208,8 @@ T0=$(date +%s)
 # settings of this header that are set, in this order, and the arguments
 call=() plain='^[A-Za-z0-9_./:=,+@%$-]*$'
 for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CACHE_DIR \
-         RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS DEMOS DEMO_ROUND \
+         RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS SCENE_BATCH \
+         DEMOS DEMO_ROUND \
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
@@ -291,25 +301,47 @@ bc_policies() {
   return 0
 }
 
+# the trainers of the steps wm, prior and encoder (the models step runs the three at once)
+train_wm() {
+  local m=${WM_MINUTES:-8}
+  # train.max_minutes counts from the trainer's start, compilation included
+  step wm $((m * 60 + 60)) python3 train/world_model.py --config \
+    configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
+    train.max_minutes="$m" \
+  && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
+    --run runs/wm_push_t --data data/push_t_play \
+    --out runs/wm_push_t/fidelity/world_model_fidelity.json \
+    && step wmfidw 120 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
+    --windows eval/windows/push_t_fidelity_seed0.npz \
+    --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
+  [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
+    --exclude="wm_$sc/checkpoints" "wm_$sc"
+  return 0
+}
+train_prior() {
+  step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
+    --data "data/${sc}_play" --out "runs/prior_$sc" \
+  && tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs "prior_$sc"
+}
+train_encoder() {
+  step encoder 330 python3 train/encoder.py --config configs/encoder_push_t.py \
+    --data "data/${sc}_play" --out "runs/encoder_$sc" \
+  && tar czf "$OUT/encoder_${sc}_run.tgz" --exclude=checkpoints -C runs "encoder_$sc"
+}
+
 for s in "$@"; do
   case $s in
     bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
              --oracle-repeats 1 --out "$OUT/bench_planner.json" ;;
     data) [ -f "data/${sc}_play/meta.json" ] || step data 300 python3 -m wpjax.data.generate \
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
-    wm) m=${WM_MINUTES:-8}
-        # train.max_minutes counts from the trainer's start, compilation included
-        step wm $((m * 60 + 60)) python3 train/world_model.py --config \
-          configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
-          train.max_minutes="$m" \
-        && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
-          --run runs/wm_push_t --data data/push_t_play \
-          --out runs/wm_push_t/fidelity/world_model_fidelity.json \
-          && step wmfidw 120 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
-          --windows eval/windows/push_t_fidelity_seed0.npz \
-          --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
-        [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
-          --exclude="wm_$sc/checkpoints" "wm_$sc" ;;
+    wm) train_wm ;;
+    models) # the three trainers at once on the one GPU, each with its share of the memory
+            # (JAX would otherwise take 75% for the first); each stops at its own budget
+            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
+            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_prior ) &
+            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_encoder ) &
+            wait ;;
     distill) m=${DISTILL_MINUTES:-5} d=runs/wm_distill_push_t
              step distill $((m * 60 + 60)) python3 train/world_model.py --config \
                configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \
@@ -322,13 +354,8 @@ for s in "$@"; do
                --out "$d/bench_mpc.json"
              [ -d "$d/params" ] && tar czf "$OUT/wm_distill_push_t_run.tgz" -C runs \
                --exclude=wm_distill_push_t/checkpoints wm_distill_push_t ;;
-    prior) step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
-             --data "data/${sc}_play" --out "runs/prior_$sc" \
-           && tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs "prior_$sc" ;;
-    encoder) step encoder 330 python3 train/encoder.py --config configs/encoder_push_t.py \
-               --data "data/${sc}_play" --out "runs/encoder_$sc" \
-             && tar czf "$OUT/encoder_${sc}_run.tgz" --exclude=checkpoints -C runs \
-               "encoder_$sc" ;;
+    prior) train_prior ;;
+    encoder) train_encoder ;;
     sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
                  "push_cubes or push_chain"; exit 2 ;; esac
                # a run in parts (EVAL_ARGS) merges into runs/<scene>_eval/<scene>.json, which
@@ -338,10 +365,17 @@ for s in "$@"; do
                  || cp "eval/results/$sc.json" "runs/${sc}_eval/"
                f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
                probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
-               step sceneeval 590 python3 "eval/$sc.py" "${probs[@]}" \
+               # push-cubes runs in slices of SCENE_BATCH, each written as it ends (and
+               # copied to OUT), starting none that cannot end in time; --merge continues it
+               tl=$(cut 590) sl=()
+               [ "$sc" = push_cubes ] && sl=(--batch "${SCENE_BATCH:-20}" \
+                 --time-limit $((tl > 35 ? tl - 5 : 30)))
+               mirror "runs/${sc}_eval/$sc.json"
+               step sceneeval "$tl" python3 "eval/$sc.py" "${probs[@]}" \
                  --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
-                 --encoder "runs/encoder_$sc/params" --merge ${EVAL_ARGS:-} \
+                 --encoder "runs/encoder_$sc/params" --merge ${sl[@]+"${sl[@]}"} ${EVAL_ARGS:-} \
                  --out "runs/${sc}_eval/$sc.json"
+               unmirror
                cp -r "runs/${sc}_eval/." "$OUT/" ;;
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;

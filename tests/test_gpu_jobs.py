@@ -139,3 +139,51 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     assert [r["variant"] for r in doc["rows"]] == ["base", "cmdbuf_off", "euler1_window2"]
     with tarfile.open(tmp_path / "out" / "mpcsweep.tgz") as t:
         assert "mpcsweep/mpc_sweep.json" in t.getnames()
+
+
+def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path):
+    """The models step with a stand-in python3 whose trainers take a second each: the three
+    run at the same time, each with its memory share, and each run comes back as its own
+    archive, as the wm, prior and encoder steps return them."""
+    import json
+    import sys
+    import tarfile
+
+    fake = tmp_path / "bin" / "python3"
+    fake.parent.mkdir()
+    fake.write_text(f"""#!{sys.executable}
+import json, os, sys, time
+if len(sys.argv) > 1 and sys.argv[1].startswith("train/"):
+    a = sys.argv[2:]
+    out = a[a.index("--out") + 1]
+    os.makedirs(os.path.join(out, "params"))
+    t0 = time.time()
+    time.sleep(1.0)
+    json.dump(dict(script=sys.argv[1], start=t0, end=time.time(), argv=a,
+                   fraction=os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")),
+              open(os.path.join(out, "ran.json"), "w"))
+    sys.exit(0)
+os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
+""")
+    fake.chmod(0o755)
+    work = tmp_path / "work"
+    work.mkdir()
+    for d in ("eval", "wpjax", "scripts", "configs", "train"):
+        (work / d).symlink_to(ROOT / d)
+    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}", "SCENE": "push_cubes",
+           "WM_MINUTES": "6"}
+    env.pop("WHEELS", None)
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "models"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    ran = {k: json.loads((work / "runs" / f"{k}_push_cubes" / "ran.json").read_text())
+           for k in ("wm", "prior", "encoder")}  # fmt: skip
+    assert {k: v["fraction"] for k, v in ran.items()} == {"wm": ".5", "prior": ".2",
+                                                          "encoder": ".2"}
+    assert max(v["start"] for v in ran.values()) < min(v["end"] for v in ran.values())
+    assert "train.max_minutes=6" in ran["wm"]["argv"]
+    assert ran["prior"]["argv"][ran["prior"]["argv"].index("--config") + 1] == \
+        "configs/prior_push_cubes.py"
+    for k in ("wm", "prior", "encoder"):
+        with tarfile.open(tmp_path / "out" / f"{k}_push_cubes_run.tgz") as t:
+            assert f"{k}_push_cubes/ran.json" in t.getnames()

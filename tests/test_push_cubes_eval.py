@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -116,4 +118,95 @@ def test_problem_file_fixes_the_starts_and_is_checked_against_the_run(
                         (["--starts", str(f), "--prior", str(wm)], "--world-model is needed")):
         with pytest.raises(SystemExit):
             pc.parse_args(argv)
+        assert match in capsys.readouterr().err
+
+
+def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tmp_path,
+                                                                       monkeypatch, capsys):
+    """``--batch``, ``--time-limit`` and ``--merge`` with the agent replaced by a stand-in
+    (the agent itself is covered by test_agent): slices that cannot end in time are not
+    started, every finished slice is written, a second run with ``--merge`` runs only the
+    slices left, each slice plans with its own key, and other settings are refused."""
+    import json
+    from typing import NamedTuple
+
+    from wpjax.agent import tasks
+
+    class Log(NamedTuple):
+        num_steps: np.ndarray
+        num_plans: np.ndarray
+        actions: np.ndarray
+
+    class Ep(NamedTuple):
+        poses: np.ndarray
+        initial_poses: np.ndarray
+        log: Log
+
+    n, steps = 3, 4
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(2), n))
+    starts = tasks.StartSet(sim=jax.tree.map(np.asarray, sims),
+                            frames=np.zeros((n, 2, 16, 16, 3), np.uint8),
+                            actions=np.zeros((n, 2, 2), np.float32), episode=np.arange(n),
+                            step=np.zeros(n, np.int64), seed=11)  # fmt: skip
+    wm = tmp_path / "wm"
+    wm.mkdir()
+    (wm / "p").write_text("weights")
+    files = tmp_path / "starts.npz"
+    files.write_bytes(b"fixed problems")
+    monkeypatch.setattr(pc.agent_common, "load_models",
+                        lambda args, scene: (None, types.SimpleNamespace(history=2), None,
+                                             None, None))  # fmt: skip
+    monkeypatch.setattr(pc.agent_common, "load_problems", lambda *a, **k: (starts, {}))
+    calls = []
+
+    def fake_run(args, scene_, wm_, wm_p, prior, prior_p, part, goals, cubes, key, compiled):
+        # problem b ends on its goal when its start's episode is even, and takes 300 s
+        b = len(cubes)
+        calls.append(([int(e) for e in part.episode], np.asarray(key).tolist()))
+        init = np.asarray(jax.vmap(scene.poses)(jax.tree.map(jnp.asarray, part.sim)))
+        end = np.where((part.episode % 2 == 0)[:, None, None], goals, init)
+        poses = np.repeat(end[:, None], steps, axis=1)
+        log = Log(np.full(b, steps), np.full(b, 2), np.zeros((b, steps, 2)))
+        first = not compiled
+        compiled[b] = "program"
+        pc.T0 -= 300.0  # the stand-in's run time passes on the script's clock
+        return Ep(poses, init, log), np.zeros((b, steps, 3), bool), 10.0 * first, 300.0, 8
+
+    monkeypatch.setattr(pc, "run_task", fake_run)
+    out = tmp_path / "push_cubes.json"
+    argv = ["--starts", str(files), "--world-model", str(wm), "--prior", str(wm),
+            "--num-problems", str(n), "--batch", "2", "--figures", "0", "--out", str(out)]
+    monkeypatch.setattr(pc, "T0", __import__("time").monotonic())
+    assert pc.main([*argv, "--time-limit", "700"]) == 0  # 300 s, 600 s; a third: no
+    doc = json.loads(out.read_text())
+    assert [c[0] for c in calls] == [[0, 1], [2, 0]]
+    assert sorted(doc["slices"]) == ["0", "1"] and doc["slices"]["0"]["compile_s"] == 10.0
+    assert doc["slices"]["1"]["problems"] == [2, 3] and doc["slices"]["1"]["compile_s"] == 0
+    rows = {r["task"]: r for r in doc["rows"]}
+    assert rows["all"]["complete"] and rows["all"]["problems"] == 3
+    assert rows["one"]["problems"] == 1 and not rows["one"]["complete"]
+    assert rows["all"]["success_final"] == pytest.approx(2 / 3)  # episodes 0 and 2
+    assert rows["all"]["wall_s"] == pytest.approx(3 * 150.0)
+    assert [(r["task"], r["problem"], r["slice"]) for r in doc["per_problem"]] == \
+        [("all", 0, 0), ("all", 1, 0), ("all", 2, 1), ("one", 0, 1)]
+    assert doc["config"]["batch"] == 2 and set(doc["config"]["models"]) == {"world_model",
+                                                                           "prior"}
+    # the rest, with --merge: only the last slice runs (its last row padded), with its own key
+    monkeypatch.setattr(pc, "T0", __import__("time").monotonic())
+    assert pc.main([*argv, "--merge", "--time-limit", "700"]) == 0
+    assert [c[0] for c in calls] == [[0, 1], [2, 0], [1, 2]]
+    assert len({str(c[1]) for c in calls}) == 3
+    doc = json.loads(out.read_text())
+    assert all(r["complete"] and r["problems"] == 3 for r in doc["rows"])
+    assert [(r["task"], r["problem"]) for r in doc["per_problem"]][3:] == \
+        [("one", 0), ("one", 1), ("one", 2)]
+    assert sorted(doc["slices"]) == ["0", "1", "2"] and len(doc["merged"]) == 1
+    assert pc.main([*argv, "--merge"]) == 0 and len(calls) == 3  # all there: nothing runs
+    (wm / "p").write_text("other weights")  # other models: refused before any work
+    with pytest.raises(SystemExit, match=r"other settings \(models differ\)"):
+        pc.main([*argv, "--merge"])
+    for bad, match in ((["--batch", "0"], "--batch must be >= 1"),
+                       (["--time-limit", "0"], "--time-limit must be > 0")):
+        with pytest.raises(SystemExit):
+            pc.parse_args([*argv, *bad])
         assert match in capsys.readouterr().err

@@ -460,7 +460,7 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
                method: RewardMethod, starts: StartSet, goal_poses, goal_frames, budgets,
                key: Array, min_plan_return: float | None = 0.0,
                goal_extra: Any = None, verbose: bool = True,
-               mesh: Any = None) -> tuple[Any, float, float]:
+               mesh: Any = None, compiled: dict | None = None) -> tuple[Any, float, float]:
     """The agent with ``method``'s reward on a batch of problems, closed loop on ``scene``.
 
     Problem ``b`` starts at ``starts[b]`` and aims at ``goal_poses[b]`` (``[n_bodies, 3]``)
@@ -470,6 +470,9 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
     ``verbose`` prints a line before compiling and before running: the batch is one jitted
     computation, so nothing is reported while it runs (minutes on a CPU). ``mesh`` splits the
     batch over its devices (:func:`wpjax.parallel.planning_mesh`; ``None``: one device).
+    ``compiled``: a dict that keeps the compiled agent by batch size, for the next call with
+    the same models, method, budgets and batch size (e.g. the slices of one evaluation); it
+    is then not compiled again, and ``compile_s`` is 0.
 
     Returns:
         ``(episode, compile_s, wall_s)``: the :class:`~wpjax.agent.AgentEpisode` on the host
@@ -500,18 +503,22 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(starts.frames),
         jnp.asarray(starts.actions), goal_poses, jnp.asarray(goal_frames), extra)  # fmt: skip
     b = int(goal_poses.shape[0])
-    if verbose:
-        where = "" if mesh is None else f" split over {mesh.devices.size} devices"
-        print(f"agent: compiling for a batch of {b} problems{where}", flush=True)
-    t0 = time.perf_counter()
-    compiled = run_agent.lower(agent, scene, params, env, mcts, None, runner, key,
-                               min_plan_return=min_plan_return, mesh=mesh).compile()  # fmt: skip
-    compile_s = time.perf_counter() - t0
+    program, compile_s = (compiled or {}).get(b), 0.0
+    if program is None:
+        if verbose:
+            where = "" if mesh is None else f" split over {mesh.devices.size} devices"
+            print(f"agent: compiling for a batch of {b} problems{where}", flush=True)
+        t0 = time.perf_counter()
+        program = run_agent.lower(agent, scene, params, env, mcts, None, runner, key,
+                                  min_plan_return=min_plan_return, mesh=mesh).compile()
+        compile_s = time.perf_counter() - t0
+        if compiled is not None:
+            compiled[b] = program
     if verbose:
         print(f"agent: compiled in {compile_s:.1f} s; running the {b} problems as one jitted "
               f"batch (no progress is reported inside it)", flush=True)  # fmt: skip
     t0 = time.perf_counter()
-    ep = jax.device_get(jax.block_until_ready(compiled(params, env, key)))
+    ep = jax.device_get(jax.block_until_ready(program(params, env, key)))
     return ep, compile_s, time.perf_counter() - t0
 
 
