@@ -92,10 +92,21 @@ MOVE_M = 0.001  # a step moved a cube if it went further than this
 MIN_GOAL_SHIFT_M = 0.05
 
 
+_SAMPLERS: dict = {}
+
+
+def _sampler(scene):
+    """The scene's start sampler (key -> poses), jitted once per scene: compiling it again
+    for each of 100 problems took about 100 s on an H100 host."""
+    if id(scene) not in _SAMPLERS:
+        _SAMPLERS[id(scene)] = (scene, jax.jit(lambda k: scene.poses(scene.reset(k))))
+    return _SAMPLERS[id(scene)][1]
+
+
 def goal_poses(scene, start_poses: np.ndarray, task: str, index: int, seed: int):
     """The goal cube poses ``[3, 3]`` of problem ``index`` and its cubes of interest."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
-    sample = jax.jit(lambda k: scene.poses(scene.reset(k)))  # the scene's own start sampler
+    sample = _sampler(scene)  # the scene's own start sampler
     if task == "all":
         return np.asarray(sample(key)), [0, 1, 2]
     c = index % 3
