@@ -308,12 +308,12 @@ train_wm() {
   step wm $((m * 60 + 60)) python3 train/world_model.py --config \
     configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
     train.max_minutes="$m" \
-  && { [ "$sc" != push_t ] || step wmfid 240 python3 eval/world_model_fidelity.py \
+  && { [ "$sc" != push_t ] || { step wmfid 240 python3 eval/world_model_fidelity.py \
     --run runs/wm_push_t --data data/push_t_play \
     --out runs/wm_push_t/fidelity/world_model_fidelity.json \
     && step wmfidw 120 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
     --windows eval/windows/push_t_fidelity_seed0.npz \
-    --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }
+    --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }; }
   [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
     --exclude="wm_$sc/checkpoints" "wm_$sc"
   return 0

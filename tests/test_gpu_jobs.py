@@ -176,6 +176,7 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "models"],
                        capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "=== wmfid" not in r.stdout  # the fidelity evaluations are push-T's alone
     ran = {k: json.loads((work / "runs" / f"{k}_push_cubes" / "ran.json").read_text())
            for k in ("wm", "prior", "encoder")}  # fmt: skip
     assert {k: v["fraction"] for k, v in ran.items()} == {"wm": ".5", "prior": ".2",
