@@ -7,6 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 from wpjax.agent import tasks
 from wpjax.data import DatasetError, load_dataset
 from wpjax.parallel import add_devices_flag, mesh_from_args
@@ -191,3 +193,78 @@ def merge_earlier(old: dict | None, rows: list[dict], extra: dict, field: str,
     rows, extra = merge_methods(old, rows, extra, keys, field)
     extra["figures"] = sorted(set(old.get("figures", [])) | set(extra.get("figures", [])))
     return rows, extra
+
+
+def add_slice_flags(p: argparse.ArgumentParser) -> None:
+    """``--batch`` and ``--time-limit`` of an evaluation that runs in slices
+    (:func:`run_slices`)."""
+    p.add_argument("--batch", type=int, default=None,
+                   help="runs per jitted call (default: all in one); the results are written "
+                   "after each slice, and --merge skips the slices already in --out")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="start no slice that would end more than S seconds after the script "
+                   "started (from the slice and compile times so far); --merge continues")
+
+
+def check_slice_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.batch is not None and args.batch < 1:
+        p.error(f"--batch must be >= 1, got {args.batch}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
+
+
+def now() -> float:
+    """The clock of :func:`run_slices`' time limit (``time.monotonic``)."""
+    import time
+
+    return time.monotonic()
+
+
+def run_slices(total: int, batch: int, plan_seed: int, slices: list[dict], done, run, write,
+               label, time_limit: float | None, start: float) -> int:
+    """Runs ``0 .. total - 1`` in slices of ``batch``, one compiled program for all of them:
+    what :mod:`push_cubes` and :mod:`push_chain` share.
+
+    A slice whose runs are all ``done(idx)`` already (kept from ``--out`` by ``--merge``) is
+    skipped; a slice that the slowest slice so far (``slices``, plus the quickest compile on
+    record until this process has compiled) says cannot end within ``time_limit`` s of
+    ``start`` is not started, nor any after it (:func:`push_t_table.slice_time_short`).
+    ``run(s, idx, padded, key)`` runs slice ``s``: the runs ``idx``, ``padded`` to ``batch``
+    rows by repeating the last, with key ``PRNGKey(plan_seed)`` when there is one slice and
+    ``fold_in(PRNGKey(plan_seed), s)`` otherwise; it keeps its records and returns
+    ``(wall_s, compile_s)``. Each slice is appended to ``slices`` (its index, its first and
+    last run as ``label(i)`` names them, times and provenance), and ``write()`` is called.
+
+    Returns:
+        The number of slices run.
+    """
+    import jax
+    from push_t_table import slice_time_short
+
+    from wpjax.results import provenance
+
+    num = -(-total // batch)
+    compile_s = min((e["compile_s"] for e in slices if e.get("compile_s")), default=None)
+    ran = 0
+    for s in range(num):
+        idx = np.arange(s * batch, min((s + 1) * batch, total))
+        if done(idx):
+            continue
+        walls = {i: e["wall_s"] for i, e in enumerate(slices)}
+        short = slice_time_short(time_limit, walls, compile_s, now=now(), start=start)
+        if short:
+            print(f"stopping before slice {s + 1}/{num}: {short}; the same command with "
+                  f"--merge runs the rest", flush=True)  # fmt: skip
+            break
+        padded = np.concatenate([idx, np.full(batch - len(idx), idx[-1])])
+        key = jax.random.PRNGKey(plan_seed)
+        key = key if num == 1 else jax.random.fold_in(key, s)
+        print(f"slice {s + 1}/{num}: {label(idx[0])} to {label(idx[-1])}", flush=True)
+        wall, c_s = run(s, idx, padded, key)
+        compile_s, ran = None, ran + 1
+        slices.append(dict(index=s, of=num, first=label(idx[0]), last=label(idx[-1]),
+                           wall_s=wall, compile_s=c_s,
+                           provenance={k: v for k, v in provenance().items()
+                                       if k != "command"}))  # fmt: skip
+        write()
+    return ran

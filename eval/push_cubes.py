@@ -234,21 +234,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--goal-seed", type=int, default=12)
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
-    p.add_argument("--batch", type=int, default=None,
-                   help="problems per jitted call (default: every task's problems in one); "
-                   "the results are written after each slice")  # fmt: skip
-    p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="start no slice that would end more than S seconds after the script "
-                   "started (from the slice and compile times so far); --merge continues")
+    agent_common.add_slice_flags(p)
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
     args = p.parse_args(argv)
     args.num_problems = args.num_problems or (3 if args.tiny else 50)
     if args.num_problems < 1:
         p.error(f"--num-problems must be >= 1, got {args.num_problems}")
-    if args.batch is not None and args.batch < 1:
-        p.error(f"--batch must be >= 1, got {args.batch}")
-    if args.time_limit is not None and not args.time_limit > 0:
-        p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
+    agent_common.check_slice_flags(p, args)
     agent_common.check_model_flags(p, args)
     return args
 
@@ -265,9 +257,7 @@ def models_record(args) -> dict:
 
 
 def main(argv=None) -> int:
-    from push_t_table import plan_figure, slice_time_short  # the push-T table's
-
-    from wpjax.results import provenance
+    from push_t_table import plan_figure  # the push-T table's
 
     args = parse_args(argv)
     n = args.num_problems
@@ -305,23 +295,17 @@ def main(argv=None) -> int:
     goals = np.stack([g for _, _, g, _ in made])
     cubes = [c for _, _, _, c in made]
     both = starts.take(np.tile(np.arange(n), len(args.tasks)))
-    num_slices = -(-total // batch)
     # --merge: the problems of this run already in --out (same settings) are kept, and a slice
     # whose problems are all there is not run again
     kept = {(r["task"], r["problem"]): r for r in (old or {}).get("per_problem", [])}
     figures = set((old or {}).get("figures", []))
-    fig_path = {task: args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
-                for task in args.tasks}  # fmt: skip
     rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
-    slices = dict((old or {}).get("slices", {}))
+    slices = (old or {}).get("slices", [])
+    if isinstance(slices, dict):  # as the first sliced runs wrote them (index -> entry)
+        slices = [dict(index=int(k), **slices[k]) for k in sorted(slices, key=int)]
+    slices = list(slices)
     compiled: dict = {}
-    # until the program is compiled, the next slice's estimate adds the quickest compile on
-    # record (a machine's compilation cache can make it much quicker; the estimate errs long)
-    compile_s = min((v["compile_s"] for v in slices.values() if v.get("compile_s")),
-                    default=None)  # fmt: skip
-    ran = 0
-    print(f"tasks {args.tasks}: {total} problems in {num_slices} slice(s) of {batch}",
-          flush=True)  # fmt: skip
+    print(f"tasks {args.tasks}: {total} problems in slices of {batch}", flush=True)
 
     def write():
         records = sorted(kept.values(), key=lambda r: (TASKS.index(r["task"]), r["problem"]))
@@ -333,27 +317,10 @@ def main(argv=None) -> int:
             extra["merged"] = old.get("merged", []) + [{"provenance": old.get("provenance")}]
         write_results(args.out, rows, extra=extra)
 
-    for s in range(num_slices):
-        idx = np.arange(s * batch, min((s + 1) * batch, total))
-        if all((made[i][0], made[i][1]) in kept for i in idx):
-            continue
-        slice_s = {k: v["wall_s"] for k, v in slices.items() if "wall_s" in v}
-        short = slice_time_short(args.time_limit, slice_s, compile_s, start=T0)
-        if short:
-            print(f"stopping before slice {s + 1}/{num_slices}: {short}; the same command "
-                  f"with --merge runs the rest", flush=True)  # fmt: skip
-            break
-        run = np.concatenate([idx, np.full(batch - len(idx), idx[-1])])  # pad the last slice
-        key = jax.random.PRNGKey(args.plan_seed)
-        key = key if num_slices == 1 else jax.random.fold_in(key, s)
-        print(f"slice {s + 1}/{num_slices}: problems {idx[0]}-{idx[-1]}", flush=True)
-        ep, free, c_s, wall, chunk = run_task(
-            args, scene, wm, wm_params, prior, prior_params, both.take(run), goals[run],
-            [cubes[i] for i in run], key, compiled)  # fmt: skip
-        compile_s, ran = None, ran + 1
-        slices[str(s)] = dict(problems=[int(idx[0]), int(idx[-1])], wall_s=wall,
-                              compile_s=c_s, provenance={k: v for k, v in provenance().items()
-                                                         if k != "command"})  # fmt: skip
+    def run(s, idx, padded, key):
+        ep, free, compile_s, wall, chunk = run_task(
+            args, scene, wm, wm_params, prior, prior_params, both.take(padded), goals[padded],
+            [cubes[i] for i in padded], key, compiled)  # fmt: skip
         for task in args.tasks:
             sel = [k for k, i in enumerate(idx) if made[i][0] == task]
             if not sel:
@@ -366,9 +333,16 @@ def main(argv=None) -> int:
                 rec["slice"], rec["wall_s"] = s, wall / len(idx)
                 kept[(task, rec["problem"])] = rec
             if args.figures > 0 and made[idx[sel[0]]][1] == 0:  # the task's first problems
-                plan_figure(fig_path[task], scene, part, chunk, args.figures)
-                figures.add(rel(fig_path[task]))
-        write()
+                path = args.out.parent / "figures" / f"{args.out.stem}_{task}.png"
+                plan_figure(path, scene, part, chunk, args.figures)
+                figures.add(rel(path))
+        return wall, compile_s
+
+    ran = agent_common.run_slices(
+        total, batch, args.plan_seed, slices,
+        done=lambda idx: all((made[i][0], made[i][1]) in kept for i in idx), run=run,
+        write=write, label=lambda i: f"{made[i][0]} {made[i][1]}",
+        time_limit=args.time_limit, start=T0)  # fmt: skip
     if ran == 0:
         print(f"nothing run: {len(kept)} problems kept in {args.out}", flush=True)
     return 0

@@ -169,19 +169,21 @@ def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tm
         log = Log(np.full(b, steps), np.full(b, 2), np.zeros((b, steps, 2)))
         first = not compiled
         compiled[b] = "program"
-        pc.T0 -= 300.0  # the stand-in's run time passes on the script's clock
+        clock[0] += 300.0  # the stand-in's run time passes on the script's clock
         return Ep(poses, init, log), np.zeros((b, steps, 3), bool), 10.0 * first, 300.0, 8
 
     monkeypatch.setattr(pc, "run_task", fake_run)
+    clock = [0.0]
+    monkeypatch.setattr(pc.agent_common, "now", lambda: pc.T0 + clock[0])
     out = tmp_path / "push_cubes.json"
     argv = ["--starts", str(files), "--world-model", str(wm), "--prior", str(wm),
             "--num-problems", str(n), "--batch", "2", "--figures", "0", "--out", str(out)]
-    monkeypatch.setattr(pc, "T0", __import__("time").monotonic())
     assert pc.main([*argv, "--time-limit", "700"]) == 0  # 300 s, 600 s; a third: no
     doc = json.loads(out.read_text())
     assert [c[0] for c in calls] == [[0, 1], [2, 0]]
-    assert sorted(doc["slices"]) == ["0", "1"] and doc["slices"]["0"]["compile_s"] == 10.0
-    assert doc["slices"]["1"]["problems"] == [2, 3] and doc["slices"]["1"]["compile_s"] == 0
+    assert [e["index"] for e in doc["slices"]] == [0, 1] and doc["slices"][0]["compile_s"] == 10
+    assert doc["slices"][1]["first"] == "all 2" and doc["slices"][1]["last"] == "one 0"
+    assert doc["slices"][1]["compile_s"] == 0 and doc["slices"][1]["of"] == 3
     rows = {r["task"]: r for r in doc["rows"]}
     assert rows["all"]["complete"] and rows["all"]["problems"] == 3
     assert rows["one"]["problems"] == 1 and not rows["one"]["complete"]
@@ -192,7 +194,7 @@ def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tm
     assert doc["config"]["batch"] == 2 and set(doc["config"]["models"]) == {"world_model",
                                                                            "prior"}
     # the rest, with --merge: only the last slice runs (its last row padded), with its own key
-    monkeypatch.setattr(pc, "T0", __import__("time").monotonic())
+    clock[0] = 0.0  # a new process
     assert pc.main([*argv, "--merge", "--time-limit", "700"]) == 0
     assert [c[0] for c in calls] == [[0, 1], [2, 0], [1, 2]]
     assert len({str(c[1]) for c in calls}) == 3
@@ -200,7 +202,7 @@ def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tm
     assert all(r["complete"] and r["problems"] == 3 for r in doc["rows"])
     assert [(r["task"], r["problem"]) for r in doc["per_problem"]][3:] == \
         [("one", 0), ("one", 1), ("one", 2)]
-    assert sorted(doc["slices"]) == ["0", "1", "2"] and len(doc["merged"]) == 1
+    assert [e["index"] for e in doc["slices"]] == [0, 1, 2] and len(doc["merged"]) == 1
     assert pc.main([*argv, "--merge"]) == 0 and len(calls) == 3  # all there: nothing runs
     (wm / "p").write_text("other weights")  # other models: refused before any work
     with pytest.raises(SystemExit, match=r"other settings \(models differ\)"):
