@@ -195,6 +195,17 @@ def merge_earlier(old: dict | None, rows: list[dict], extra: dict, field: str,
     return rows, extra
 
 
+def models_record(args: argparse.Namespace) -> dict:
+    """The models' files by content (the world model, the prior and a trained encoder), for
+    an evaluation's ``config``: ``--merge`` then keeps only results of the same models."""
+    from wpjax.results import files_digest
+
+    paths = dict(world_model=args.world_model, prior=args.prior)
+    if str(args.encoder) != "pixel":
+        paths["encoder"] = Path(args.encoder)
+    return {k: files_digest(Path(v), content=True) for k, v in paths.items()}
+
+
 def add_slice_flags(p: argparse.ArgumentParser) -> None:
     """``--batch`` and ``--time-limit`` of an evaluation that runs in slices
     (:func:`run_slices`)."""

@@ -19,13 +19,22 @@ chain), both from amodal masks at ``--metric-resolution`` (128) px; the same for
 as the do-nothing reference. Per length: mean and median of both, the best and the worst
 problem. Multi-modality: the problems of ``--multimodal-length`` (32) run again with another
 planner key; the report gives the mean distance between the two runs' pusher paths and the
-IoU between their final chains (1 and 0 cm: the same strategy). Every run, the repeats
-included, is one row of a single batch (one compilation; ``wall_s_batch`` is its run time).
+IoU between their final chains (1 and 0 cm: the same strategy).
 
-A long evaluation can run in parts: ``--lengths 32 64 --merge`` keeps the rows of the other
-lengths already in ``--out`` (made with the same settings), and its multi-modality runs if this
-part has none; the IoU figure is redrawn over all lengths, and each part's cases figure is
-``<out stem>_cases_L<lengths>.png``. Each part is its own batch, with its own planner keys.
+The runs (every problem, then the repeats) share one compiled agent. ``--batch B`` runs them
+``B`` at a time (default: all in one batch, with key ``PRNGKey(--plan-seed)``; slice ``s`` of
+several plans with ``fold_in`` of that key and ``s``) and writes the results after every
+slice: ``per_problem`` and ``repeats`` records (with each run's final chain and, at the
+multi-modality length, its pusher path, so that the measures over all runs can be redrawn
+from the file), ``slices`` (their times and provenance), and rows that say how many of each
+length's problems are done (``problems``, ``complete``). ``--time-limit S`` starts no slice
+that would end more than S seconds after the script started (as in ``eval/push_cubes.py``).
+``--merge`` keeps the runs already in ``--out`` (made with the same settings, the models
+compared by content) and skips the slices whose runs are all there, so a run cut off by a
+time limit continues where it stopped; it can also add other lengths: ``--lengths 32 64
+--merge`` keeps the rows of the lengths already there. The IoU figure is redrawn over all
+lengths, and with ``--merge`` the cases figure of this run's lengths is
+``<out stem>_cases_L<lengths>.png``.
 
 Problem file: ``--data D --save-starts FILE.npz`` draws the problems of every length
 (histories as long as ``--world-model``'s if given, else 4 frames) and writes them, each
@@ -38,7 +47,8 @@ problems are the same states on every machine. The committed
 --resolution 64 --seed 0``.
 
 Output (``--out``, default ``eval/results/push_chain.json``): ``rows`` one per length,
-``per_problem`` records, ``multimodality``, ``figures/<out stem>_iou.png`` (IoU and
+``per_problem`` and ``repeats`` records, ``multimodality``, ``slices``,
+``figures/<out stem>_iou.png`` (IoU and
 coverage against length, medians) and ``figures/<out stem>_cases.png`` (the best and the worst
 problem of each length: goal chain green, final chain red, overlap yellow, start blue).
 """
@@ -48,11 +58,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+T0 = time.monotonic()  # --time-limit counts from here, before JAX is imported
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # eval/agent_common.py
@@ -203,6 +216,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--multimodal-length", type=int, default=None, help="(32; tiny 8; 0: none)")
     p.add_argument("--metric-resolution", type=int, default=128)
+    agent_common.add_slice_flags(p)
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_chain.json")
     args = p.parse_args(argv)
     args.lengths = args.lengths or ([4, 8] if args.tiny else [8, 16, 32, 64])
@@ -214,6 +228,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.save_starts is None and args.multimodal_length and \
             args.multimodal_length not in args.lengths:
         p.error(f"--multimodal-length {args.multimodal_length} is not one of --lengths")
+    agent_common.check_slice_flags(p, args)
     agent_common.check_model_flags(p, args)
     return args
 
@@ -233,14 +248,16 @@ def main(argv=None) -> int:
     config = dict(lengths=args.lengths, per_length=args.per_length, seed=args.seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   metric_resolution=args.metric_resolution,
-                  budgets=dataclasses.asdict(args.budgets))  # fmt: skip
+                  budgets=dataclasses.asdict(args.budgets),
+                  models=agent_common.models_record(args))  # fmt: skip
     if args.held_out_fraction != 0.1 or args.split_seed != 0:
         config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
+    if args.batch is not None:
+        config["batch"] = args.batch
     old = agent_common.merge_base(args, config, ignore=("lengths",))  # before any work
     ds, wm, wm_params, prior, prior_params = agent_common.load_models(args, "push_chain")
-    # every length in one batch (one compilation); problem b of length L is row offset[L] + b
     if ds is None:
         starts, goal, goal_frames = file_problems(args, wm.history)
     else:
@@ -253,81 +270,142 @@ def main(argv=None) -> int:
     g_sim = jax.tree.map(jnp.asarray, goal)
     length_of = np.repeat(args.lengths, args.per_length)
     g_poses = np.asarray(poses_of(g_sim))
+    g_pusher = np.asarray(pusher_of(g_sim))
+    s_pusher = np.asarray(pusher_of(jax.tree.map(jnp.asarray, starts.sim)))
     num = len(length_of)
-    # the multi-modality runs (the problems of one length again, each with its own planner key:
-    # the batch's key is split per row) join the same batch, so one compilation serves all
+    # the runs: every problem, then the multi-modality repeats (the problems of one length
+    # again, each with its own planner key: each row of a slice gets its own split of the key)
     mm = np.flatnonzero(length_of == args.multimodal_length) if args.multimodal_length else []
     rows_run = np.concatenate([np.arange(num), mm]).astype(np.int64)
-    key = jax.random.PRNGKey(args.plan_seed)
-    ep_all, compile_s, wall = tasks.run_method(
-        scene, wm, wm_params, prior, prior_params, method, starts.take(rows_run),
-        g_poses[rows_run], goal_frames[rows_run], args.budgets, key,
-        min_plan_return=args.min_plan_return, mesh=args.mesh)  # fmt: skip
-    print(f"{len(rows_run)} runs ({num} problems + {len(mm)} again): compiled in "
-          f"{compile_s:.1f} s, ran in {wall:.1f} s", flush=True)  # fmt: skip
-    ep = jax.tree.map(lambda x: x[:num], ep_all)
-    goal_m = chain_masks(metric, g_poses, pusher_of(g_sim))
-    final_m = chain_masks(metric, ep.poses[:, -1], ep.pusher[:, -1])
-    start_m = chain_masks(metric, ep.initial_poses,
-                          pusher_of(jax.tree.map(jnp.asarray, starts.sim)))  # fmt: skip
-    iou, cov = overlap(final_m, goal_m)
-    iou0, cov0 = overlap(start_m, goal_m)
-    records = [dict(length=int(length_of[b]), problem=b % args.per_length,
-                    episode=int(starts.episode[b]), step=int(starts.step[b]), iou=float(iou[b]),
-                    coverage=float(cov[b]), start_iou=float(iou0[b]),
-                    start_coverage=float(cov0[b]), steps=int(ep.log.num_steps[b]),
-                    plans=int(ep.log.num_plans[b]))
-               for b in range(len(iou))]  # fmt: skip
-    rows = []
-    for length in args.lengths:
-        sel = length_of == length
-        i, c = iou[sel], cov[sel]
-        rows.append(dict(scene="push_chain", length=length, problems=int(sel.sum()),
-                         iou_mean=float(i.mean()), iou_median=float(np.median(i)),
-                         coverage_mean=float(c.mean()), coverage_median=float(np.median(c)),
-                         start_iou_median=float(np.median(iou0[sel])),
-                         start_coverage_median=float(np.median(cov0[sel])),
-                         best_problem=int(np.argmax(i)), worst_problem=int(np.argmin(i)),
-                         compile_s=compile_s, wall_s_batch=wall,
-                         runs_in_batch=len(rows_run)))  # fmt: skip
-    multi = None
-    if args.multimodal_length:
-        ep2 = jax.tree.map(lambda x: x[num:], ep_all)
-        n = np.minimum(ep.log.num_steps[mm], ep2.log.num_steps)
-        gap = [float(np.linalg.norm(ep.pusher[b, : max(m, 1)] - ep2.pusher[j, : max(m, 1)],
-                                    axis=-1).mean() * 100)
-               for j, (b, m) in enumerate(zip(mm, n, strict=True))]  # fmt: skip
-        iou12, _ = overlap(final_m[mm], chain_masks(metric, ep2.poses[:, -1], ep2.pusher[:, -1]))
-        multi = dict(length=args.multimodal_length, problems=len(mm),
-                     pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
-                     final_chain_iou_between_runs=iou12.tolist())  # fmt: skip
-    cases = []
-    for r in rows:
-        sel = np.flatnonzero(length_of == r["length"])
-        for which in ("best", "worst"):
-            b = sel[r[f"{which}_problem"]]
-            cases.append((f"L={r['length']} {which}: IoU {iou[b]:.2f}",
-                          overlay(goal_m[b], final_m[b], start_m[b])))  # fmt: skip
-    # a run in parts (--merge) keeps each part's cases under its own name
-    part = "_L" + "-".join(map(str, args.lengths)) if args.merge else ""
-    cases_fig = args.out.parent / "figures" / f"{args.out.stem}_cases{part}.png"
-    cases_figure(cases_fig, cases)
-    fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
-    rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
-    extra = dict(per_problem=records, multimodality=multi, figures=[rel(fig), rel(cases_fig)],
-                 config=config)
-    rows, extra = agent_common.merge_earlier(old, rows, extra, "length")
-    rows.sort(key=lambda r: r["length"])
-    extra["config"] = dict(config, lengths=[r["length"] for r in rows])
-    old_multi = (old or {}).get("multimodality")
-    if multi is None and old_multi and old_multi["length"] in extra["config"]["lengths"]:
-        extra["multimodality"] = old_multi  # made by an earlier part
-    med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
-    plot_errors(fig, np.array([r["length"] for r in rows]),
-                [("chain IoU with the goal", med("iou"), med("start_iou")),
-                 ("coverage of the goal chain", med("coverage"), med("start_coverage"))],
-                xlabel="problem length (steps)", labels=("after the episode", "at the start"))
-    write_results(args.out, rows, extra=extra)
+    kinds = ["problem"] * num + ["repeat"] * len(mm)
+    name = lambda b: (int(length_of[b]), int(b % args.per_length))  # noqa: E731
+    total = len(rows_run)
+    batch = total if args.batch is None else min(args.batch, total)
+    # --merge: the runs already in --out (same settings) are kept, and a slice whose runs are
+    # all there is not run again; a problem's key is (length, index within its length)
+    kept = {"problem": {(r["length"], r["problem"]): r for r in (old or {}).get("per_problem", [])},
+            "repeat": {(r["length"], r["problem"]): r for r in (old or {}).get("repeats", [])}}
+    slices = list((old or {}).get("slices", []))
+    compiled: dict = {}
+    masks = lambda poses, pusher: chain_masks(metric, np.asarray(poses, np.float32),  # noqa: E731
+                                              np.asarray(pusher, np.float32))  # fmt: skip
+    print(f"{total} runs ({num} problems + {len(mm)} again) in slices of {batch}", flush=True)
+
+    def run(s, idx, padded, key):
+        sel = rows_run[padded]
+        ep, compile_s, wall = tasks.run_method(
+            scene, wm, wm_params, prior, prior_params, method, starts.take(sel), g_poses[sel],
+            goal_frames[sel], args.budgets, key, min_plan_return=args.min_plan_return,
+            mesh=args.mesh, compiled=compiled)  # fmt: skip
+        print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
+        ep = jax.tree.map(lambda x: np.asarray(x)[: len(idx)], ep)
+        b_of = rows_run[idx]
+        iou, cov = overlap(masks(ep.poses[:, -1], ep.pusher[:, -1]),
+                           masks(g_poses[b_of], g_pusher[b_of]))  # fmt: skip
+        iou0, cov0 = overlap(masks(ep.initial_poses, s_pusher[b_of]),
+                             masks(g_poses[b_of], g_pusher[b_of]))  # fmt: skip
+        for k, (i, b) in enumerate(zip(idx, b_of, strict=True)):
+            length, problem = name(b)
+            n = int(ep.log.num_steps[k])
+            rec = dict(length=length, problem=problem, episode=int(starts.episode[b]),
+                       step=int(starts.step[b]), iou=float(iou[k]), coverage=float(cov[k]),
+                       start_iou=float(iou0[k]), start_coverage=float(cov0[k]), steps=n,
+                       plans=int(ep.log.num_plans[k]), slice=s, wall_s=wall / len(idx),
+                       final_poses=np.round(ep.poses[k, -1], 5).tolist(),
+                       final_pusher=np.round(ep.pusher[k, -1], 5).tolist())  # fmt: skip
+            if length == args.multimodal_length:  # its path, for the multi-modality measure
+                rec["pusher_path"] = np.round(ep.pusher[k, : max(n, 1)], 4).tolist()
+            kept[kinds[i]][(length, problem)] = rec
+        return wall, compile_s
+
+    def write():
+        records = sorted(kept["problem"].values(), key=lambda r: (r["length"], r["problem"]))
+        rows = []
+        for length in sorted({r["length"] for r in records}):
+            rs = [r for r in records if r["length"] == length]
+            i = np.array([r["iou"] for r in rs])
+            c = np.array([r["coverage"] for r in rs])
+            wall = float(sum(r["wall_s"] for r in rs))
+            rows.append(dict(scene="push_chain", length=length, problems=len(rs),
+                             complete=len(rs) == args.per_length,
+                             iou_mean=float(i.mean()), iou_median=float(np.median(i)),
+                             coverage_mean=float(c.mean()), coverage_median=float(np.median(c)),
+                             start_iou_median=float(np.median([r["start_iou"] for r in rs])),
+                             start_coverage_median=float(np.median([r["start_coverage"]
+                                                                    for r in rs])),
+                             best_problem=rs[int(np.argmax(i))]["problem"],
+                             worst_problem=rs[int(np.argmin(i))]["problem"],
+                             wall_s=wall, wall_s_per_problem=wall / len(rs)))  # fmt: skip
+        extra = dict(per_problem=records,
+                     repeats=sorted(kept["repeat"].values(),
+                                    key=lambda r: (r["length"], r["problem"])),
+                     multimodality=multimodality(kept), slices=slices,
+                     config=dict(config, lengths=[r["length"] for r in rows]))  # fmt: skip
+        # this run's lengths' best and worst problems (a run in parts, --merge: each part's
+        # cases under its own name)
+        part = "_L" + "-".join(map(str, args.lengths)) if args.merge else ""
+        cases_fig = args.out.parent / "figures" / f"{args.out.stem}_cases{part}.png"
+        cases = []
+        for r in rows:
+            if r["length"] not in args.lengths:
+                continue
+            for which in ("best", "worst"):
+                rec = kept["problem"][(r["length"], r[f"{which}_problem"])]
+                b = int(np.flatnonzero(length_of == r["length"])[rec["problem"]])
+                goal_m, start_m = (masks(p[b:b + 1], q[b:b + 1]) for p, q in
+                                   ((g_poses, g_pusher), (starts_poses, s_pusher)))  # fmt: skip
+                final_m = masks([rec["final_poses"]], [rec["final_pusher"]])
+                cases.append((f"L={r['length']} {which}: IoU {rec['iou']:.2f}",
+                              overlay(goal_m[0], final_m[0], start_m[0])))  # fmt: skip
+        fig = args.out.parent / "figures" / f"{args.out.stem}_iou.png"
+        rel = lambda f: str(f.relative_to(ROOT) if f.is_relative_to(ROOT) else f)  # noqa: E731
+        figures = set((old or {}).get("figures", [])) | {rel(fig)}
+        if cases:
+            cases_figure(cases_fig, cases)
+            figures.add(rel(cases_fig))
+        extra["figures"] = sorted(figures)
+        if old is not None:
+            extra["merged"] = old.get("merged", []) + [{"provenance": old.get("provenance")}]
+        med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
+        plot_errors(fig, np.array([r["length"] for r in rows]),
+                    [("chain IoU with the goal", med("iou"), med("start_iou")),
+                     ("coverage of the goal chain", med("coverage"), med("start_coverage"))],
+                    xlabel="problem length (steps)",
+                    labels=("after the episode", "at the start"))  # fmt: skip
+        write_results(args.out, rows, extra=extra)
+
+    def multimodality(kept):
+        """The two runs of each problem that has both (the multi-modality length's):
+        the mean distance between their pusher paths (over the steps both ran) and the IoU
+        of their final chains; None without any."""
+        pairs = sorted(k for k in kept["repeat"] if k in kept["problem"]
+                       and "pusher_path" in kept["problem"][k])  # fmt: skip
+        if not pairs:
+            return None
+        length = pairs[0][0]
+        pairs = [k for k in pairs if k[0] == length]
+        gap, iou12 = [], []
+        for k in pairs:
+            a, b = (np.asarray(kept[w][k]["pusher_path"]) for w in ("problem", "repeat"))
+            m = max(min(len(a), len(b)), 1)
+            gap.append(float(np.linalg.norm(a[:m] - b[:m], axis=-1).mean() * 100))
+            fa, fb = (masks([kept[w][k]["final_poses"]], [kept[w][k]["final_pusher"]])
+                      for w in ("problem", "repeat"))  # fmt: skip
+            iou12.append(float(overlap(fa, fb)[0][0]))
+        return dict(length=length, problems=len(pairs),
+                    complete=len(pairs) == args.per_length,
+                    pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
+                    final_chain_iou_between_runs=iou12)  # fmt: skip
+
+    starts_poses = np.asarray(poses_of(jax.tree.map(jnp.asarray, starts.sim)))
+    done = lambda idx: all(name(rows_run[i]) in kept[kinds[i]] for i in idx)  # noqa: E731
+    ran = agent_common.run_slices(
+        total, batch, args.plan_seed, slices, done=done, run=run, write=write,
+        label=lambda i: f"{kinds[i]} L={name(rows_run[i])[0]} #{name(rows_run[i])[1]}",
+        time_limit=args.time_limit, start=T0)  # fmt: skip
+    if ran == 0:
+        print(f"nothing run: {sum(map(len, kept.values()))} runs kept in {args.out}",
+              flush=True)  # fmt: skip
     return 0
 
 

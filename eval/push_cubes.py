@@ -245,17 +245,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def models_record(args) -> dict:
-    """The models' files by content (the world model, the prior and a trained encoder), so
-    that ``--merge`` keeps only results of the same models."""
-    from wpjax.results import files_digest
-
-    paths = dict(world_model=args.world_model, prior=args.prior)
-    if str(args.encoder) != "pixel":
-        paths["encoder"] = Path(args.encoder)
-    return {k: files_digest(Path(v), content=True) for k, v in paths.items()}
-
-
 def main(argv=None) -> int:
     from push_t_table import plan_figure  # the push-T table's
 
@@ -272,7 +261,8 @@ def main(argv=None) -> int:
     config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
-                  min_goal_shift_m=MIN_GOAL_SHIFT_M, models=models_record(args))  # fmt: skip
+                  min_goal_shift_m=MIN_GOAL_SHIFT_M,
+                  models=agent_common.models_record(args))  # fmt: skip
     if args.batch is not None:
         config["batch"] = batch
     if args.held_out_fraction != 0.1 or args.split_seed != 0:

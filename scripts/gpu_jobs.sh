@@ -124,15 +124,19 @@
 #                 for the world model, the configs' 4 and 5 minutes for the others; sharing
 #                 the GPU, each makes fewer steps in its minutes than alone: their
 #                 metrics.jsonl say how many), returned as those steps return them: the
-#                 three models of a scene in one call after its data step
+#                 three models of a scene in one call after its data step. The prior and the
+#                 encoder start when the world model's metrics.jsonl has its first line, or
+#                 after MODELS_WAIT s (150): started with it on an H100, its first step
+#                 came 138 s after its start (its compile times kernels on the GPU), and it
+#                 ran at 13 steps/s beside them and 25 alone (push-cubes, 2026-12-25: 2,924
+#                 steps in 5 minutes, 394 s for data and models)
 #   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs and
-#                 --merge, EVAL_ARGS appended. Push-cubes runs in slices of SCENE_BATCH (20)
-#                 problems, each written as it ends (and mirrored to OUT), with
-#                 --time-limit, so a call starts no slice it cannot finish and the next call
-#                 continues (100 problems, about 10 s each on an H100: two or three calls).
-#                 Push-chain runs one part of the evaluation per call if all of it exceeds
-#                 a call's limit ("--lengths 8 16 --multimodal-length 0", then "--lengths 32
-#                 64"); merged into runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
+#                 --merge, EVAL_ARGS appended, in slices of SCENE_BATCH (20) runs, each
+#                 written as it ends (and mirrored to OUT), with --time-limit, so a call
+#                 starts no slice it cannot finish and the next call on the machine
+#                 continues (push-cubes: 100 problems, 200 s a slice on an H100, two slices
+#                 a call; push-chain: 80 problems and 20 repeats) into
+#                 runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
 #                 the problems come from the committed problem file
 #                 (eval/starts/push_cubes_seed11.npz, push_chain_seed13.npz: the same states
 #                 on every machine, so this step needs no play data), else from the data
@@ -209,7 +213,7 @@ T0=$(date +%s)
 call=() plain='^[A-Za-z0-9_./:=,+@%$-]*$'
 for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CACHE_DIR \
          RETURN_CACHE RETURN_TRACES PROFILE_VARIANT MPC_VARIANTS REPEATS EVAL_ARGS SCENE_BATCH \
-         DEMOS DEMO_ROUND \
+         MODELS_WAIT DEMOS DEMO_ROUND \
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
@@ -337,8 +341,12 @@ for s in "$@"; do
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) train_wm ;;
     models) # the three trainers at once on the one GPU, each with its share of the memory
-            # (JAX would otherwise take 75% for the first); each stops at its own budget
+            # (JAX would otherwise take 75% for the first); each stops at its own budget. The
+            # prior and the encoder start once the world model logs its first steps (at most
+            # MODELS_WAIT s, 150), so that they do not share the GPU with its compilation
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
+            for _ in $(seq "${MODELS_WAIT:-150}"); do
+              [ -s "runs/wm_$sc/metrics.jsonl" ] && break; sleep 1; done
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_prior ) &
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_encoder ) &
             wait ;;
@@ -365,15 +373,14 @@ for s in "$@"; do
                  || cp "eval/results/$sc.json" "runs/${sc}_eval/"
                f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
                probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
-               # push-cubes runs in slices of SCENE_BATCH, each written as it ends (and
-               # copied to OUT), starting none that cannot end in time; --merge continues it
-               tl=$(cut 590) sl=()
-               [ "$sc" = push_cubes ] && sl=(--batch "${SCENE_BATCH:-20}" \
-                 --time-limit $((tl > 35 ? tl - 5 : 30)))
+               # slices of SCENE_BATCH runs, each written as it ends (and copied to OUT),
+               # starting none that cannot end in time; --merge continues it
+               tl=$(cut 590)
+               sl=(--batch "${SCENE_BATCH:-20}" --time-limit $((tl > 35 ? tl - 5 : 30)))
                mirror "runs/${sc}_eval/$sc.json"
                step sceneeval "$tl" python3 "eval/$sc.py" "${probs[@]}" \
                  --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
-                 --encoder "runs/encoder_$sc/params" --merge ${sl[@]+"${sl[@]}"} ${EVAL_ARGS:-} \
+                 --encoder "runs/encoder_$sc/params" --merge "${sl[@]}" ${EVAL_ARGS:-} \
                  --out "runs/${sc}_eval/$sc.json"
                unmirror
                cp -r "runs/${sc}_eval/." "$OUT/" ;;

@@ -142,9 +142,10 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
 
 
 def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path):
-    """The models step with a stand-in python3 whose trainers take a second each: the three
-    run at the same time, each with its memory share, and each run comes back as its own
-    archive, as the wm, prior and encoder steps return them."""
+    """The models step with a stand-in python3 whose trainers take a second or two: the
+    prior and the encoder start once the world model has logged its first steps, the three
+    then run at the same time, each with its memory share, and each run comes back as its
+    own archive, as the wm, prior and encoder steps return them."""
     import json
     import sys
     import tarfile
@@ -158,8 +159,15 @@ if len(sys.argv) > 1 and sys.argv[1].startswith("train/"):
     out = a[a.index("--out") + 1]
     os.makedirs(os.path.join(out, "params"))
     t0 = time.time()
-    time.sleep(1.0)
-    json.dump(dict(script=sys.argv[1], start=t0, end=time.time(), argv=a,
+    if sys.argv[1] == "train/world_model.py":  # its first steps logged, then 2 s more
+        time.sleep(0.5)
+        open(os.path.join(out, "metrics.jsonl"), "w").write('{{"step": 100}}\\n')
+        logged = time.time()
+        time.sleep(2.0)
+    else:
+        logged = None
+        time.sleep(1.0)
+    json.dump(dict(script=sys.argv[1], start=t0, end=time.time(), argv=a, logged=logged,
                    fraction=os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")),
               open(os.path.join(out, "ran.json"), "w"))
     sys.exit(0)
@@ -182,6 +190,8 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     assert {k: v["fraction"] for k, v in ran.items()} == {"wm": ".5", "prior": ".2",
                                                           "encoder": ".2"}
     assert max(v["start"] for v in ran.values()) < min(v["end"] for v in ran.values())
+    # the others start once the world model has logged (its compile done)
+    assert min(ran["prior"]["start"], ran["encoder"]["start"]) >= ran["wm"]["logged"]
     assert "train.max_minutes=6" in ran["wm"]["argv"]
     assert ran["prior"]["argv"][ran["prior"]["argv"].index("--config") + 1] == \
         "configs/prior_push_cubes.py"

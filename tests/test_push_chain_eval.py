@@ -115,3 +115,96 @@ def test_problem_file_holds_every_length_with_its_goals(play_push_t16, play_push
                         *flags])  # fmt: skip
     with pytest.raises(SystemExit, match="lacks the goals of a push-chain problem file"):
         pch.file_problems(a, tasks.START_HISTORY)
+
+
+def test_a_run_in_slices_keeps_both_runs_of_a_problem_for_the_multimodality(tmp_path,
+                                                                           monkeypatch):
+    """``--batch``, ``--time-limit`` and ``--merge`` with the agent replaced by a stand-in:
+    the repeats of the multi-modality length may run in another slice, or another process,
+    than their problems, and the measure over both runs still comes out of the file."""
+    import json
+    import types
+    from typing import NamedTuple
+
+    import jax
+    import jax.numpy as jnp
+
+    from wpjax.agent import tasks
+    from wpjax.sim import SimState, make_scene
+
+    class Log(NamedTuple):
+        num_steps: np.ndarray
+        num_plans: np.ndarray
+
+    class Ep(NamedTuple):
+        poses: np.ndarray
+        pusher: np.ndarray
+        initial_poses: np.ndarray
+        log: Log
+
+    scene = make_scene("push_chain", resolution=16)
+    n, steps = 3, 4
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(3), 2 * n))
+    sims = jax.tree.map(np.asarray, sims)
+    starts = tasks.StartSet(sim=SimState(qpos=sims.qpos[:n], qvel=sims.qvel[:n]),
+                            frames=np.zeros((n, 2, 16, 16, 3), np.uint8),
+                            actions=np.zeros((n, 2, 2), np.float32), episode=np.arange(n),
+                            step=np.zeros(n, np.int64), seed=13)  # fmt: skip
+    goal = SimState(qpos=sims.qpos[n:], qvel=sims.qvel[n:])
+    wm = tmp_path / "wm"
+    wm.mkdir()
+    (wm / "p").write_text("weights")
+    monkeypatch.setattr(pch.agent_common, "load_models",
+                        lambda args, scene: (None, types.SimpleNamespace(history=2), None,
+                                             None, None))  # fmt: skip
+    monkeypatch.setattr(pch, "file_problems",
+                        lambda args, h: (starts, goal, np.zeros((n, 16, 16, 3), np.uint8)))
+    monkeypatch.setattr(pch, "reward_method", lambda args, scene: None)
+    calls, clock = [], [0.0]
+    monkeypatch.setattr(pch.agent_common, "now", lambda: pch.T0 + clock[0])
+
+    def fake_run(scene_, wm_, wm_p, prior, prior_p, method, part, goal_poses, goal_frames,
+                 budgets, key, min_plan_return=None, mesh=None, compiled=None):
+        # a run ends on its goal when its start's episode is even; a repeat's pusher path
+        # (its second time in the calls) lies 1 cm beside the first's
+        b = len(goal_poses)
+        seen = [int(e) for c in calls for e in c]
+        calls.append([int(e) for e in part.episode])
+        init = np.asarray(jax.vmap(scene.poses)(jax.tree.map(jnp.asarray, part.sim)))
+        end = np.where((part.episode % 2 == 0)[:, None, None], goal_poses, init)
+        shift = np.array([0.01 * (int(e) in seen) for e in part.episode])
+        pusher = np.zeros((b, steps, 2))
+        pusher[..., 0] += shift[:, None]
+        clock[0] += 300.0
+        ep = Ep(np.repeat(end[:, None], steps, axis=1), pusher, init,
+                Log(np.full(b, steps), np.full(b, 1)))  # fmt: skip
+        return ep, 5.0, 300.0
+
+    monkeypatch.setattr(pch.tasks, "run_method", fake_run)
+    out = tmp_path / "push_chain.json"
+    argv = ["--starts", str(wm), "--world-model", str(wm), "--prior", str(wm), "--lengths",
+            "5", "--per-length", str(n), "--multimodal-length", "5", "--metric-resolution",
+            "32", "--batch", "2", "--out", str(out)]  # fmt: skip
+    assert pch.main([*argv, "--time-limit", "700"]) == 0  # 2 of the 3 slices of 6 runs
+    assert calls == [[0, 1], [2, 0]]
+    doc = json.loads(out.read_text())
+    (row,) = doc["rows"]
+    assert row["problems"] == 3 and row["complete"] and row["wall_s"] == pytest.approx(450)
+    assert [r["iou"] == 1.0 for r in doc["per_problem"]] == [True, False, True]
+    assert doc["per_problem"][1]["iou"] == pytest.approx(doc["per_problem"][1]["start_iou"])
+    assert row["best_problem"] == 0 and row["worst_problem"] == 1
+    mm = doc["multimodality"]
+    assert mm["problems"] == 1 and not mm["complete"]
+    assert mm["pusher_path_gap_cm"] == pytest.approx([1.0])
+    assert mm["final_chain_iou_between_runs"] == [1.0]
+    assert (tmp_path / "figures" / "push_chain_iou.png").is_file()
+    clock[0] = 0.0  # another process continues it
+    assert pch.main([*argv, "--merge", "--time-limit", "700"]) == 0
+    assert calls[2:] == [[1, 2]]
+    doc = json.loads(out.read_text())
+    mm = doc["multimodality"]
+    assert mm["complete"] and mm["pusher_path_gap_cm"] == pytest.approx([1.0] * 3)
+    assert [e["first"] for e in doc["slices"]] == ["problem L=5 #0", "problem L=5 #2",
+                                                   "repeat L=5 #1"]  # fmt: skip
+    assert (tmp_path / "figures" / "push_chain_cases_L5.png").is_file()
+    assert pch.main([*argv, "--merge"]) == 0 and len(calls) == 3  # all there: nothing runs
