@@ -243,3 +243,32 @@ def test_the_mpc_can_track_in_a_cheaper_sampler_of_the_same_network(setup):
         history=H, levels=(8, 16), res_blocks=1, cond_dim=16)), jax.random.key(1))  # fmt: skip
     with pytest.raises(ValueError, match="tracking_model must be world_model's network"):
         Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=other)
+
+
+def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():
+    """``tasks.run_method(compiled=...)``, as the scene evaluations' slices call it: a later
+    batch of the same size runs the program compiled for the first (no compile time) and
+    gives what that compile gave."""
+    from wpjax.agent import tasks
+
+    s = tiny_problems()
+    scene, agent = s["scene"], s["agent"]
+    method = tasks.RewardMethod("latent", agent.value_fn, s["params"].reward,
+                                lambda p, f, g_frame, g_poses: g_frame)  # fmt: skip
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(5), 2))
+    frames = jax.vmap(lambda x: jnp.stack([scene.render(x)] * H))(sims)
+    starts = tasks.StartSet(sim=jax.tree.map(np.asarray, sims), frames=np.asarray(frames),
+                            actions=np.zeros((2, H, 2), np.float32), episode=np.arange(2),
+                            step=np.zeros(2, np.int64), seed=0)  # fmt: skip
+    goal_poses = np.broadcast_to(np.asarray(scene.goal), (2, *np.shape(scene.goal)))
+    goal_frames = np.stack([np.asarray(s["goal_img"])] * 2)
+    cache: dict = {}
+    runs = [tasks.run_method(scene, agent.world_model, s["params"].world_model, agent.prior,
+                             s["params"].prior, method, starts, goal_poses, goal_frames,
+                             tasks.TINY_AGENT_BUDGETS, jax.random.PRNGKey(2),
+                             min_plan_return=None, verbose=False, compiled=cache)
+            for _ in range(2)]  # fmt: skip
+    (first, c1, _), (second, c2, _) = runs
+    assert c1 > 0 and c2 == 0 and list(cache) == [2]
+    np.testing.assert_array_equal(second.log.actions, first.log.actions)
+    np.testing.assert_array_equal(second.poses, first.poses)
