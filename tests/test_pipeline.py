@@ -2,7 +2,11 @@
 
 import pytest
 
-from train import push_t_pipeline as pp
+from scripts import load_script
+
+# as a script (the other tests' way): the suite does not put the repository on sys.path, so
+# `from train import ...` worked only after another test file's import had
+pp = load_script("push_t_pipeline", "train/push_t_pipeline.py")
 
 
 def test_stages_run_in_dependency_order_with_their_documented_commands(tmp_path):
@@ -192,3 +196,50 @@ def test_a_terminated_pipeline_records_the_stage_it_stopped(tmp_path, monkeypatc
     assert run["stage"] == "slow" and run["status"] == "interrupted"
     assert 0 < run["minutes"] < 0.5
     assert signal.getsignal(signal.SIGTERM) == before  # the handler is restored
+
+
+def test_jobs_runs_ready_stages_at_once_each_with_its_memory_share_and_log(tmp_path,
+                                                                          monkeypatch):
+    """``--jobs 2``: independent stages overlap, a stage waits for those it needs, each
+    process gets its memory share, its output goes to its log, and every run is timed; a
+    failed stage starts nothing more and its exit status is the pipeline's."""
+    import json
+
+    def code(name, sleep, rc=0):
+        done = tmp_path / f"{name}.done"
+        return ("import json, os, time; t0 = time.time(); "
+                f"print('hello from {name}'); time.sleep({sleep}); "
+                f"json.dump(dict(start=t0, end=time.time(), "
+                f"share=os.environ.get('XLA_PYTHON_CLIENT_MEM_FRACTION')), "
+                f"open({str(done)!r}, 'w')) if {rc} == 0 else None; raise SystemExit({rc})")
+
+    def fake(root, *a, **k):
+        return [pp.Stage("world_model", ["-c", code("world_model", 1.5)],
+                         root / "world_model.done"),
+                pp.Stage("prior", ["-c", code("prior", 0.5)], root / "prior.done"),
+                pp.Stage("act", ["-c", code("act", 0.2)], root / "act.done", ("prior",))]
+
+    monkeypatch.setattr(pp, "stages", fake)
+    assert pp.main(["--root", str(tmp_path), "--jobs", "2"]) == 0
+    ran = {n: json.loads((tmp_path / f"{n}.done").read_text())
+           for n in ("world_model", "prior", "act")}  # fmt: skip
+    assert ran["prior"]["start"] < ran["world_model"]["end"]  # at once
+    assert ran["act"]["start"] >= ran["prior"]["end"]  # after what it needs
+    assert ran["world_model"]["share"] == "0.45" and ran["prior"]["share"] == "0.15"
+    assert "hello from prior" in (tmp_path / "logs" / "prior.log").read_text()
+    doc = json.loads((tmp_path / "pipeline_timing.json").read_text())
+    assert sorted(r["stage"] for r in doc["runs"]) == ["act", "prior", "world_model"]
+    assert all(r["status"] == "done" for r in doc["runs"])
+    # a failure: the stage after it does not start
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: [
+        pp.Stage("prior", ["-c", code("prior", 0.1, rc=4)], root / "p2.done"),
+        pp.Stage("act", ["-c", code("act", 0.1)], root / "a2.done", ("prior",))])
+    assert pp.main(["--root", str(tmp_path), "--jobs", "2"]) == 4
+    assert not (tmp_path / "a2.done").exists()
+    # a stage whose inputs are neither there nor chosen to run
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: [
+        pp.Stage("prior", ["-c", code("prior", 0.1)], root / "p3.done"),
+        pp.Stage("act", ["-c", code("act", 0.1)], root / "a3.done", ("prior",))])
+    assert pp.main(["--root", str(tmp_path), "--jobs", "2", "--stages", "act"]) == 2
+    with pytest.raises(SystemExit):
+        pp.parse_args(["--root", str(tmp_path), "--jobs", "0"])

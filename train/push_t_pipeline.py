@@ -50,6 +50,16 @@ cannot hold it. Each stage's own docstring gives its measured or estimated cost,
 stage run is timed in ``--root``/``pipeline_timing.json`` (stage, status ``done``,
 ``failed`` or ``interrupted`` by SIGTERM, minutes, command, commit, start and end), with the
 minutes summed by stage over the runs of a pipeline resumed across calls.
+
+``--jobs N`` runs up to N stages at once on the one GPU, each in its own process with its
+share of the GPU's memory (:data:`MEMORY_SHARES`) and its output in ``--root``/logs/
+<stage>.log, each started once the stages it needs are complete, the longest first. The
+training's critical path is then the play data and the world model (16 minutes of budget)
+or the demonstrations and the progress reward and its fine-tune (18), so about 20 minutes
+plus start-up instead of 58, not counting the table. The price is steps: a trainer stops at
+its minutes, and beside others it runs slower (on an H100 the push-cubes world model ran at
+13 steps/s beside the prior and the encoder, 25 alone; ``scripts/gpu_jobs.sh``'s models
+step). ``--jobs`` has not run the pipeline on a GPU.
 """
 
 from __future__ import annotations
@@ -58,6 +68,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import os
 import shlex
 import signal
 import subprocess
@@ -185,8 +196,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"the table's start file (default {STARTS}, the "
                         "committed table's starts; 'data' draws them from the pipeline's own "
                         "play data, as --tiny always does)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="stages run at once on the one GPU, each in its own process with its "
+                   "share of the GPU's memory (MEMORY_SHARES) and its log under "
+                   "ROOT/logs/ (default 1: one after the other)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.starts is None:
         args.starts = None if args.tiny else STARTS
     elif args.starts == "data":
@@ -277,9 +294,23 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, old_handler)
 
 
+# --jobs > 1: the share of the GPU's memory each stage's process may take
+# (XLA_PYTHON_CLIENT_MEM_FRACTION; JAX takes 75% by default, so two processes would not fit),
+# and the order in which ready stages start: the longest first (world model and
+# demonstrations: 15 and ~14 minutes), so that they bound the wall time. Only the world
+# model's, the prior's and the encoder's needs are known to fit (gpu_jobs.sh's models step
+# ran them at .5, .2 and .2 on an H100); the others' shares are estimates.
+MEMORY_SHARES = dict(play=0.1, world_model=0.45, demos=0.2, table=0.9)
+DEFAULT_SHARE = 0.15
+FIRST = ("play", "world_model", "demos")
+
+
 def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float) -> int:
-    """The chosen stages in order (see :func:`main`); each run is recorded in
-    ``pipeline_timing.json`` under ``--root``."""
+    """The chosen stages in order (see :func:`main`), or with ``--jobs`` several at once
+    (:func:`run_parallel`); each run is recorded in ``pipeline_timing.json`` under
+    ``--root``."""
+    if args.jobs > 1 and not args.dry_run:
+        return run_parallel(args, chosen, by_name, t_start)
     for stage in args.all:
         if stage.name not in chosen:
             continue
@@ -287,7 +318,7 @@ def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float
             print(f"[pipeline] {stage.name}: complete ({stage.done}), skipped", flush=True)
             continue
         missing = [n for n in stage.needs if not by_name[n].complete()]
-        cmd = [sys.executable, *stage.command]
+        cmd = stage_command(args, stage)
         print(f"[pipeline] {stage.name}: {shlex.join(cmd[1:])}", flush=True)
         if args.dry_run:
             continue
@@ -295,10 +326,6 @@ def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float
             print(f"[pipeline] {stage.name}: needs {missing} first (run those stages)",
                   file=sys.stderr)  # fmt: skip
             return 2
-        if stage.name == "demos" and stage.name in args.redo:
-            cmd.append("--overwrite")
-        if stage.name == "table" and stage.name in args.redo:
-            cmd.remove("--resume")  # every slice again
         t0 = time.monotonic()
         entry = dict(stage=stage.name, command=shlex.join(cmd[1:]), started=now())
         try:
@@ -319,6 +346,102 @@ def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float
         print(f"[pipeline] {stage.name}: done in {took:.1f} min "
               f"({(time.monotonic() - t_start) / 60:.1f} min so far)", flush=True)  # fmt: skip
     return 0
+
+
+def stage_command(args, stage: Stage) -> list[str]:
+    """The stage's command line, as :func:`run_stages` runs it (``--redo`` included)."""
+    cmd = [sys.executable, *stage.command]
+    if stage.name == "demos" and stage.name in args.redo:
+        cmd.append("--overwrite")
+    if stage.name == "table" and stage.name in args.redo:
+        cmd.remove("--resume")  # every slice again
+    return cmd
+
+
+def run_parallel(args, chosen: set[str], by_name: dict[str, Stage], t_start: float) -> int:
+    """``--jobs N``: the chosen stages, up to N at once, each started when the stages it
+    needs are complete and the memory shares of those running leave room for its own
+    (:data:`MEMORY_SHARES`, 0.95 in all), the longest first (:data:`FIRST`). Each writes its
+    output to ``--root``/logs/<stage>.log. A failed stage starts no more stages (those
+    running finish) and its exit status is returned; SIGTERM or Ctrl-C terminates the
+    running stages and records them as interrupted."""
+    order = sorted((s for s in args.all if s.name in chosen),
+                   key=lambda s: FIRST.index(s.name) if s.name in FIRST else len(FIRST))
+    todo = []
+    for stage in order:
+        if stage.complete() and stage.name not in args.redo:
+            print(f"[pipeline] {stage.name}: complete ({stage.done}), skipped", flush=True)
+        else:
+            todo.append(stage)
+    logs = args.root / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    running: dict[str, tuple] = {}  # name -> (Popen, entry, t0, share, log file)
+    finished: set[str] = set()
+    failed = 0
+
+    def ready(stage):
+        return all(n in finished or (n not in {t.name for t in todo} and by_name[n].complete())
+                   for n in stage.needs)  # fmt: skip
+
+    try:
+        while todo or running:
+            used = sum(r[3] for r in running.values())
+            for stage in list(todo):
+                share = MEMORY_SHARES.get(stage.name, DEFAULT_SHARE)
+                if failed or len(running) >= args.jobs or not ready(stage) \
+                        or used + share > 0.95:
+                    continue
+                cmd = stage_command(args, stage)
+                log = open(logs / f"{stage.name}.log", "w")
+                env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{share:g}")
+                print(f"[pipeline] {stage.name}: {shlex.join(cmd[1:])} (memory share "
+                      f"{share:g}, log {log.name})", flush=True)  # fmt: skip
+                entry = dict(stage=stage.name, command=shlex.join(cmd[1:]), started=now())
+                proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                        env=env)  # fmt: skip
+                running[stage.name] = (proc, entry, time.monotonic(), share, log)
+                todo.remove(stage)
+                used += share
+            if not running:
+                if todo and not failed:
+                    names = [t.name for t in todo]
+                    print(f"[pipeline] {names}: their inputs are missing (run the stages they "
+                          f"need)", file=sys.stderr)  # fmt: skip
+                    return 2
+                break
+            time.sleep(0.2)
+            for name, (proc, entry, t0, _, log) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                log.close()
+                del running[name]
+                took = (time.monotonic() - t0) / 60
+                record_stage(args.root, dict(entry, status="done" if rc == 0 else "failed",
+                                             minutes=took, exit=rc))  # fmt: skip
+                if rc == 0:
+                    finished.add(name)
+                    print(f"[pipeline] {name}: done in {took:.1f} min "
+                          f"({(time.monotonic() - t_start) / 60:.1f} min so far)", flush=True)
+                else:
+                    failed = failed or rc
+                    print(f"[pipeline] {name}: failed (exit {rc}) after {took:.1f} min (its "
+                          f"log: {log.name}); the stages running finish, no more start",
+                          file=sys.stderr, flush=True)  # fmt: skip
+    except (Interrupted, KeyboardInterrupt) as e:
+        for name, (proc, entry, t0, _, log) in running.items():
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            log.close()
+            took = (time.monotonic() - t0) / 60
+            record_stage(args.root, dict(entry, status="interrupted", minutes=took))
+            print(f"[pipeline] {name}: interrupted after {took:.1f} min; run the pipeline "
+                  f"again to resume", file=sys.stderr, flush=True)  # fmt: skip
+        return 143 if isinstance(e, Interrupted) else 130
+    return failed
 
 
 if __name__ == "__main__":
