@@ -41,14 +41,15 @@ plan's world-model frames over the simulator's open-loop replay). The tasks run 
 
 Slices: ``--batch B`` runs the problems (every task's, in task order) ``B`` at a time, one
 compiled program for all slices; slice ``s`` plans with key ``fold_in(PRNGKey(--plan-seed),
-s)``. The results are written after every slice (a task's row says how many of its problems
-are done: ``problems``, ``complete``), and ``--merge`` skips the slices whose problems are all
-in ``--out`` already (same settings, models included by content), so a run cut off by a time
+s)`` (a single slice with ``PRNGKey(--plan-seed)``, as the unsliced run). The results are
+written after every slice (a task's row says how many of its problems are done:
+``problems``, ``complete``), and ``--merge`` skips the slices whose problems are all in
+``--out`` already (same settings, models included by content), so a run cut off by a time
 limit continues where it stopped. ``--time-limit S`` starts no slice that would end more than
 S seconds after the script started (the slowest slice so far, plus the compile time until
 the program is compiled, plus 5%; :func:`push_t_table.slice_time_short`). On an H100 a
-push-T problem takes about 10 s at the agent's budgets, batch 20 or more, so the 100
-problems of both tasks take about 17 minutes.
+problem takes about 10 s at the agent's budgets (200 s a slice of 20), so the 100 problems
+of both tasks take about 17 minutes.
 
 Problem file: ``--data D --save-starts FILE.npz`` draws the starts (``--num-problems``, seed
 ``--start-seed``, histories as long as ``--world-model``'s if given, else 4 frames) and
@@ -96,8 +97,8 @@ _SAMPLERS: dict = {}
 
 
 def _sampler(scene):
-    """The scene's start sampler (key -> poses), jitted once per scene: compiling it again
-    for each of 100 problems took about 100 s on an H100 host."""
+    """The scene's start sampler (key -> poses), jitted once per scene: compiled again for
+    each of 100 problems, it added about 70 s to the evaluation's start on an H100 host."""
     if id(scene) not in _SAMPLERS:
         _SAMPLERS[id(scene)] = (scene, jax.jit(lambda k: scene.poses(scene.reset(k))))
     return _SAMPLERS[id(scene)][1]
