@@ -366,11 +366,10 @@ for s in "$@"; do
     encoder) train_encoder ;;
     sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
                  "push_cubes or push_chain"; exit 2 ;; esac
-               # a run in parts (EVAL_ARGS) merges into runs/<scene>_eval/<scene>.json, which
-               # a fresh machine starts from the committed eval/results/<scene>.json
+               # every call on this machine merges into runs/<scene>_eval/<scene>.json; not
+               # the committed eval/results/<scene>.json, whose models are not kept (a
+               # machine trains its own, and --merge refuses results of other models)
                mkdir -p "runs/${sc}_eval"
-               [ -f "runs/${sc}_eval/$sc.json" ] || [ ! -f "eval/results/$sc.json" ] \
-                 || cp "eval/results/$sc.json" "runs/${sc}_eval/"
                f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
                probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
                # slices of SCENE_BATCH runs, each written as it ends (and copied to OUT),
