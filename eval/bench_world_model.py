@@ -433,7 +433,8 @@ def main(argv: list[str] | None = None) -> None:
     gflop_by_dtype, cpu_count = {}, {}
     # A time limit (SIGTERM) or Ctrl-C stops the measurements, but what was measured is still
     # written, marked as interrupted.
-    signal.signal(signal.SIGTERM, _interrupt)
+    # (restored afterwards: a caller in the same process, e.g. the tests, keeps its own)
+    old_handler = signal.signal(signal.SIGTERM, _interrupt)
     interrupted = False
     try:
         for dtype in args.dtypes:
@@ -485,6 +486,8 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         interrupted = True
         log("interrupted: writing the rows measured so far")
+    finally:
+        signal.signal(signal.SIGTERM, old_handler)
 
     calls_per_frame = diffusion.num_network_calls(WorldModelConfig().edm)
     g_target = gflop_by_dtype.get("bfloat16", next(iter(gflop_by_dtype.values()), None))

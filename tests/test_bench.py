@@ -45,12 +45,16 @@ def test_profile_run_on_the_cpu_has_no_device_events(tmp_path):
 
 
 def test_bench_world_model_profiles_its_generate_rows(tmp_path):
+    import signal
+
     from scripts import load_script
 
     bwm = load_script("bench_world_model", "eval/bench_world_model.py")
     out = tmp_path / "bwm.json"
+    before = signal.getsignal(signal.SIGTERM)
     bwm.main(["--tiny", "--batches", "2", "--what", "generate", "--dtypes", "float32",
               "--repeats", "1", "--profile", str(tmp_path / "prof"), "--out", str(out)])
+    assert signal.getsignal(signal.SIGTERM) == before  # its time-limit handler is gone again
     doc = json.loads(out.read_text())
     (prof,) = doc["profiles"]
     assert (prof["what"], prof["batch"], prof["dtype"]) == ("generate", 2, "float32")
