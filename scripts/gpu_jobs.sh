@@ -123,8 +123,10 @@
 #                 share of the GPU's memory: .5, .2, .2), each to its own budget (WM_MINUTES
 #                 for the world model, the configs' 4 and 5 minutes for the others; sharing
 #                 the GPU, each makes fewer steps in its minutes than alone: their
-#                 metrics.jsonl say how many), returned as those steps return them: the
-#                 three models of a scene in one call after its data step. The prior and the
+#                 metrics.jsonl say how many), the three runs' configs, metrics and splits
+#                 (not their parameters, which stay in runs/ for sceneeval: the prior's run
+#                 alone exceeds what a file from OUT may hold) as OUT/models_<scene>.tgz:
+#                 the three models of a scene in one call after its data step. The prior and the
 #                 encoder start when the world model's metrics.jsonl has its first line, or
 #                 after MODELS_WAIT s (150): started with it on an H100, its first step
 #                 came 138 s after its start (its compile times kernels on the GPU), and it
@@ -318,19 +320,21 @@ train_wm() {
     && step wmfidw 120 python3 eval/world_model_fidelity.py --run runs/wm_push_t \
     --windows eval/windows/push_t_fidelity_seed0.npz \
     --out runs/wm_push_t/fidelity/world_model_fidelity_windows.json; }; }
-  [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" -C runs \
-    --exclude="wm_$sc/checkpoints" "wm_$sc"
+  [ -z "${pack:-}" ] && [ -d "runs/wm_$sc/params" ] && tar czf "$OUT/wm_${sc}_run.tgz" \
+    -C runs --exclude="wm_$sc/checkpoints" "wm_$sc"
   return 0
 }
 train_prior() {
   step prior 330 python3 train/prior.py --config "configs/prior_$sc.py" \
     --data "data/${sc}_play" --out "runs/prior_$sc" \
-  && tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs "prior_$sc"
+  && { [ -n "${pack:-}" ] || tar czf "$OUT/prior_${sc}_run.tgz" --exclude=checkpoints -C runs \
+    "prior_$sc"; }
 }
 train_encoder() {
   step encoder 330 python3 train/encoder.py --config configs/encoder_push_t.py \
     --data "data/${sc}_play" --out "runs/encoder_$sc" \
-  && tar czf "$OUT/encoder_${sc}_run.tgz" --exclude=checkpoints -C runs "encoder_$sc"
+  && { [ -n "${pack:-}" ] || tar czf "$OUT/encoder_${sc}_run.tgz" --exclude=checkpoints \
+    -C runs "encoder_$sc"; }
 }
 
 for s in "$@"; do
@@ -344,12 +348,22 @@ for s in "$@"; do
             # (JAX would otherwise take 75% for the first); each stops at its own budget. The
             # prior and the encoder start once the world model logs its first steps (at most
             # MODELS_WAIT s, 150), so that they do not share the GPU with its compilation
+            # One archive of the three runs comes back, without their parameters (the
+            # prior's run alone exceeds what a file from OUT may hold; the models stay in
+            # runs/ for the steps after this one on the machine)
+            pack=1
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
             for _ in $(seq "${MODELS_WAIT:-150}"); do
               [ -s "runs/wm_$sc/metrics.jsonl" ] && break; sleep 1; done
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_prior ) &
             ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_encoder ) &
-            wait ;;
+            wait
+            pack=
+            runs=(); for r in wm prior encoder; do
+              [ -d "runs/${r}_$sc" ] && runs+=("${r}_$sc"); done
+            [ ${#runs[@]} -gt 0 ] && tar czf "$OUT/models_${sc}.tgz" --exclude=checkpoints \
+              --exclude='params*' --exclude='best_params*' --exclude=samples -C runs \
+              "${runs[@]}" ;;
     distill) m=${DISTILL_MINUTES:-5} d=runs/wm_distill_push_t
              step distill $((m * 60 + 60)) python3 train/world_model.py --config \
                configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \

@@ -144,8 +144,8 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
 def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path):
     """The models step with a stand-in python3 whose trainers take a second or two: the
     prior and the encoder start once the world model has logged its first steps, the three
-    then run at the same time, each with its memory share, and each run comes back as its
-    own archive, as the wm, prior and encoder steps return them."""
+    then run at the same time, each with its memory share, and their runs come back in one
+    archive without their parameters."""
     import json
     import sys
     import tarfile
@@ -195,6 +195,10 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     assert "train.max_minutes=6" in ran["wm"]["argv"]
     assert ran["prior"]["argv"][ran["prior"]["argv"].index("--config") + 1] == \
         "configs/prior_push_cubes.py"
-    for k in ("wm", "prior", "encoder"):
-        with tarfile.open(tmp_path / "out" / f"{k}_push_cubes_run.tgz") as t:
-            assert f"{k}_push_cubes/ran.json" in t.getnames()
+    # one archive of the three runs, without their parameters (they stay on the machine)
+    assert not list((tmp_path / "out").glob("*_run.tgz"))
+    with tarfile.open(tmp_path / "out" / "models_push_cubes.tgz") as t:
+        names = t.getnames()
+    assert {f"{k}_push_cubes/ran.json" for k in ("wm", "prior", "encoder")} <= set(names)
+    assert not [n for n in names if "/params" in n]
+    assert (work / "runs" / "prior_push_cubes" / "params").is_dir()
