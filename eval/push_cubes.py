@@ -264,8 +264,8 @@ def main(argv=None) -> int:
                   budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
                   min_goal_shift_m=MIN_GOAL_SHIFT_M,
                   models=agent_common.models_record(args))  # fmt: skip
-    if args.batch is not None:
-        config["batch"] = batch
+    if args.batch is not None:  # as given: a part of other tasks may merge with the same flag
+        config["batch"] = args.batch
     if args.held_out_fraction != 0.1 or args.split_seed != 0:
         config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
     if args.starts is not None:
