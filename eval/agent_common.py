@@ -1,5 +1,6 @@
 """What the agent evaluations of other scenes share (eval/push_cubes.py, eval/push_chain.py):
-the model and budget flags, their checks, loading the models and the dataset, the encoder."""
+the model and budget flags, their checks, loading the models and the dataset, the encoder,
+``--merge`` and the slices a long evaluation runs in."""
 
 from __future__ import annotations
 
@@ -180,19 +181,11 @@ def merge_base(args: argparse.Namespace, config: dict, ignore: tuple[str, ...] =
     return old
 
 
-def merge_earlier(old: dict | None, rows: list[dict], extra: dict, field: str,
-                  keys: tuple[str, ...] = ("per_problem",)):
-    """``(rows, extra)`` with the rows and ``keys`` records of ``old`` (from
-    :func:`merge_base`) whose ``field`` (the task, the length) this run did not evaluate kept
-    in front (:func:`wpjax.results.merge_methods`), its figures too; its provenance goes under
-    ``merged``. Unchanged when ``old`` is None."""
-    from wpjax.results import merge_methods
-
-    if old is None:
-        return rows, extra
-    rows, extra = merge_methods(old, rows, extra, keys, field)
-    extra["figures"] = sorted(set(old.get("figures", [])) | set(extra.get("figures", [])))
-    return rows, extra
+def merged_provenance(old: dict) -> list[dict]:
+    """The ``merged`` list of a document that continues ``old`` (from :func:`merge_base`):
+    ``old``'s own ``merged`` entries and its provenance, so the file says which runs made its
+    records."""
+    return old.get("merged", []) + [{"provenance": old.get("provenance")}]
 
 
 def models_record(args: argparse.Namespace) -> dict:

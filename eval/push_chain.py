@@ -365,7 +365,7 @@ def main(argv=None) -> int:
             figures.add(rel(cases_fig))
         extra["figures"] = sorted(figures)
         if old is not None:
-            extra["merged"] = old.get("merged", []) + [{"provenance": old.get("provenance")}]
+            extra["merged"] = agent_common.merged_provenance(old)
         med = lambda k: np.array([r[f"{k}_median"] for r in rows])  # noqa: E731
         plot_errors(fig, np.array([r["length"] for r in rows]),
                     [("chain IoU with the goal", med("iou"), med("start_iou")),

@@ -305,7 +305,7 @@ def main(argv=None) -> int:
         extra = dict(per_problem=records, figures=sorted(figures), config=config,
                      slices=slices)  # fmt: skip
         if old is not None:
-            extra["merged"] = old.get("merged", []) + [{"provenance": old.get("provenance")}]
+            extra["merged"] = agent_common.merged_provenance(old)
         write_results(args.out, rows, extra=extra)
 
     def run(s, idx, padded, key):

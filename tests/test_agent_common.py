@@ -1,4 +1,5 @@
-"""eval/agent_common.py: evaluations of the other scenes run in parts (``--merge``)."""
+"""eval/agent_common.py: evaluations of the other scenes continue earlier files (``--merge``);
+their slices are checked in test_push_cubes_eval and test_push_chain_eval."""
 
 from __future__ import annotations
 
@@ -22,30 +23,20 @@ def _doc(path, task, config=CONFIG, figures=("f_all.png",)):
                                          config=config))  # fmt: skip
 
 
-def test_merge_keeps_the_other_tasks_rows_records_and_figures(tmp_path):
+def test_merge_reads_the_earlier_file_and_its_provenance_is_kept(tmp_path):
     out = tmp_path / "push_cubes.json"
     _doc(out, "all")
     args = argparse.Namespace(merge=True, out=out)
-    new_rows = [dict(task="one", problems=2, success_final=0.0)]
-    extra = dict(per_problem=[dict(task="one", problem=0)], figures=["f_one.png"],
-                 config=dict(CONFIG))  # the tuple compares equal to the stored list
-    old = common.merge_base(args, extra["config"])
-    rows, merged = common.merge_earlier(old, new_rows, extra, "task")
-    assert [r["task"] for r in rows] == ["all", "one"]
-    assert [r["task"] for r in merged["per_problem"]] == ["all", "all", "one"]
-    assert merged["figures"] == ["f_all.png", "f_one.png"]
-    assert merged["merged"][0]["methods"] == ["all"]
-    assert "git_commit" in merged["merged"][0]["provenance"]
-    # a task run again replaces its rows
-    again, m2 = common.merge_earlier(old, [dict(task="all", problems=2)],
-                                     dict(per_problem=[], figures=[], config=dict(CONFIG)),
-                                     "task")  # fmt: skip
-    assert again == [dict(task="all", problems=2)] and m2["per_problem"] == []
-    # without --merge, or with no file yet, there is nothing to merge and nothing changes
+    old = common.merge_base(args, dict(CONFIG))  # the tuple compares equal to the stored list
+    assert [r["task"] for r in old["per_problem"]] == ["all", "all"]
+    merged = common.merged_provenance(old)
+    assert len(merged) == 1 and "git_commit" in merged[0]["provenance"]
+    # a third run keeps both earlier ones
+    assert len(common.merged_provenance(dict(old, merged=merged))) == 2
+    # without --merge, or with no file yet, there is nothing to merge
     for a in (argparse.Namespace(merge=False, out=out),
               argparse.Namespace(merge=True, out=tmp_path / "none.json")):
-        assert common.merge_base(a, extra["config"]) is None
-    assert common.merge_earlier(None, new_rows, extra, "task") == (new_rows, extra)
+        assert common.merge_base(a, dict(CONFIG)) is None
 
 
 def test_merge_refuses_other_settings_and_foreign_files(tmp_path):
@@ -57,8 +48,7 @@ def test_merge_refuses_other_settings_and_foreign_files(tmp_path):
         common.merge_base(args, extra["config"], ignore=("lengths",))
     extra["config"]["plan_seed"] = 1  # only the ignored key differs now
     old = common.merge_base(args, extra["config"], ignore=("lengths",))
-    rows, _ = common.merge_earlier(old, [dict(task=16)], extra, "task")
-    assert [r["task"] for r in rows] == [8, 16]
+    assert old["config"]["lengths"] == [8]
     out.write_text("{not json")
     with pytest.raises(SystemExit, match="not a results document"):
         common.merge_base(args, extra["config"])
