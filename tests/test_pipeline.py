@@ -243,3 +243,23 @@ def test_jobs_runs_ready_stages_at_once_each_with_its_memory_share_and_log(tmp_p
     assert pp.main(["--root", str(tmp_path), "--jobs", "2", "--stages", "act"]) == 2
     with pytest.raises(SystemExit):
         pp.parse_args(["--root", str(tmp_path), "--jobs", "0"])
+
+
+def test_jobs_waits_for_a_stage_run_again_even_if_its_old_output_is_there(tmp_path,
+                                                                          monkeypatch):
+    """``--jobs`` with ``--redo``: a stage whose output exists from an earlier run, run again,
+    is not taken as complete by the stages that need it while it runs."""
+    import json
+
+    prior_done = tmp_path / "prior.done"
+    prior_done.write_text("{}")  # an earlier run's output
+    code_prior = ("import json, time; t0 = time.time(); time.sleep(1.0); "
+                  f"json.dump(dict(end=time.time()), open({str(prior_done)!r}, 'w'))")
+    act_done = tmp_path / "act.done"
+    code_act = ("import json, time; "
+                f"json.dump(dict(start=time.time()), open({str(act_done)!r}, 'w'))")
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: [
+        pp.Stage("prior", ["-c", code_prior], prior_done),
+        pp.Stage("act", ["-c", code_act], act_done, ("prior",))])
+    assert pp.main(["--root", str(tmp_path), "--jobs", "2", "--redo", "prior"]) == 0
+    assert json.loads(act_done.read_text())["start"] >= json.loads(prior_done.read_text())["end"]

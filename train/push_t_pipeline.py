@@ -380,7 +380,10 @@ def run_parallel(args, chosen: set[str], by_name: dict[str, Stage], t_start: flo
     failed = 0
 
     def ready(stage):
-        return all(n in finished or (n not in {t.name for t in todo} and by_name[n].complete())
+        # a need is ready when it finished here, or when it is not to run (nor running: a
+        # stage run again with --redo has its old output until it ends) and is complete
+        waiting = {t.name for t in todo} | set(running)
+        return all(n in finished or (n not in waiting and by_name[n].complete())
                    for n in stage.needs)  # fmt: skip
 
     try:
