@@ -96,7 +96,8 @@
 #                 one-pass group-norm statistics in the MPC's model; _fv)
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
-#                 WM_MINUTES (whole minutes, default 8) into runs/wm_<scene>; a second call on
+#                 WM_MINUTES (whole minutes, default 8; auto: what the budget left holds, 1
+#                 to 8, less 70 s) into runs/wm_<scene>; a second call on
 #                 the same machine resumes it for another WM_MINUTES (one call of 590 s holds
 #                 6 minutes after the data step, 7 with the fidelity step). For push-T then
 #                 eval/world_model_fidelity.py on it (into runs/wm_push_t/fidelity/), on
@@ -310,6 +311,10 @@ bc_policies() {
 # the trainers of the steps wm, prior and encoder (the models step runs the three at once)
 train_wm() {
   local m=${WM_MINUTES:-8}
+  # auto: as many whole minutes (1 to 8) as the budget left holds, less 70 s for the start
+  # and the export (so that a call's data step, whose time is not known ahead, leaves the
+  # world model the rest of the call)
+  if [ "$m" = auto ]; then m=$((($(left) - 70) / 60)); ((m > 8)) && m=8; ((m < 1)) && m=1; fi
   # train.max_minutes counts from the trainer's start, compilation included
   step wm $((m * 60 + 60)) python3 train/world_model.py --config \
     configs/world_model_push_t.py --data "data/${sc}_play" --out "runs/wm_$sc" \
@@ -341,7 +346,7 @@ for s in "$@"; do
   case $s in
     bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
              --oracle-repeats 1 --out "$OUT/bench_planner.json" ;;
-    data) [ -f "data/${sc}_play/meta.json" ] || step data 300 python3 -m wpjax.data.generate \
+    data) [ -f "data/${sc}_play/meta.json" ] || step data 590 python3 -m wpjax.data.generate \
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) train_wm ;;
     models) # the three trainers at once on the one GPU, each with its share of the memory

@@ -7,6 +7,8 @@ import os
 import re
 import subprocess
 
+import pytest
+
 from scripts import ROOT
 
 SCRIPT = ROOT / "scripts" / "gpu_jobs.sh"
@@ -141,11 +143,14 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
         assert "mpcsweep/mpc_sweep.json" in t.getnames()
 
 
-def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path):
+@pytest.mark.parametrize("minutes, expected", [("6", 6), ("auto", 2)])
+def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path, minutes,
+                                                                         expected):
     """The models step with a stand-in python3 whose trainers take a second or two: the
     prior and the encoder start once the world model has logged its first steps, the three
     then run at the same time, each with its memory share, and their runs come back in one
-    archive without their parameters."""
+    archive without their parameters. WM_MINUTES=auto gives the world model the whole
+    minutes that the budget (200 s) holds after 70 s for its start and export: 2."""
     import json
     import sys
     import tarfile
@@ -179,7 +184,7 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     for d in ("eval", "wpjax", "scripts", "configs", "train"):
         (work / d).symlink_to(ROOT / d)
     env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}", "SCENE": "push_cubes",
-           "WM_MINUTES": "6"}
+           "WM_MINUTES": minutes}
     env.pop("WHEELS", None)
     r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "models"],
                        capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
@@ -192,7 +197,7 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     assert max(v["start"] for v in ran.values()) < min(v["end"] for v in ran.values())
     # the others start once the world model has logged (its compile done)
     assert min(ran["prior"]["start"], ran["encoder"]["start"]) >= ran["wm"]["logged"]
-    assert "train.max_minutes=6" in ran["wm"]["argv"]
+    assert f"train.max_minutes={expected}" in ran["wm"]["argv"]
     assert ran["prior"]["argv"][ran["prior"]["argv"].index("--config") + 1] == \
         "configs/prior_push_cubes.py"
     # one archive of the three runs, without their parameters (they stay on the machine)
