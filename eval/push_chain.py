@@ -17,9 +17,14 @@ Measured on the simulator's ground truth, at the last executed step: the IoU of 
 mask with the goal's, and its coverage (the fraction of the final chain lying on the goal
 chain), both from amodal masks at ``--metric-resolution`` (128) px; the same for the start,
 as the do-nothing reference. Per length: mean and median of both, the best and the worst
-problem. Multi-modality: the problems of ``--multimodal-length`` (32) run again with another
-planner key; the report gives the mean distance between the two runs' pusher paths and the
-IoU between their final chains (1 and 0 cm: the same strategy).
+problem, and how many problems the agent left ``idle`` (it executed no step: no plan had a
+positive predicted return), ``raised`` or ``lowered`` (the IoU changed by more than 0.02),
+and how many were ``matched_at_start`` (start IoU at least 0.95: the chain hardly moved in the
+chunk, so doing nothing nearly solves it). Multi-modality: the problems of
+``--multimodal-length`` (32) run again with another planner key; the report gives the mean
+distance between the two runs' pusher paths and the IoU between their final chains (1 and
+0 cm: the same strategy), the pairs in which neither run executed a step (``idle_pairs``) and
+the mean path distance over the others.
 
 The runs (every problem, then the repeats) share one compiled agent. ``--batch B`` runs them
 ``B`` at a time (default: all in one batch, with key ``PRNGKey(--plan-seed)``; slice ``s`` of
@@ -79,6 +84,8 @@ from wpjax.results import write_results  # noqa: E402
 from wpjax.sim import SimState, make_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+CHANGE = 0.02  # a row's raised / lowered: the final IoU differs from the start's by more
+MATCHED = 0.95  # a row's matched_at_start: the start's IoU with the goal is at least this
 
 
 def chunk_problems(ds, length: int, num: int, seed: int, history: int,
@@ -325,6 +332,7 @@ def main(argv=None) -> int:
             rs = [r for r in records if r["length"] == length]
             i = np.array([r["iou"] for r in rs])
             c = np.array([r["coverage"] for r in rs])
+            i0 = np.array([r["start_iou"] for r in rs])
             wall = float(sum(r["wall_s"] for r in rs))
             rows.append(dict(scene="push_chain", length=length, problems=len(rs),
                              complete=len(rs) == args.per_length,
@@ -333,6 +341,10 @@ def main(argv=None) -> int:
                              start_iou_median=float(np.median([r["start_iou"] for r in rs])),
                              start_coverage_median=float(np.median([r["start_coverage"]
                                                                     for r in rs])),
+                             idle=sum(r["steps"] == 0 for r in rs),
+                             raised=int(np.sum(i - i0 > CHANGE)),
+                             lowered=int(np.sum(i0 - i > CHANGE)),
+                             matched_at_start=int(np.sum(i0 >= MATCHED)),
                              best_problem=rs[int(np.argmax(i))]["problem"],
                              worst_problem=rs[int(np.argmin(i))]["problem"],
                              wall_s=wall, wall_s_per_problem=wall / len(rs)))  # fmt: skip
@@ -384,18 +396,21 @@ def main(argv=None) -> int:
             return None
         length = pairs[0][0]
         pairs = [k for k in pairs if k[0] == length]
-        gap, iou12 = [], []
+        gap, iou12, idle = [], [], []
         for k in pairs:
+            idle.append(all(kept[w][k]["steps"] == 0 for w in ("problem", "repeat")))
             a, b = (np.asarray(kept[w][k]["pusher_path"]) for w in ("problem", "repeat"))
             m = max(min(len(a), len(b)), 1)
             gap.append(float(np.linalg.norm(a[:m] - b[:m], axis=-1).mean() * 100))
             fa, fb = (masks([kept[w][k]["final_poses"]], [kept[w][k]["final_pusher"]])
                       for w in ("problem", "repeat"))  # fmt: skip
             iou12.append(float(overlap(fa, fb)[0][0]))
+        moved = [g for g, still in zip(gap, idle, strict=True) if not still]
         return dict(length=length, problems=len(pairs),
                     complete=len(pairs) == args.per_length,
                     pusher_path_gap_cm_mean=float(np.mean(gap)), pusher_path_gap_cm=gap,
-                    final_chain_iou_between_runs=iou12)  # fmt: skip
+                    final_chain_iou_between_runs=iou12, idle_pairs=int(sum(idle)),
+                    pusher_path_gap_cm_mean_moved=float(np.mean(moved)) if moved else None)
 
     starts_poses = np.asarray(poses_of(jax.tree.map(jnp.asarray, starts.sim)))
     done = lambda idx: all(name(rows_run[i]) in kept[kinds[i]] for i in idx)  # noqa: E731

@@ -132,13 +132,19 @@
 #                 after MODELS_WAIT s (150): started with it on an H100, its first step
 #                 came 138 s after its start (its compile times kernels on the GPU), and it
 #                 ran at 13 steps/s beside them and 25 alone (push-cubes, 2026-12-25: 2,924
-#                 steps in 5 minutes, 394 s for data and models)
+#                 steps in 5 minutes, 394 s for data and models); alone for its first
+#                 60 s (MODELS_WAIT=60), its first step came at 52 s (push-chain: 2,792
+#                 steps in 5 minutes, 398 s for data and models with WM_MINUTES=auto in a
+#                 480-s call)
 #   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs and
 #                 --merge, EVAL_ARGS appended, in slices of SCENE_BATCH (20) runs, each
 #                 written as it ends (and mirrored to OUT), with --time-limit, so a call
 #                 starts no slice it cannot finish and the next call on the machine
 #                 continues (push-cubes: 100 problems, 200 s a slice on an H100, two slices
-#                 a call; push-chain: 80 problems and 20 repeats) into
+#                 a call; push-chain: 80 problems and 20 repeats, 169-198 s a slice; with
+#                 EVAL_ARGS="--lengths 8 16 32" first, then "--lengths 64
+#                 --multimodal-length 0", a call cut short loses a length, not the repeats)
+#                 into
 #                 runs/<scene>_eval/<scene>.json -> OUT/<scene>.json, figures/;
 #                 the problems come from the committed problem file
 #                 (eval/starts/push_cubes_seed11.npz, push_chain_seed13.npz: the same states

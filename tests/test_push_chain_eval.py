@@ -165,8 +165,9 @@ def test_a_run_in_slices_keeps_both_runs_of_a_problem_for_the_multimodality(tmp_
 
     def fake_run(scene_, wm_, wm_p, prior, prior_p, method, part, goal_poses, goal_frames,
                  budgets, key, min_plan_return=None, mesh=None, compiled=None):
-        # a run ends on its goal when its start's episode is even; a repeat's pusher path
-        # (its second time in the calls) lies 1 cm beside the first's
+        # a run ends on its goal when its start's episode is even (episode 1's runs execute
+        # no step); a repeat's pusher path (its second time in the calls) lies 1 cm beside
+        # the first's
         b = len(goal_poses)
         seen = [int(e) for c in calls for e in c]
         calls.append([int(e) for e in part.episode])
@@ -177,7 +178,7 @@ def test_a_run_in_slices_keeps_both_runs_of_a_problem_for_the_multimodality(tmp_
         pusher[..., 0] += shift[:, None]
         clock[0] += 300.0
         ep = Ep(np.repeat(end[:, None], steps, axis=1), pusher, init,
-                Log(np.full(b, steps), np.full(b, 1)))  # fmt: skip
+                Log(np.where(part.episode == 1, 0, steps), np.full(b, 1)))  # fmt: skip
         return ep, 5.0, 300.0
 
     monkeypatch.setattr(pch.tasks, "run_method", fake_run)
@@ -193,6 +194,7 @@ def test_a_run_in_slices_keeps_both_runs_of_a_problem_for_the_multimodality(tmp_
     assert [r["iou"] == 1.0 for r in doc["per_problem"]] == [True, False, True]
     assert doc["per_problem"][1]["iou"] == pytest.approx(doc["per_problem"][1]["start_iou"])
     assert row["best_problem"] == 0 and row["worst_problem"] == 1
+    assert (row["idle"], row["raised"], row["lowered"], row["matched_at_start"]) == (1, 2, 0, 0)
     mm = doc["multimodality"]
     assert mm["problems"] == 1 and not mm["complete"]
     assert mm["pusher_path_gap_cm"] == pytest.approx([1.0])
@@ -204,6 +206,7 @@ def test_a_run_in_slices_keeps_both_runs_of_a_problem_for_the_multimodality(tmp_
     doc = json.loads(out.read_text())
     mm = doc["multimodality"]
     assert mm["complete"] and mm["pusher_path_gap_cm"] == pytest.approx([1.0] * 3)
+    assert mm["idle_pairs"] == 1 and mm["pusher_path_gap_cm_mean_moved"] == pytest.approx(1.0)
     assert [e["first"] for e in doc["slices"]] == ["problem L=5 #0", "problem L=5 #2",
                                                    "repeat L=5 #1"]  # fmt: skip
     assert (tmp_path / "figures" / "push_chain_cases_L5.png").is_file()
