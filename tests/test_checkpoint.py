@@ -1,6 +1,8 @@
 """Checkpoints: bit-identical resume, keep-last-k, atomic writes, clear errors, params files."""
 
 import json
+import os
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -38,8 +40,9 @@ def next_batch(rng):  # the data sampler: its state is part of the checkpoint
     return {"x": x, "y": np.stack([x.sum(1), x[:, 0] * x[:, 1]], 1).astype(np.float32)}
 
 
-def train(tmp, steps, resume=False, init_seed=0):
-    """One 'process': fresh model, optimiser, jitted step and checkpointer objects."""
+def train(tmp, steps, resume=False, init_seed=0, term_at=None):
+    """One 'process': fresh model, optimiser, jitted step and checkpointer objects
+    (``term_at``: the process sends itself SIGTERM during that step)."""
     loop = tl.LoopConfig(steps=steps, batch_size=4, log_every=1, checkpoint_every=3,
                          keep_checkpoints=2, progress=False)  # fmt: skip
     params, loss_fn = make(seed=init_seed)
@@ -51,6 +54,14 @@ def train(tmp, steps, resume=False, init_seed=0):
         state, config = checkpointer.restore(state)
         assert config == {"run": "test"}
     step = tl.make_train_step(loss_fn, optimizer, schedule, mesh, seed=0)
+    if term_at is not None:
+        jitted = step
+
+        def step(params, opt_state, batch, i):
+            if int(i) + 1 == term_at:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return jitted(params, opt_state, batch, i)
+
     log = tl.MetricsLog(tmp / "metrics.jsonl", resume_step=state.step if resume else None)
     batches = lambda rng: tl.shard_batch(next_batch(rng), mesh)  # noqa: E731
     state, reason = tl.fit(loop, state, step, batches, checkpointer, log, {"run": "test"})
@@ -77,6 +88,26 @@ def test_resume_reproduces_the_uninterrupted_run_bitwise(tmp_path):
     assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
     assert [r["step"] for r in log_b] == list(range(1, 9))
     assert ck.Checkpointer(tmp_path / "a" / "ckpt").steps() == [6, 8]  # keep the last 2
+
+
+def test_sigterm_saves_the_step_reached_exits_143_and_the_run_resumes_bitwise(tmp_path):
+    """SIGTERM during step 5 (checkpoints every 3): that step ends, step 5 is saved, the run
+    exits with status 143, and resuming it gives the uninterrupted run's state."""
+    previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as in a fresh process
+    try:
+        with pytest.raises(tl.Terminated) as stopped:
+            train(tmp_path / "b", 8, term_at=5)
+        assert stopped.value.code == 143 and stopped.value.step == 5
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the default is back
+        assert ck.Checkpointer(tmp_path / "b" / "ckpt").steps() == [3, 5]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    resumed, log_b = train(tmp_path / "b", 8, resume=True)
+    straight, log_a = train(tmp_path / "a", 8)
+    assert resumed.step == 8
+    assert_trees_equal(straight.params, resumed.params)
+    assert_trees_equal(straight.opt_state, resumed.opt_state)
+    assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
 
 
 def test_metrics_log_drops_records_after_the_checkpoint(tmp_path):

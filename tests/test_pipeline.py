@@ -263,3 +263,38 @@ def test_jobs_waits_for_a_stage_run_again_even_if_its_old_output_is_there(tmp_pa
         pp.Stage("act", ["-c", code_act], act_done, ("prior",))])
     assert pp.main(["--root", str(tmp_path), "--jobs", "2", "--redo", "prior"]) == 0
     assert json.loads(act_done.read_text())["start"] >= json.loads(prior_done.read_text())["end"]
+
+
+def test_an_interrupted_trainer_resumes_with_what_is_left_of_its_budget(tmp_path, monkeypatch):
+    """A trainer's interrupted runs (since it last finished) count against its minutes: the
+    next run gets the rest (at least one minute); a finished run resets the count, and
+    ``--redo`` gives a whole budget."""
+    import json
+
+    every = pp.stages(tmp_path, tiny=False, minutes=pp.MINUTES)  # the real trainers' budgets
+    assert {s.name: s.minutes for s in every if s.minutes is not None} == pp.MINUTES
+    out = tmp_path / "argv.json"
+    code = (f"import json, sys; json.dump(sys.argv[1:], open({str(out)!r}, 'w')); "
+            f"open({str(tmp_path / 't.done')!r}, 'w').write('x')")  # fmt: skip
+    monkeypatch.setattr(pp, "stages", lambda root, *a, **k: [
+        pp.Stage("t", ["-c", code, "train.max_minutes=10.0"], root / "t.done", minutes=10.0)])
+
+    def timing(*runs):
+        (tmp_path / "pipeline_timing.json").write_text(json.dumps({"runs": [
+            dict(stage=s, status=st, minutes=m) for s, st, m in runs]}))  # fmt: skip
+
+    def budget(*argv):
+        (tmp_path / "t.done").unlink(missing_ok=True)
+        assert pp.main(["--root", str(tmp_path), *argv]) == 0
+        (arg,) = [a for a in json.loads(out.read_text()) if a.startswith("train.max_minutes=")]
+        return float(arg.partition("=")[2])
+
+    assert budget() == 10.0  # no runs recorded
+    timing(("t", "interrupted", 4.0), ("t", "failed", 1.0), ("u", "interrupted", 3.0),
+           ("t", "interrupted", 2.5))  # fmt: skip
+    assert budget() == 3.5  # 10 - 4 - 2.5: failed runs and other stages do not count
+    timing(("t", "interrupted", 4.0), ("t", "done", 6.0), ("t", "interrupted", 1.5))
+    assert budget() == 8.5  # only since the last finished run
+    timing(("t", "interrupted", 9.7))
+    assert budget() == 1.0  # at least a minute, to restore and export
+    assert budget("--redo", "t") == 10.0  # run again: another whole budget

@@ -21,8 +21,12 @@ Resumable: a stage whose output is complete (a dataset's ``meta.json``, a run's
 ``params/config.json``, the table's JSON with every method complete) is skipped; an
 interrupted trainer resumes from its last checkpoint when the pipeline runs again (the
 trainers do that by themselves); an interrupted demonstration run keeps its finished rounds;
-an interrupted table keeps its finished slices of starts (``--resume``). ``--redo STAGE``
-runs a finished stage again (a trainer then continues from its checkpoint for another
+an interrupted table keeps its finished slices of starts (``--resume``). An interrupted
+trainer gets what is left of its budget: its minutes less those of its interrupted runs
+since it last finished (recorded in ``pipeline_timing.json``; at least one minute, for its
+restore and export), so a pipeline cut into calls shorter than its longest stage (the world
+model's 15 minutes against a 10-minute call) keeps its budgets. ``--redo STAGE`` runs a
+finished stage again (a trainer then continues from its checkpoint for another whole
 ``--minutes`` budget).
 
 The table runs on the committed table's 100 starts (``eval/starts/push_t_seed7.npz``), so
@@ -93,12 +97,14 @@ class Stage:
         command: the argument list after the Python executable.
         done: the file whose existence marks the stage complete.
         needs: stages whose outputs it reads.
+        minutes: a trainer's budget (its command's ``train.max_minutes``); None otherwise.
     """
 
     name: str
     command: list[str]
     done: Path
     needs: tuple[str, ...] = ()
+    minutes: float | None = None
 
     def complete(self) -> bool:
         """Whether the stage's output is complete: ``done`` exists (for the table: and every
@@ -139,7 +145,7 @@ def stages(root: Path, tiny: bool, minutes: dict[str, float],
 
     def run(name, model, config, out, data, needs=(), init=None):
         return Stage(name, train(name, model, config, out, data, init),
-                     root / out / "params" / "config.json", needs)  # fmt: skip
+                     root / out / "params" / "config.json", needs, minutes[name])  # fmt: skip
 
     # Tiny budgets rarely reach 2.5 cm: the CPU check accepts any episode (it tests plumbing).
     demo_args = (["--tiny", "--num", "2", "--success-cm", "100", "--success-yaw", "4"] if tiny
@@ -348,9 +354,45 @@ def run_stages(args, chosen: set[str], by_name: dict[str, Stage], t_start: float
     return 0
 
 
+# a resumed trainer gets at least this many minutes, whatever its interrupted runs took: its
+# start-up, the restore of its checkpoint and the export of its parameters
+MIN_RESUME_MINUTES = 1.0
+
+
+def budget_left(root: Path, stage: Stage) -> float | None:
+    """What is left of a trainer's budget (``stage.minutes``): its budget less the minutes of
+    its runs recorded as interrupted in ``root/pipeline_timing.json`` since its last run that
+    finished (``done``), at least :data:`MIN_RESUME_MINUTES`; None for a stage that is not
+    a trainer. A trainer cut off by a time limit (SIGTERM) thus resumes from its checkpoint
+    for the rest of its minutes, not for another whole budget, so a pipeline run in calls
+    shorter than its longest stage keeps its budgets."""
+    if stage.minutes is None:
+        return None
+    try:
+        runs = json.loads((root / "pipeline_timing.json").read_text())["runs"]
+        spent = 0.0
+        for r in runs:
+            if r["stage"] != stage.name:
+                continue
+            if r["status"] == "done":
+                spent = 0.0
+            elif r["status"] == "interrupted":
+                spent += float(r["minutes"])
+    except (OSError, ValueError, KeyError, TypeError):
+        spent = 0.0
+    return max(stage.minutes - spent, min(MIN_RESUME_MINUTES, stage.minutes))
+
+
 def stage_command(args, stage: Stage) -> list[str]:
-    """The stage's command line, as :func:`run_stages` runs it (``--redo`` included)."""
+    """The stage's command line, as :func:`run_stages` runs it (``--redo`` included; a
+    trainer that was interrupted gets what is left of its budget, :func:`budget_left`,
+    unless it is run again with ``--redo``, which gives it a whole budget)."""
     cmd = [sys.executable, *stage.command]
+    left = None if stage.name in args.redo else budget_left(args.root, stage)
+    if left is not None and left < stage.minutes:
+        cmd[cmd.index(f"train.max_minutes={stage.minutes}")] = f"train.max_minutes={left:.2f}"
+        print(f"[pipeline] {stage.name}: resumed with {left:.2f} of its {stage.minutes:g} "
+              f"minutes (the rest went to its interrupted runs)", flush=True)  # fmt: skip
     if stage.name == "demos" and stage.name in args.redo:
         cmd.append("--overwrite")
     if stage.name == "table" and stage.name in args.redo:

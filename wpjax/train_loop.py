@@ -17,17 +17,25 @@ GPUs of a host (and, with ``jax.distributed`` and per-process batches, several h
 Reproducibility: the loss noise of step ``s`` comes from ``fold_in(key(seed), s)`` and the
 batches from a numpy generator saved in every checkpoint, so a resumed run is bit-identical to
 an uninterrupted one on the same device setup.
+
+Preemption: SIGTERM (what ``timeout``, a batch scheduler or a pipeline sends) during the
+steps of :func:`fit` saves a checkpoint of the step reached and exits with status 143
+(:class:`Terminated`), so the same command resumes from there rather than from the last
+periodic checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -290,6 +298,32 @@ class BestParams:
         return True
 
 
+class Terminated(SystemExit):
+    """SIGTERM stopped :func:`fit`: it saved a checkpoint of ``step``, and the process exits
+    with status 143 (as a shell reports SIGTERM); the same command resumes the run."""
+
+    def __init__(self, step: int):
+        super().__init__(143)
+        self.step = step
+
+
+@contextlib.contextmanager
+def _sigterm_caught() -> Iterator[list[int]]:
+    """Within the block, a SIGTERM is recorded in the list it yields instead of ending the
+    process: in the main thread, where SIGTERM has its default action (elsewhere, or under
+    another handler, nothing changes and the list stays empty)."""
+    received: list[int] = []
+    catch = (threading.current_thread() is threading.main_thread()
+             and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)  # fmt: skip
+    if catch:
+        signal.signal(signal.SIGTERM, lambda signum, frame: received.append(signum))
+    try:
+        yield received
+    finally:
+        if catch:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def fit(
     config: LoopConfig,
     state: TrainState,
@@ -328,6 +362,12 @@ def fit(
 
     Returns:
         ``(state, reason)`` with reason ``"done"`` or ``"time_limit"``.
+
+    Raises:
+        Terminated: SIGTERM during the steps (in the main thread, where SIGTERM had its
+            default action): the step running ends, a checkpoint of it is saved, and the
+            process exits with status 143. The default action is back for the final
+            evaluation, samples and checkpoint.
     """
     if config.keep_best and best is None:
         raise ValueError(f"train.keep_best={config.keep_best!r}: this trainer does not export "
@@ -343,43 +383,52 @@ def fit(
     def due(every: int) -> bool:
         return every > 0 and step % every == 0
 
-    while step < config.steps:
-        if time.monotonic() - start_time >= budget:
-            reason = "time_limit"
-            break
-        batch = next_batch(rng)
-        params, opt_state, metrics = train_step(params, opt_state, batch, np.int32(step))
-        step += 1
-        record: dict[str, Any] = {}
-        if step % config.log_every == 0 or step == config.steps:
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            now = time.monotonic()
-            record.update(metrics)
-            record["steps_per_s"] = (step - last_step) / max(now - last_time, 1e-9)
-            record["elapsed_s"] = now - start_time
-            last_time, last_step = now, step
-            bar.set_postfix(loss=f"{metrics['loss']:.4f}", refresh=False)
-            if not math.isfinite(metrics["loss"]):
+    with _sigterm_caught() as received:
+        while step < config.steps:
+            if received:
                 bar.close()
-                raise FloatingPointError(f"{desc}: loss is {metrics['loss']} at step {step}")
-        paused = time.monotonic()  # evaluation, samples and checkpoints don't count in the rate
-        if evaluate is not None and due(config.eval_every):
-            shown = params if eval_params is None else eval_params(params, opt_state)
-            evaluation = evaluate(shown)
-            record.update(evaluation)
-            if best is not None:
-                best.update(shown, step, evaluation)
-            last_eval = step
-        if sample is not None and due(config.sample_every):
-            sample(params, step)
-            last_sample = step
-        if record:
-            log.write({"step": step, **record})
-        if due(config.checkpoint_every):
-            state = TrainState(step=step, params=params, opt_state=opt_state, rng=rng)
-            checkpointer.save(state, run_config)
-        last_time += time.monotonic() - paused
-        bar.update(1)
+                checkpointer.save(TrainState(step=step, params=params, opt_state=opt_state,
+                                             rng=rng), run_config)  # fmt: skip
+                print(f"{desc}: SIGTERM at step {step}: checkpoint saved in "
+                      f"{checkpointer.directory}; the same command resumes the run",
+                      file=sys.stderr, flush=True)  # fmt: skip
+                raise Terminated(step)
+            if time.monotonic() - start_time >= budget:
+                reason = "time_limit"
+                break
+            batch = next_batch(rng)
+            params, opt_state, metrics = train_step(params, opt_state, batch, np.int32(step))
+            step += 1
+            record: dict[str, Any] = {}
+            if step % config.log_every == 0 or step == config.steps:
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                now = time.monotonic()
+                record.update(metrics)
+                record["steps_per_s"] = (step - last_step) / max(now - last_time, 1e-9)
+                record["elapsed_s"] = now - start_time
+                last_time, last_step = now, step
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", refresh=False)
+                if not math.isfinite(metrics["loss"]):
+                    bar.close()
+                    raise FloatingPointError(f"{desc}: loss is {metrics['loss']} at step {step}")
+            paused = time.monotonic()  # evaluation, samples and checkpoints don't count in the rate
+            if evaluate is not None and due(config.eval_every):
+                shown = params if eval_params is None else eval_params(params, opt_state)
+                evaluation = evaluate(shown)
+                record.update(evaluation)
+                if best is not None:
+                    best.update(shown, step, evaluation)
+                last_eval = step
+            if sample is not None and due(config.sample_every):
+                sample(params, step)
+                last_sample = step
+            if record:
+                log.write({"step": step, **record})
+            if due(config.checkpoint_every):
+                state = TrainState(step=step, params=params, opt_state=opt_state, rng=rng)
+                checkpointer.save(state, run_config)
+            last_time += time.monotonic() - paused
+            bar.update(1)
     bar.close()
     if evaluate is not None and last_eval != step:
         shown = params if eval_params is None else eval_params(params, opt_state)
