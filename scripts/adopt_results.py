@@ -12,6 +12,8 @@ r"""Adopt a result JSON that came back from the GPU machine into the repository.
   ``figures`` list and in any ``figure`` or ``figures`` field of its rows and records) to the
   destination's ``figures/`` folder, and copies those figures there from ``--figures`` (the
   folder they came back in; every rewritten figure must be there, or nothing is written);
+  ``--figure-suffix S`` names each ``NAME.png`` ``NAME<S>.png`` there, so that a second run of
+  the same evaluation (another machine, retrained models) keeps its figures beside the first's;
 - prefixes its provenance's ``command`` with ``--command``, the GPU call that ran it
   (``"<call>, which ran: <command>"``), so the file says how to make it again; without
   ``--command``, with the ``call`` its provenance recorded (``scripts/gpu_jobs.sh`` sets it,
@@ -43,9 +45,15 @@ FIGURE = re.compile(r"^runs/(?:[^/]+/)*figures/([^/]+\.(?:png|gif))$")
 FIGURE_KEYS = ("figure", "figures")
 
 
-def rewrite_figures(doc: dict, dest_figures: str) -> list[str]:
-    """Rewrite the figure paths of ``doc`` in place to ``dest_figures/NAME``; returns the
-    names rewritten (in order, without repeats)."""
+def renamed(name: str, suffix: str) -> str:
+    """``NAME.ext`` as ``NAME<suffix>.ext``."""
+    stem, dot, ext = name.rpartition(".")
+    return f"{stem}{suffix}{dot}{ext}"
+
+
+def rewrite_figures(doc: dict, dest_figures: str, suffix: str = "") -> list[str]:
+    """Rewrite the figure paths of ``doc`` in place to ``dest_figures/NAME`` (``NAME<suffix>``
+    before its extension); returns the names as they came back (in order, without repeats)."""
     names: list[str] = []
 
     def fix(v):
@@ -55,7 +63,7 @@ def rewrite_figures(doc: dict, dest_figures: str) -> list[str]:
                 return v
             if m.group(1) not in names:
                 names.append(m.group(1))
-            return f"{dest_figures}/{m.group(1)}"
+            return f"{dest_figures}/{renamed(m.group(1), suffix)}"
         if isinstance(v, list):
             return [fix(x) for x in v]
         return v
@@ -88,8 +96,12 @@ def kept_notes(dest: Path) -> dict[str, str]:
 
 
 def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
-          notes: dict[str, str], root: Path) -> list[str]:
-    """Write ``src`` adopted to ``dest`` (module docstring); returns the figures copied."""
+          notes: dict[str, str], root: Path, figure_suffix: str = "") -> list[str]:
+    """Write ``src`` adopted to ``dest`` (module docstring); returns the figures copied (as
+    they came back)."""
+    if not re.fullmatch(r"[A-Za-z0-9_.-]*", figure_suffix):
+        raise SystemExit(f"error: --figure-suffix {figure_suffix!r}: use letters, digits, "
+                         f"'_', '.' and '-' only")  # fmt: skip
     try:
         doc = json.loads(src.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -101,7 +113,7 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
         dest_figures = (dest.resolve().parent / "figures").relative_to(root.resolve())
     except ValueError:
         raise SystemExit(f"error: {dest} is outside the repository") from None
-    names = rewrite_figures(doc, dest_figures.as_posix())
+    names = rewrite_figures(doc, dest_figures.as_posix(), figure_suffix)
     if names:
         if figures is None:
             raise SystemExit(f"error: {src} refers to figures {names}: give --figures, the "
@@ -122,7 +134,7 @@ def adopt(src: Path, dest: Path, command: str | None, figures: Path | None,
     prov.update(notes)
     (root / dest_figures).mkdir(parents=True, exist_ok=True)
     for n in names:
-        shutil.copyfile(figures / n, root / dest_figures / n)
+        shutil.copyfile(figures / n, root / dest_figures / renamed(n, figure_suffix))
     dest.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(dest) as tmp, open(tmp, "w") as f:
         json.dump(doc, f, indent=2, allow_nan=False)
@@ -142,6 +154,8 @@ def main(argv=None) -> int:
                    help="the GPU call that ran it (default: the call its provenance recorded)")
     p.add_argument("--figures", type=Path, default=None,
                    help="the folder its figures came back in")
+    p.add_argument("--figure-suffix", default="", metavar="S",
+                   help="name each figure NAME<S>.png in the destination (default: as it came)")
     p.add_argument("--note", action="append", default=[], metavar="KEY=TEXT",
                    help="a provenance note to set (status_note, paths_note, ...)")
     args = p.parse_args(argv)
@@ -154,7 +168,8 @@ def main(argv=None) -> int:
     if args.src.resolve() == args.dest.resolve():
         p.error("src and dest are the same file")
     root = Path(__file__).resolve().parents[1]
-    names = adopt(args.src, args.dest, args.command, args.figures, notes, root)
+    names = adopt(args.src, args.dest, args.command, args.figures, notes, root,
+                  args.figure_suffix)
     print(f"wrote {args.dest}" + (f" and {len(names)} figure(s)" if names else ""))
     return 0
 

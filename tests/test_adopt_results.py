@@ -98,3 +98,23 @@ def test_bad_input_is_refused_and_nothing_is_written(tmp_path, capsys):
     with pytest.raises(SystemExit):
         adopt.main([str(src), str(dest), "--note", "no equals sign"])
     assert "KEY=TEXT" in capsys.readouterr().err
+
+
+def test_figure_suffix_keeps_a_second_run_beside_the_first(tmp_path):
+    src, back, _ = returned(tmp_path)
+    figs = tmp_path / "eval" / "results" / "figures"
+    first = tmp_path / "eval" / "results" / "t.json"
+    adopt.adopt(src, first, None, back, {}, tmp_path)
+    (back / "push_t_table_a.png").write_bytes(b"png-a2")
+    second = tmp_path / "eval" / "results" / "t_run2.json"
+    names = adopt.adopt(src, second, None, back, {}, tmp_path, figure_suffix="_run2")
+    assert names == ["push_t_table_a.png", "push_t_table_b.png"]
+    got = json.loads(second.read_text())
+    assert got["figures"] == ["eval/results/figures/push_t_table_a_run2.png",
+                              "eval/results/figures/push_t_table_b_run2.png"]  # fmt: skip
+    assert got["rows"][0]["figure"] == "eval/results/figures/push_t_table_a_run2.png"
+    assert (figs / "push_t_table_a_run2.png").read_bytes() == b"png-a2"
+    assert (figs / "push_t_table_a.png").read_bytes() == b"png-a"  # the first run's, untouched
+    assert json.loads(first.read_text())["rows"][0]["figure"].endswith("/push_t_table_a.png")
+    with pytest.raises(SystemExit, match="figure-suffix"):
+        adopt.adopt(src, second, None, back, {}, tmp_path, figure_suffix="/x")
