@@ -9,13 +9,15 @@ environment's own ``info["is_success"]`` (T coverage of the goal zone above 95%,
     python eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300
     python train/world_model.py --config configs/world_model_push_t.py \
         --data data/gym_pusht_play --out runs/wm_gym_pusht
-    python train/prior.py --config configs/prior_push_t.py --data data/gym_pusht_play \
+    python train/prior.py --config configs/prior_gym_pusht.py --data data/gym_pusht_play \
         --out runs/prior_gym_pusht
     python eval/pusht_external.py evaluate --world-model runs/wm_gym_pusht/params \
         --prior runs/prior_gym_pusht/params --episodes 50 --out eval/results/gym_pusht.json
 
-A CPU check of the same steps: ``collect --tiny`` (16 episodes of 100 steps at 16 px), the
-``*_tiny.py`` configs, ``evaluate --tiny`` (4 episodes, tiny budgets).
+(``configs/prior_gym_pusht.py`` is push-T's prior with the colours of gym-pusht's agent and T,
+which push-T's colour keys miss.) A CPU check of the same steps: ``collect --tiny`` (16
+episodes of 100 steps at 16 px), the ``*_tiny.py`` configs, ``evaluate --tiny`` (4 episodes,
+tiny budgets).
 
 Conventions. gym-pusht's action is the agent's target position on a 512-unit board at 10 Hz;
 wpjax actions are velocities, converted with :class:`wpjax.data.lerobot.PositionToVelocity`
@@ -33,8 +35,14 @@ disc and is a weak reward; it is the baseline that needs no training.
 Evaluation episodes reset with seeds ``--seed`` (1000, fixed, never tuned on) ``+ i``; each
 starts from its first frame repeated ``h`` times with zero actions and runs until gym-pusht's
 300-step limit or success. Output (``--out``): ``rows`` one summary row (success rate, mean
-best coverage, steps, plans, wall time; the first episode's includes the one compilation) and
-``per_episode`` records.
+best coverage, steps, plans, wall time; the first episode of each process includes its
+compilation, ``first_in_process``), ``per_episode`` records and ``config`` (seed, resolution,
+goal, budgets, the models by content). The file is rewritten after every episode, so a run
+cut off keeps its finished episodes. ``--time-limit S`` starts no episode that would end more
+than S seconds after the script started (at the slowest episode of this process so far, +5%;
+before its first, the slowest first episode on record, which includes a compile), and
+``--merge`` continues the run in ``--out`` from its first missing episode (same config, or
+it refuses): a GPU machine's calls of 10 minutes run the 50 episodes in turns.
 """
 
 from __future__ import annotations
@@ -47,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+T0 = time.monotonic()  # --time-limit counts from here
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
@@ -109,31 +118,98 @@ def goal_image(ext, agent_xy) -> np.ndarray:
     return ext.observation()
 
 
+def episode_time_short(limit: float | None, records: list[dict], ran_here: int, now: float,
+                       start: float) -> str | None:
+    """Why the next episode would not end within ``limit`` s of ``start``, or None if it would
+    (or no episode is timed yet, or there is no limit). ``records[-ran_here:]`` ran in this
+    process, the first of them with its compile. The estimate, plus 5%, is the slowest of
+    this process's later episodes; while it has run only its first, the slowest episode on
+    record that was not a process's first (that first itself if there is none); before it has
+    run any, the slowest first episode on record (a compile included)."""
+    if limit is None:
+        return None
+    mine = records[len(records) - ran_here:] if ran_here else []
+    later = [r["wall_s"] for r in records if not r.get("first_in_process")]
+    if len(mine) > 1:
+        walls = [r["wall_s"] for r in mine[1:]]
+    elif mine:
+        walls = later or [mine[0]["wall_s"]]
+    else:
+        walls = [r["wall_s"] for r in records if r.get("first_in_process")]
+    if not walls:
+        return None
+    need, left = 1.05 * max(walls), limit - (now - start)
+    if need <= left:
+        return None
+    return (f"it needs about {need:.0f} s (the slowest episode"
+            f"{'' if mine else ' with a compile'} on record, +5%), {max(left, 0.0):.0f} s are "
+            f"left of --time-limit {limit:g}")
+
+
+def run_episodes(num: int, records: list[dict], run, write, time_limit: float | None,
+                 start: float, now=time.monotonic) -> int:
+    """Episodes ``0 .. num - 1`` that ``records`` (each with its ``episode``) lacks, in order:
+    ``run(i)`` returns episode ``i``'s record, which is marked ``first_in_process`` (or not),
+    added to ``records`` (kept in episode order) and written (``write()``), until one would not
+    end in time (:func:`episode_time_short`). Returns how many ran."""
+    have = {r["episode"] for r in records}
+    ran = 0
+    for i in range(num):
+        if i in have:
+            continue
+        short = episode_time_short(time_limit, records, ran, now(), start)
+        if short:
+            print(f"stopping before episode {i}: {short}; the same command with --merge runs "
+                  f"the rest", flush=True)  # fmt: skip
+            break
+        rec = dict(episode=i, **run(i), first_in_process=ran == 0)
+        records.append(rec)
+        ran += 1
+        write()
+    records.sort(key=lambda r: r["episode"])
+    return ran
+
+
+def json_number(x: float | None):
+    """``x`` as JSON stores it (an infinite bound as its text, e.g. ``"-inf"``)."""
+    return x if x is None or np.isfinite(x) else str(x)
+
+
 def evaluate(args) -> None:
     import jax
     import jax.numpy as jnp
+    from agent_common import merge_base, merged_provenance
 
     from wpjax import agent as ag
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
     from wpjax.agent import tasks
     from wpjax.planning.oracle_settings import budgets_from_args, planner_configs
-    from wpjax.results import write_results
+    from wpjax.results import files_digest, write_results
     from wpjax.rewards import latent_reward, pixel_encoder
 
+    budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
+    config = dict(env=ENV_ID, seed=args.seed, resolution=args.resolution,
+                  goal=dict(pose=list(GOAL_POSE), agent=list(args.goal_agent)),
+                  budgets=dataclasses.asdict(budgets),
+                  min_plan_return=json_number(args.min_plan_return),
+                  models={k: files_digest(getattr(args, k), content=True)
+                          for k in ("world_model", "prior")})  # fmt: skip
+    old = merge_base(args, config)  # before any work
+    records = [dict(r) for r in old["per_episode"]] if old else []
+    records = [r for r in records if r["episode"] < args.episodes]
     wm, wm_params = wm_lib.load(args.world_model)
     prior, prior_params = prior_lib.load(args.prior)
     encode, enc_params = pixel_encoder(16)
     agent = ag.Agent(wm, prior, ag.state_value(latent_reward(encode), 2),
                      ag.AgentConfig(action_limit=ACTION_LIMIT))  # fmt: skip
     params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=enc_params)
-    budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     mcts, runner = planner_configs(budgets, ACTION_LIMIT)
     ext = make_external(args.resolution)
     goal = jnp.asarray(goal_image(ext, args.goal_agent))
     h = agent.history
-    records = []
-    for i in range(args.episodes):
+
+    def run(i):
         seed = args.seed + i
         ext.reset(seed=seed)
         first = ext.observation()
@@ -146,24 +222,36 @@ def evaluate(args) -> None:
             jax.random.PRNGKey(seed), min_plan_return=args.min_plan_return))  # fmt: skip
         wall = time.perf_counter() - t0
         cov = [float(info.get("coverage", 0.0)) for info in ext.infos]
-        records.append(dict(seed=seed, success=ext.success, best_coverage=max(cov),
-                            final_coverage=cov[-1], steps=int(log.num_steps),
-                            env_steps=ext.steps, plans=int(log.num_plans),
-                            wall_s=wall))  # fmt: skip
         print(f"episode {i} (seed {seed}): success {ext.success}, best coverage "
               f"{max(cov):.2f}, {int(log.num_steps)} steps, {int(log.num_plans)} plans, "
               f"{wall:.1f} s", flush=True)  # fmt: skip
-    succ = np.array([r["success"] for r in records], float)
-    row = dict(env=ENV_ID, method="mcts_pixel_distance", episodes=len(records),
-               seed=args.seed, success_rate=float(succ.mean()),
-               best_coverage_mean=float(np.mean([r["best_coverage"] for r in records])),
-               steps_mean=float(np.mean([r["steps"] for r in records])),
-               plans_mean=float(np.mean([r["plans"] for r in records])),
-               wall_s_per_episode=float(np.mean([r["wall_s"] for r in records])))  # fmt: skip
-    write_results(args.out, [row], extra=dict(
-        per_episode=records, budgets=dataclasses.asdict(budgets),
-        goal=dict(pose=list(GOAL_POSE), agent=list(args.goal_agent)),
-        checkpoints=dict(world_model=str(args.world_model), prior=str(args.prior))))  # fmt: skip
+        return dict(seed=seed, success=ext.success, best_coverage=max(cov),
+                    final_coverage=cov[-1], steps=int(log.num_steps), env_steps=ext.steps,
+                    plans=int(log.num_plans), wall_s=wall)  # fmt: skip
+
+    def write():
+        done = sorted(records, key=lambda r: r["episode"])
+        succ = np.array([r["success"] for r in done], float)
+        row = dict(env=ENV_ID, method="mcts_pixel_distance", episodes=len(done),
+                   complete=len(done) == args.episodes, seed=args.seed,
+                   success_rate=float(succ.mean()),
+                   best_coverage_mean=float(np.mean([r["best_coverage"] for r in done])),
+                   steps_mean=float(np.mean([r["steps"] for r in done])),
+                   plans_mean=float(np.mean([r["plans"] for r in done])),
+                   wall_s_per_episode=float(np.mean([r["wall_s"] for r in done])))  # fmt: skip
+        extra = dict(per_episode=done, config=config,
+                     checkpoints=dict(world_model=str(args.world_model),
+                                      prior=str(args.prior)))  # fmt: skip
+        if old:
+            extra["merged"] = merged_provenance(old)
+        write_results(args.out, [row], extra=extra)
+
+    ran = run_episodes(args.episodes, records, run, write, args.time_limit, T0)
+    complete = len(records) == args.episodes
+    if not ran and old is not None and old["rows"][0].get("complete") != complete:
+        write()  # none ran, but the row says how many of --episodes are there
+    if not ran and complete:
+        print(f"{args.out}: all {len(records)} episodes are there already")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -194,6 +282,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="execute a plan only if its predicted return exceeds this (--tiny: "
                    "every plan, so the untrained check still acts)")
     e.add_argument("--out", type=Path, default=Path("eval/results/gym_pusht.json"))
+    e.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="start no episode that would end more than S seconds after the script "
+                   "started (from the episodes so far); --merge continues")
+    e.add_argument("--merge", action="store_true",
+                   help="continue the run in --out (same config): its episodes are kept and "
+                   "only the missing ones run")
     e.add_argument("--tiny", action="store_true")
     add_budget_flags(e, tasks.AGENT_BUDGETS, tasks.TINY_AGENT_BUDGETS)
     args = p.parse_args(argv)
@@ -210,6 +304,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         for name in ("world_model", "prior"):
             if not getattr(args, name).exists():
                 p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
+        if args.time_limit is not None and not args.time_limit > 0:
+            p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     for name in ("episodes", "steps", "resolution"):
         v = getattr(args, name, None)
         if v is not None and v < 1:

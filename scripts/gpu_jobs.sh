@@ -187,10 +187,16 @@
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
 #   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
 #                 into (a copy of) eval/results/baselines_push_t.json
-#   gymdata   10  gym-pusht play data, 300 episodes at 64 px
-#   gymtrain  10  world model (configs/world_model_push_t.py, 8 min) and prior
-#                 (configs/prior_push_t.py) on it
-#   gymeval   10  eval/pusht_external.py evaluate, 50 episodes from seed 1000
+#   gymdata   10  gym-pusht play data, 300 episodes at 64 px (WHEELS=.whl_gym_min: gym-pusht's
+#                 wheels, slimmed as scripts/slim_wheels.py says, instead of MuJoCo's)
+#   gymtrain  10  the world model (configs/world_model_push_t.py, WM_MINUTES, auto as for wm)
+#                 and the prior (configs/prior_gym_pusht.py: push-T's with gym-pusht's
+#                 colours) on it at once, as the models step does, into runs/wm_gym_pusht,
+#                 runs/prior_gym_pusht (configs and metrics as OUT/models_gym_pusht.tgz)
+#   gymeval   10  eval/pusht_external.py evaluate, 50 episodes from seed 1000, written after
+#                 each episode to runs/gym_pusht_eval/gym_pusht.json (mirrored to OUT) with
+#                 --merge and --time-limit, so a call starts no episode it cannot finish and
+#                 the next call on the machine continues
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
@@ -348,6 +354,26 @@ train_encoder() {
     -C runs "encoder_$sc"; }
 }
 
+# the world model and the trainers named (prior, encoder) at once on the one GPU, each with
+# its share of the memory (JAX would otherwise take 75% for the first); each stops at its own
+# budget. The others start once the world model logs its first steps (at most MODELS_WAIT s,
+# 150), so that they do not share the GPU with its compilation. One archive of the runs comes
+# back, without their parameters (the prior's run alone exceeds what a file from OUT may
+# hold; the models stay in runs/ for the steps after this one on the machine)
+train_together() {
+  pack=1
+  ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
+  for _ in $(seq "${MODELS_WAIT:-150}"); do
+    [ -s "runs/wm_$sc/metrics.jsonl" ] && break; sleep 1; done
+  for r in "$@"; do ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; "train_$r" ) & done
+  wait
+  pack=
+  runs=(); for r in wm "$@"; do [ -d "runs/${r}_$sc" ] && runs+=("${r}_$sc"); done
+  [ ${#runs[@]} -gt 0 ] && tar czf "$OUT/models_${sc}.tgz" --exclude=checkpoints \
+    --exclude='params*' --exclude='best_params*' --exclude=samples -C runs "${runs[@]}"
+  return 0
+}
+
 for s in "$@"; do
   case $s in
     bench) step bench 330 python3 eval/bench_planner.py --oracle-batch 20 100 \
@@ -355,26 +381,7 @@ for s in "$@"; do
     data) [ -f "data/${sc}_play/meta.json" ] || step data 590 python3 -m wpjax.data.generate \
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) train_wm ;;
-    models) # the three trainers at once on the one GPU, each with its share of the memory
-            # (JAX would otherwise take 75% for the first); each stops at its own budget. The
-            # prior and the encoder start once the world model logs its first steps (at most
-            # MODELS_WAIT s, 150), so that they do not share the GPU with its compilation
-            # One archive of the three runs comes back, without their parameters (the
-            # prior's run alone exceeds what a file from OUT may hold; the models stay in
-            # runs/ for the steps after this one on the machine)
-            pack=1
-            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
-            for _ in $(seq "${MODELS_WAIT:-150}"); do
-              [ -s "runs/wm_$sc/metrics.jsonl" ] && break; sleep 1; done
-            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_prior ) &
-            ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; train_encoder ) &
-            wait
-            pack=
-            runs=(); for r in wm prior encoder; do
-              [ -d "runs/${r}_$sc" ] && runs+=("${r}_$sc"); done
-            [ ${#runs[@]} -gt 0 ] && tar czf "$OUT/models_${sc}.tgz" --exclude=checkpoints \
-              --exclude='params*' --exclude='best_params*' --exclude=samples -C runs \
-              "${runs[@]}" ;;
+    models) train_together prior encoder ;;
     distill) m=${DISTILL_MINUTES:-5} d=runs/wm_distill_push_t
              step distill $((m * 60 + 60)) python3 train/world_model.py --config \
                configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \
@@ -543,13 +550,16 @@ for s in "$@"; do
           [ -f "runs/tune/$name.json" ] && cp "runs/tune/$name.json" "$OUT/" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
-    gymtrain) step gymwm 560 python3 train/world_model.py --config configs/world_model_push_t.py \
-                --data data/gym_pusht_play --out runs/wm_gym_pusht train.max_minutes=8 \
-              && step gymprior 330 python3 train/prior.py --config configs/prior_push_t.py \
-                --data data/gym_pusht_play --out runs/prior_gym_pusht ;;
-    gymeval) step gymeval 590 python3 eval/pusht_external.py evaluate \
+    gymtrain) ( sc=gym_pusht; train_together prior ) ;;
+    gymeval) mkdir -p runs/gym_pusht_eval
+             tl=$(cut 590)
+             mirror runs/gym_pusht_eval/gym_pusht.json
+             step gymeval "$tl" python3 eval/pusht_external.py evaluate \
                --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
-               --episodes 50 --out "$OUT/gym_pusht.json" ;;
+               --episodes 50 --merge --time-limit $((tl > 35 ? tl - 5 : 30)) \
+               --out runs/gym_pusht_eval/gym_pusht.json
+             unmirror
+             cp runs/gym_pusht_eval/gym_pusht.json "$OUT/" 2>/dev/null ;;
     scaling) n=$(nvidia-smi -L | grep -c '^GPU '); d=$(for k in 1 2 4 8; do ((k <= n)) && echo $k; done)
              step scaling 590 python3 eval/scaling_train.py --data data/push_t_play --devices $d \
                --out "$OUT/scaling_train.json" \

@@ -15,6 +15,15 @@ GUI application (``mujoco/experimental``, 15 MB) and MJX's test models (``mujoco
 6 MB); without them it is 11 MB. Every ``*.whl`` of SRC is copied to DST, those two folders
 dropped from the MuJoCo and MJX wheels (and from their ``RECORD``), so that ``pip install
 --no-index --no-deps`` installs them as before. Wheels that hold neither are copied unchanged.
+
+The gym steps (gym-pusht, which imports no MuJoCo) carry their own folder instead:
+
+    for p in gym-pusht "pymunk<7" pygame shapely gymnasium cffi pycparser farama-notifications \
+             mctx; do python3 -m pip download ... -d .whl_gym "$p"; done  # flags as above
+    python scripts/slim_wheels.py .whl_gym .whl_gym_min  # 18 MB -> 12 MB; carry .whl_gym_min
+
+(pygame's docs, examples and tests dropped; gym-pusht asks for opencv-python, and the image's
+opencv-python-headless gives it ``cv2``.)
 """
 
 from __future__ import annotations
@@ -24,7 +33,10 @@ import sys
 import zipfile
 from pathlib import Path
 
-DROP = ("mujoco/experimental/", "mujoco/mjx/test_data/")
+DROP = ("mujoco/experimental/", "mujoco/mjx/test_data/",
+        # gym-pusht's renderer (the gym steps): pygame's HTML docs, examples and tests are
+        # 5.8 of its 13.3 MiB, and nothing imports them
+        "pygame/docs/", "pygame/examples/", "pygame/tests/")
 
 
 def slim(src: Path, dst: Path) -> int:

@@ -143,17 +143,11 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
         assert "mpcsweep/mpc_sweep.json" in t.getnames()
 
 
-@pytest.mark.parametrize("minutes, expected", [("6", 6), ("auto", 2)])
-def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path, minutes,
-                                                                         expected):
-    """The models step with a stand-in python3 whose trainers take a second or two: the
-    prior and the encoder start once the world model has logged its first steps, the three
-    then run at the same time, each with its memory share, and their runs come back in one
-    archive without their parameters. WM_MINUTES=auto gives the world model the whole
-    minutes that the budget (200 s) holds after 70 s for its start and export: 2."""
-    import json
+def fake_trainers(tmp_path):
+    """A checkout whose python3 runs the trainers as stand-ins that take a second or two (the
+    world model logs its first steps after 0.5 s); each records its argv, times and memory
+    share in its run's ran.json. Returns the checkout and the environment to run it in."""
     import sys
-    import tarfile
 
     fake = tmp_path / "bin" / "python3"
     fake.parent.mkdir()
@@ -183,9 +177,25 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     work.mkdir()
     for d in ("eval", "wpjax", "scripts", "configs", "train"):
         (work / d).symlink_to(ROOT / d)
-    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}", "SCENE": "push_cubes",
-           "WM_MINUTES": minutes}
+    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}"}
     env.pop("WHEELS", None)
+    env.pop("SCENE", None)
+    return work, env
+
+
+@pytest.mark.parametrize("minutes, expected", [("6", 6), ("auto", 2)])
+def test_models_trains_the_three_at_once_each_with_a_share_of_the_memory(tmp_path, minutes,
+                                                                         expected):
+    """The models step with stand-in trainers (:func:`fake_trainers`): the prior and the
+    encoder start once the world model has logged its first steps, the three then run at the
+    same time, each with its memory share, and their runs come back in one archive without
+    their parameters. WM_MINUTES=auto gives the world model the whole minutes that the budget
+    (200 s) holds after 70 s for its start and export: 2."""
+    import json
+    import tarfile
+
+    work, env = fake_trainers(tmp_path)
+    env.update(SCENE="push_cubes", WM_MINUTES=minutes)
     r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "models"],
                        capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
@@ -207,3 +217,31 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     assert {f"{k}_push_cubes/ran.json" for k in ("wm", "prior", "encoder")} <= set(names)
     assert not [n for n in names if "/params" in n]
     assert (work / "runs" / "prior_push_cubes" / "params").is_dir()
+
+
+def test_gymtrain_trains_the_world_model_and_the_prior_at_once_on_gym_pusht(tmp_path):
+    """gymtrain is the models step for gym-pusht's play data without an encoder: the prior
+    (gym-pusht's colours) starts once the world model has logged, and the two come back in
+    one archive."""
+    import json
+    import tarfile
+
+    work, env = fake_trainers(tmp_path)
+    env.update(WM_MINUTES="auto")
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "gymtrain"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    ran = {k: json.loads((work / "runs" / f"{k}_gym_pusht" / "ran.json").read_text())
+           for k in ("wm", "prior")}  # fmt: skip
+    assert not (work / "runs" / "encoder_gym_pusht").exists()
+    assert ran["prior"]["start"] >= ran["wm"]["logged"] and \
+        ran["prior"]["start"] < ran["wm"]["end"]  # fmt: skip
+    wm, prior = ran["wm"]["argv"], ran["prior"]["argv"]
+    assert wm[wm.index("--data") + 1] == "data/gym_pusht_play"
+    assert wm[wm.index("--config") + 1] == "configs/world_model_push_t.py"
+    assert "train.max_minutes=2" in wm
+    assert prior[prior.index("--config") + 1] == "configs/prior_gym_pusht.py"
+    with tarfile.open(tmp_path / "out" / "models_gym_pusht.tgz") as t:
+        names = t.getnames()
+    assert {"wm_gym_pusht/ran.json", "prior_gym_pusht/ran.json"} <= set(names)
+    assert not [n for n in names if "/params" in n]

@@ -1,4 +1,5 @@
-"""scripts/slim_wheels.py: the device wheels without MuJoCo's GUI app and MJX's test models."""
+"""scripts/slim_wheels.py: the device wheels without MuJoCo's GUI app, MJX's test models and
+pygame's docs, examples and tests."""
 
 import zipfile
 
@@ -29,3 +30,19 @@ def test_drops_the_unused_folders_from_files_and_record(tmp_path):
     assert (dst / "other-1-py3-none-any.whl").read_bytes() == (
         src / "other-1-py3-none-any.whl").read_bytes()  # fmt: skip
     assert slim_wheels.main([str(tmp_path / "none"), str(dst)]) == 2
+
+
+def test_drops_pygames_docs_examples_and_tests_for_the_gym_steps(tmp_path):
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    src.mkdir()
+    files = ["pygame/__init__.py", "pygame/draw.so", "pygame/docs/index.html",
+             "pygame/examples/aliens.py", "pygame/tests/draw_test.py", "pygame.libs/libSDL2.so"]
+    with zipfile.ZipFile(src / "pygame-2-cp312-cp312-x.whl", "w") as z:
+        for n in files:
+            z.writestr(n, "x")
+        z.writestr("pygame-2.dist-info/RECORD", "".join(f"{n},,\n" for n in files))
+    assert slim_wheels.main([str(src), str(dst)]) == 0
+    with zipfile.ZipFile(dst / "pygame-2-cp312-cp312-x.whl") as z:
+        assert set(z.namelist()) == {"pygame/__init__.py", "pygame/draw.so",
+                                     "pygame.libs/libSDL2.so", "pygame-2.dist-info/RECORD"}
+        assert "docs" not in z.read("pygame-2.dist-info/RECORD").decode()
