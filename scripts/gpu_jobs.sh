@@ -193,10 +193,10 @@
 #                 and the prior (configs/prior_gym_pusht.py: push-T's with gym-pusht's
 #                 colours) on it at once, as the models step does, into runs/wm_gym_pusht,
 #                 runs/prior_gym_pusht (configs and metrics as OUT/models_gym_pusht.tgz)
-#   gymeval   10  eval/pusht_external.py evaluate, 50 episodes from seed 1000, written after
-#                 each episode to runs/gym_pusht_eval/gym_pusht.json (mirrored to OUT) with
-#                 --merge and --time-limit, so a call starts no episode it cannot finish and
-#                 the next call on the machine continues
+#   gymeval   10  eval/pusht_external.py evaluate, GYM_EPISODES (50) episodes from seed 1000,
+#                 written after each episode to runs/gym_pusht_eval/gym_pusht.json (mirrored
+#                 to OUT) with --merge and --time-limit, so a call starts no episode it
+#                 cannot finish and the next call on the machine continues
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
@@ -232,7 +232,7 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
-         TUNE_SEED TUNE_STARTS TUNE_BATCH XLA_FLAGS; do
+         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
   if [[ $q =~ $plain ]]; then call+=("$v=$q"); else call+=("$v=\"$q\""); fi
@@ -556,7 +556,8 @@ for s in "$@"; do
              mirror runs/gym_pusht_eval/gym_pusht.json
              step gymeval "$tl" python3 eval/pusht_external.py evaluate \
                --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
-               --episodes 50 --merge --time-limit $((tl > 35 ? tl - 5 : 30)) \
+               --episodes "${GYM_EPISODES:-50}" --merge \
+               --time-limit $((tl > 35 ? tl - 5 : 30)) \
                --out runs/gym_pusht_eval/gym_pusht.json
              unmirror
              cp runs/gym_pusht_eval/gym_pusht.json "$OUT/" 2>/dev/null ;;
