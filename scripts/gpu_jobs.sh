@@ -16,6 +16,8 @@
 # the image) for the gym steps, which import no MuJoCo. The checkout and the carried wheels
 # must fit the device tool's 64 MiB: carry the MuJoCo pair slimmed by
 # `python scripts/slim_wheels.py .whl .whl_min` (11 MB instead of 33; WHEELS=.whl_min).
+# scripts/gpu_bg.sh runs this script detached, so that one chain of steps runs on across
+# the device tool's calls (GPU_BG=1 then marks the call recorded below).
 # COMMIT=<sha> records that commit in the results' provenance when the checkout has no .git.
 # Every result written by a step also records this call (the settings below that are set, then
 # `bash scripts/gpu_jobs.sh $OUT BUDGET_S STEP...`, with this checkout's path written $PWD) as
@@ -138,10 +140,11 @@
 #                 480-s call)
 #   sceneeval 8   eval/push_cubes.py or eval/push_chain.py (SCENE) with those three runs and
 #                 --merge, EVAL_ARGS appended, in slices of SCENE_BATCH (20) runs, each
-#                 written as it ends (and mirrored to OUT), with --time-limit, so a call
-#                 starts no slice it cannot finish and the next call on the machine
-#                 continues (push-cubes: 100 problems, 200 s a slice on an H100, two slices
-#                 a call; push-chain: 80 problems and 20 repeats, 169-198 s a slice; with
+#                 written as it ends (and mirrored to OUT), with --time-limit (the call's
+#                 budget left, at most SCENE_LIMIT, 590 s), so a call starts no slice it
+#                 cannot finish and the next call on the machine continues (push-cubes:
+#                 100 problems, 200 s a slice on an H100, 176-181 on an H200, two slices a
+#                 call; push-chain: 80 problems and 20 repeats, 169-198 s a slice; with
 #                 EVAL_ARGS="--lengths 8 16 32" first, then "--lengths 64
 #                 --multimodal-length 0", a call cut short loses a length, not the repeats)
 #                 into
@@ -195,8 +198,9 @@
 #                 runs/prior_gym_pusht (configs and metrics as OUT/models_gym_pusht.tgz)
 #   gymeval   10  eval/pusht_external.py evaluate, GYM_EPISODES (50) episodes from seed 1000,
 #                 written after each episode to runs/gym_pusht_eval/gym_pusht.json (mirrored
-#                 to OUT) with --merge and --time-limit, so a call starts no episode it
-#                 cannot finish and the next call on the machine continues
+#                 to OUT) with --merge and --time-limit (at most GYM_LIMIT, 590 s), so a
+#                 call starts no episode it cannot finish and the next call on the machine
+#                 continues
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
@@ -232,7 +236,7 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
-         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES XLA_FLAGS; do
+         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES SCENE_LIMIT GYM_LIMIT GPU_BG XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
   if [[ $q =~ $plain ]]; then call+=("$v=$q"); else call+=("$v=\"$q\""); fi
@@ -406,7 +410,7 @@ for s in "$@"; do
                probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
                # slices of SCENE_BATCH runs, each written as it ends (and copied to OUT),
                # starting none that cannot end in time; --merge continues it
-               tl=$(cut 590)
+               tl=$(cut "${SCENE_LIMIT:-590}")
                sl=(--batch "${SCENE_BATCH:-20}" --time-limit $((tl > 35 ? tl - 5 : 30)))
                mirror "runs/${sc}_eval/$sc.json"
                step sceneeval "$tl" python3 "eval/$sc.py" "${probs[@]}" \
@@ -552,7 +556,7 @@ for s in "$@"; do
                eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
     gymtrain) ( sc=gym_pusht; train_together prior ) ;;
     gymeval) mkdir -p runs/gym_pusht_eval
-             tl=$(cut 590)
+             tl=$(cut "${GYM_LIMIT:-590}")
              mirror runs/gym_pusht_eval/gym_pusht.json
              step gymeval "$tl" python3 eval/pusht_external.py evaluate \
                --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
