@@ -24,7 +24,10 @@ wpjax actions are velocities, converted with :class:`wpjax.data.lerobot.Position
 (``dt`` 0.1 s, 1 unit = 1 mm, so the board is 0.512 m and the 0.2 m/s action limit is 20 units
 per step). Observations are the environment's 96 px ``pixels`` resized to ``--resolution``.
 Play: smooth random velocities (:func:`wpjax.envs.collect_play`), episode ``e`` reset with seed
-``--seed + e``.
+``--seed + e`` and its noise drawn from its own stream; ``--workers N`` plays N episodes at
+once in as many processes (gym-pusht holds one core; the same dataset whatever N). The
+committed CPU run (``eval/results/gym_pusht_cpu.json``) was collected before the episodes had
+streams of their own (one stream for all), so the same command now draws other actions.
 
 Reward: gym-pusht has no pose tracker here (no ground-truth state is used), so the agent plans
 on the raw-pixel latent distance (:func:`wpjax.rewards.pixel_encoder`, 16 × 16) to a goal
@@ -49,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import sys
 import time
 from pathlib import Path
@@ -97,7 +101,8 @@ def collect(args) -> None:
                        action_limit=ACTION_LIMIT, dt=DT, seed=args.seed,
                        metadata={"env_id": ENV_ID, "action_convention": "velocity m/s, "
                                  "PositionToVelocity(dt=0.1, scale=0.001)"},
-                       overwrite=args.overwrite)  # fmt: skip
+                       overwrite=args.overwrite, workers=args.workers,
+                       make_external=functools.partial(make_external, args.resolution))  # fmt: skip
     print(f"wrote {out}")
 
 
@@ -267,6 +272,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     c.add_argument("--steps", type=int, default=None, help="steps per episode (300; tiny 100)")
     c.add_argument("--resolution", type=int, default=None, help="frame size (64; tiny 16)")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--workers", type=int, default=1,
+                   help="processes playing episodes at once, each with its own gym-pusht (the "
+                   "same dataset whatever the number)")
     c.add_argument("--overwrite", action="store_true")
     c.add_argument("--tiny", action="store_true")
     e = sub.add_parser("evaluate", help="the agent in gym-pusht, its own success signal")
@@ -306,7 +314,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                 p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
         if args.time_limit is not None and not args.time_limit > 0:
             p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
-    for name in ("episodes", "steps", "resolution"):
+    for name in ("episodes", "steps", "resolution", "workers"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             p.error(f"--{name} must be >= 1, got {v}")

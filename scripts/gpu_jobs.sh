@@ -190,7 +190,8 @@
 #                 for progdemos); the runs' configs and metrics as OUT/{dp,act}_run.tgz
 #   bceval    5   eval/baselines_push_t.py on the runs that exist (100 starts x 5 runs), merged
 #                 into (a copy of) eval/results/baselines_push_t.json
-#   gymdata   10  gym-pusht play data, 300 episodes at 64 px (WHEELS=.whl_gym_min: gym-pusht's
+#   gymdata   10  gym-pusht play data, 300 episodes at 64 px in 12 processes (one took about
+#                 1 s an episode on the 2-core CPU machine; WHEELS=.whl_gym_min: gym-pusht's
 #                 wheels, slimmed as scripts/slim_wheels.py says, instead of MuJoCo's)
 #   gymtrain  10  the world model (configs/world_model_push_t.py, WM_MINUTES, auto as for wm)
 #                 and the prior (configs/prior_gym_pusht.py: push-T's with gym-pusht's
@@ -553,7 +554,8 @@ for s in "$@"; do
           unmirror
           [ -f "runs/tune/$name.json" ] && cp "runs/tune/$name.json" "$OUT/" ;;
     gymdata) [ -f data/gym_pusht_play/meta.json ] || step gymdata 590 python3 \
-               eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 ;;
+               eval/pusht_external.py collect --out data/gym_pusht_play --episodes 300 \
+               --workers 12 ;;
     gymtrain) ( sc=gym_pusht; train_together prior ) ;;
     gymeval) mkdir -p runs/gym_pusht_eval
              tl=$(cut "${GYM_LIMIT:-590}")

@@ -221,6 +221,27 @@ def test_external_ignores_actions_after_the_end_and_rejects_reuse():
         External(PointTarget()).environment()
 
 
+def point_target_external():
+    """The toy environment as a collect_play worker makes it (picklable: module level)."""
+    return External(PointTarget(), observe=render_frames(16))
+
+
+def test_collect_play_in_worker_processes_gives_the_same_dataset(tmp_path):
+    """Each episode draws from its own stream, so two spawned workers write what one process
+    writes."""
+    kw = dict(episodes=3, steps=12, action_limit=0.5, dt=0.1, progress=False)
+    one = load_dataset(collect_play(point_target_external(), tmp_path / "one", **kw))
+    two = load_dataset(collect_play(point_target_external(), tmp_path / "two", workers=2,
+                                    make_external=point_target_external, **kw))  # fmt: skip
+    for f in ("frames", "actions", "success"):
+        np.testing.assert_array_equal(one[f], two[f])
+    assert not np.array_equal(one["actions"][:12], one["actions"][12:24])  # own streams
+    assert two.metadata["play"]["noise"] == "numpy.random.default_rng([seed, episode])"
+    with pytest.raises(ValueError, match="make_external"):
+        collect_play(point_target_external(), tmp_path / "x", workers=2, **kw)
+    assert not (tmp_path / "x").exists()
+
+
 def test_collect_play_in_external_envs(tmp_path):
     ext = External(PointTarget(), observe=render_frames(16))
     path = collect_play(ext, tmp_path / "toy", episodes=2, steps=12, action_limit=0.5, dt=0.1,

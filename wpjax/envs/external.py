@@ -219,42 +219,86 @@ class External:
                            model_state_fn=model_state_fn, drift_fn=drift_fn or rms_distance)
 
 
+def _play_episode(external: External, e: int, steps: int, action_limit: float, seed: int,
+                  smoothing: float) -> dict[str, np.ndarray]:
+    """Episode ``e`` of :func:`collect_play`: its own random stream (``seed``, ``e``), so that
+    an episode is the same whichever process plays it."""
+    rng = np.random.default_rng([seed, e])
+    external.reset(seed=seed + e)
+    frames, actions, success = [], [], []
+    v = np.zeros(external.action_dim)
+    for _ in range(steps):
+        frames.append(external.observation())
+        success.append(bool(external.infos[-1].get("is_success", False)))
+        noise = rng.normal(0.0, (1 - smoothing) * action_limit * 1.5, external.action_dim)
+        v = np.clip(smoothing * v + noise, -action_limit, action_limit)
+        actions.append(v.astype(np.float32))
+        external.execute(v)
+        if external.done:
+            break
+    return {"frames": np.stack(frames), "actions": np.stack(actions),
+            "success": np.asarray(success)}
+
+
+_WORKER: External | None = None  # the External of a collect_play worker process
+
+
+def _worker_start(make_external: Callable[[], External]) -> None:
+    global _WORKER
+    # before anything touches JAX in this process: a worker on a GPU machine would otherwise
+    # take its share of the GPU's memory for the few scalars External keeps
+    jax.config.update("jax_platforms", "cpu")
+    _WORKER = make_external()
+
+
+def _worker_episode(args: tuple) -> dict[str, np.ndarray]:
+    return _play_episode(_WORKER, *args)
+
+
 def collect_play(external: External, out: str | Path, episodes: int, steps: int,
                  action_limit: float, dt: float, seed: int = 0, smoothing: float = 0.8,
                  metadata: dict | None = None, overwrite: bool = False,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, workers: int = 1,
+                 make_external: Callable[[], External] | None = None) -> Path:
     """Play data in an external environment, written as a wpjax dataset (atomically).
 
     Each episode resets the environment (``seed + e``) and runs ``steps`` smooth random
-    velocities ``v_t = smoothing * v_{t-1} + noise``, clipped to ``action_limit``; step ``t``
+    velocities ``v_t = smoothing * v_{t-1} + noise``, clipped to ``action_limit``, the noise
+    from the episode's own stream (``numpy.random.default_rng([seed, e])``); step ``t``
     stores the observation (``external``'s ``observe``, which must be a uint8 frame) before
     action ``t``, the action, and the environment's ``is_success`` (bool field ``success``).
     An episode ends early when the environment is done.
+
+    ``workers > 1`` plays the episodes in that many processes (spawned), each with its own
+    environment from ``make_external()`` (a picklable callable, e.g. a module-level function
+    or a ``functools.partial`` of one), and gives the same dataset as one process: an
+    environment of another package is a Python program that holds one core.
     """
-    rng = np.random.default_rng(seed)
-    records = []
-    for e in tqdm(range(episodes), unit="episode", desc="play", disable=not progress):
-        external.reset(seed=seed + e)
-        frames, actions, success = [], [], []
-        v = np.zeros(external.action_dim)
-        for _ in range(steps):
-            frames.append(external.observation())
-            success.append(bool(external.infos[-1].get("is_success", False)))
-            noise = rng.normal(0.0, (1 - smoothing) * action_limit * 1.5, external.action_dim)
-            v = np.clip(smoothing * v + noise, -action_limit, action_limit)
-            actions.append(v.astype(np.float32))
-            external.execute(v)
-            if external.done:
-                break
-        records.append({"frames": np.stack(frames), "actions": np.stack(actions),
-                        "success": np.asarray(success)})
+    if workers < 1:
+        raise ValueError(f"collect_play: workers must be >= 1, got {workers}")
+    if workers > 1 and make_external is None:
+        raise ValueError("collect_play: workers > 1 needs make_external, the environment's "
+                         "factory for each worker process")
+    jobs = [(e, steps, action_limit, seed, smoothing) for e in range(episodes)]
+    bar = dict(total=episodes, unit="episode", desc="play", disable=not progress)
+    if workers == 1:
+        records = [_play_episode(external, *j) for j in tqdm(jobs, **bar)]
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_worker_start,
+                                 initargs=(make_external,)) as pool:  # fmt: skip
+            records = list(tqdm(pool.map(_worker_episode, jobs), **bar))
     first = records[0]
     fields = {"frames": (first["frames"].shape[1:], np.uint8),
               "actions": ((external.action_dim,), np.float32), "success": ((), np.bool_)}
     md = {"kind": "play", "source": {"format": "external", "env": repr(external.env)},
           "dt": dt, "action_limit": action_limit, "n_views": first["frames"].shape[-1] // 3,
           "resolution": first["frames"].shape[1], "seed": seed, "play": {
-              "policy": "smooth random velocity", "smoothing": smoothing},
+              "policy": "smooth random velocity", "smoothing": smoothing,
+              "noise": "numpy.random.default_rng([seed, episode])"},
           "frame_convention": "frame t is observed before action t",
           "generator": "wpjax.envs.external.collect_play",
           "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
