@@ -202,6 +202,14 @@
 #                 to OUT) with --merge and --time-limit (at most GYM_LIMIT, 590 s), so a
 #                 call starts no episode it cannot finish and the next call on the machine
 #                 continues
+#   pipeline  7   train/push_t_pipeline.py --root runs/pipeline --jobs PIPELINE_JOBS (3), the
+#                 stages PIPELINE_STAGES (every one but the table: play data, the models,
+#                 the demonstrations planned from scratch, Diffusion Policy, ACT), limit
+#                 PIPELINE_LIMIT (590; in a scripts/gpu_bg.sh chain, the chain's budget), then
+#                 runs/pipeline without parameters, checkpoints and data (logs,
+#                 pipeline_timing.json, configs, metrics) as OUT/pipeline.tgz; stopped by
+#                 the limit, it resumes in the next call, each trainer for what is left of its
+#                 budget
 #   scaling   9   on a host with several GPUs: eval/scaling_train.py (world-model training on
 #                 1, 2, 4, 8 of them) and eval/bench_planning.py --devices (split planning)
 set -u
@@ -209,7 +217,7 @@ if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 # every step named is checked before anything runs (a typo would otherwise stop the call
 # only after the steps before it)
-STEPS="bench data wm distill prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval scaling"
+STEPS="bench data wm distill prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval pipeline scaling"
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
@@ -237,7 +245,8 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
-         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES SCENE_LIMIT GYM_LIMIT GPU_BG XLA_FLAGS; do
+         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES SCENE_LIMIT GYM_LIMIT GPU_BG \
+         PIPELINE_JOBS PIPELINE_STAGES PIPELINE_LIMIT XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
   if [[ $q =~ $plain ]]; then call+=("$v=$q"); else call+=("$v=\"$q\""); fi
@@ -567,6 +576,14 @@ for s in "$@"; do
                --out runs/gym_pusht_eval/gym_pusht.json
              unmirror
              cp runs/gym_pusht_eval/gym_pusht.json "$OUT/" 2>/dev/null ;;
+    pipeline) st=${PIPELINE_STAGES:-play world_model prior tracker encoder encoder_turns_any \
+                   demos progress progress_turns_any diffusion_policy act}
+              # shellcheck disable=SC2086  # the stage names are words
+              step pipeline "${PIPELINE_LIMIT:-590}" python3 train/push_t_pipeline.py \
+                --root runs/pipeline --jobs "${PIPELINE_JOBS:-3}" --stages $st
+              [ -d runs/pipeline ] && tar czf "$OUT/pipeline.tgz" --exclude=checkpoints \
+                --exclude='params*' --exclude='best_params*' --exclude=samples \
+                --exclude=data -C runs pipeline ;;
     scaling) n=$(nvidia-smi -L | grep -c '^GPU '); d=$(for k in 1 2 4 8; do ((k <= n)) && echo $k; done)
              step scaling 590 python3 eval/scaling_train.py --data data/push_t_play --devices $d \
                --out "$OUT/scaling_train.json" \

@@ -245,3 +245,48 @@ def test_gymtrain_trains_the_world_model_and_the_prior_at_once_on_gym_pusht(tmp_
         names = t.getnames()
     assert {"wm_gym_pusht/ran.json", "prior_gym_pusht/ran.json"} <= set(names)
     assert not [n for n in names if "/params" in n]
+
+
+def test_pipeline_runs_the_training_stages_and_returns_the_run_without_models(tmp_path):
+    """The pipeline step with a stand-in train/push_t_pipeline.py: every stage but the table,
+    three at once by default, and the run comes back without parameters, checkpoints or
+    data."""
+    import json
+    import sys
+    import tarfile
+
+    fake = tmp_path / "bin" / "python3"
+    fake.parent.mkdir()
+    fake.write_text(f"""#!{sys.executable}
+import json, os, sys
+if len(sys.argv) > 1 and sys.argv[1] == "train/push_t_pipeline.py":
+    a = sys.argv[2:]
+    root = a[a.index("--root") + 1]
+    for d in ("logs", "wm/params", "wm/checkpoints", "data/push_t_play", "prior/params"):
+        os.makedirs(os.path.join(root, d), exist_ok=True)
+    for f in ("logs/world_model.log", "wm/metrics.jsonl", "wm/params/config.json",
+              "data/push_t_play/meta.json", "pipeline_timing.json"):
+        open(os.path.join(root, f), "w").write("x")
+    json.dump(a, open(os.path.join(root, "argv.json"), "w"))
+    sys.exit(0)
+os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
+""")
+    fake.chmod(0o755)
+    work = tmp_path / "work"
+    work.mkdir()
+    for d in ("eval", "wpjax", "scripts", "configs", "train"):
+        (work / d).symlink_to(ROOT / d)
+    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}"}
+    env.pop("WHEELS", None)
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "pipeline"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    argv = json.loads((work / "runs" / "pipeline" / "argv.json").read_text())
+    stages = argv[argv.index("--stages") + 1:]
+    assert "table" not in stages and {"play", "world_model", "demos", "act"} <= set(stages)
+    assert argv[argv.index("--jobs") + 1] == "3"
+    with tarfile.open(tmp_path / "out" / "pipeline.tgz") as t:
+        names = set(t.getnames())
+    assert {"pipeline/logs/world_model.log", "pipeline/wm/metrics.jsonl",
+            "pipeline/pipeline_timing.json"} <= names  # fmt: skip
+    assert not [n for n in names if "/params" in n or "/checkpoints" in n or "/data" in n]

@@ -50,7 +50,9 @@ The table comes on top and is the longest stage: each of its five MCTS methods t
 measured for ``mcts_progress_turns`` in ``eval/results/push_t_table.json``) and the two BC
 policies about 3, so about 100 minutes. The pipeline has not been run as a whole on a GPU:
 one lent device session (30 minutes, 10 a call, the machine and its files gone afterwards)
-cannot hold it. Each stage's own docstring gives its measured or estimated cost, and every
+cannot hold it with the table; its training stages alone may fit one with ``--jobs`` under
+``scripts/gpu_bg.sh`` (``scripts/gpu_jobs.sh``'s ``pipeline`` step), untried. Each stage's
+own docstring gives its measured or estimated cost, and every
 stage run is timed in ``--root``/``pipeline_timing.json`` (stage, status ``done``,
 ``failed`` or ``interrupted`` by SIGTERM, minutes, command, commit, start and end), with the
 minutes summed by stage over the runs of a pipeline resumed across calls.
