@@ -143,35 +143,16 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
         assert "mpcsweep/mpc_sweep.json" in t.getnames()
 
 
-def fake_trainers(tmp_path):
-    """A checkout whose python3 runs the trainers as stand-ins that take a second or two (the
-    world model logs its first steps after 0.5 s); each records its argv, times and memory
-    share in its run's ran.json. Returns the checkout and the environment to run it in."""
+def stand_in(tmp_path, intercept: str):
+    """A checkout whose python3 runs ``intercept`` (Python source that ends with
+    ``sys.exit`` for the scripts it stands in for) and execs the real interpreter otherwise.
+    Returns the checkout and the environment to run gpu_jobs.sh in."""
     import sys
 
     fake = tmp_path / "bin" / "python3"
     fake.parent.mkdir()
-    fake.write_text(f"""#!{sys.executable}
-import json, os, sys, time
-if len(sys.argv) > 1 and sys.argv[1].startswith("train/"):
-    a = sys.argv[2:]
-    out = a[a.index("--out") + 1]
-    os.makedirs(os.path.join(out, "params"))
-    t0 = time.time()
-    if sys.argv[1] == "train/world_model.py":  # its first steps logged, then 2 s more
-        time.sleep(0.5)
-        open(os.path.join(out, "metrics.jsonl"), "w").write('{{"step": 100}}\\n')
-        logged = time.time()
-        time.sleep(2.0)
-    else:
-        logged = None
-        time.sleep(1.0)
-    json.dump(dict(script=sys.argv[1], start=t0, end=time.time(), argv=a, logged=logged,
-                   fraction=os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")),
-              open(os.path.join(out, "ran.json"), "w"))
-    sys.exit(0)
-os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
-""")
+    fake.write_text(f"#!{sys.executable}\nimport json, os, sys, time\n{intercept}\n"
+                    f"os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])\n")
     fake.chmod(0o755)
     work = tmp_path / "work"
     work.mkdir()
@@ -181,6 +162,34 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
     env.pop("WHEELS", None)
     env.pop("SCENE", None)
     return work, env
+
+
+TRAINERS = """
+if len(sys.argv) > 1 and sys.argv[1].startswith("train/"):
+    a = sys.argv[2:]
+    out = a[a.index("--out") + 1]
+    os.makedirs(os.path.join(out, "params"))
+    t0 = time.time()
+    if sys.argv[1] == "train/world_model.py":  # its first steps logged, then 2 s more
+        time.sleep(0.5)
+        open(os.path.join(out, "metrics.jsonl"), "w").write('{"step": 100}\\n')
+        logged = time.time()
+        time.sleep(2.0)
+    else:
+        logged = None
+        time.sleep(1.0)
+    json.dump(dict(script=sys.argv[1], start=t0, end=time.time(), argv=a, logged=logged,
+                   fraction=os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")),
+              open(os.path.join(out, "ran.json"), "w"))
+    sys.exit(0)
+"""
+
+
+def fake_trainers(tmp_path):
+    """:func:`stand_in` with trainers that take a second or two (the world model logs its
+    first steps after 0.5 s); each records its argv, times and memory share in its run's
+    ran.json."""
+    return stand_in(tmp_path, TRAINERS)
 
 
 @pytest.mark.parametrize("minutes, expected", [("6", 6), ("auto", 2)])
@@ -247,18 +256,7 @@ def test_gymtrain_trains_the_world_model_and_the_prior_at_once_on_gym_pusht(tmp_
     assert not [n for n in names if "/params" in n]
 
 
-def test_pipeline_runs_the_training_stages_and_returns_the_run_without_models(tmp_path):
-    """The pipeline step with a stand-in train/push_t_pipeline.py: every stage but the table,
-    three at once by default, and the run comes back without parameters, checkpoints or
-    data."""
-    import json
-    import sys
-    import tarfile
-
-    fake = tmp_path / "bin" / "python3"
-    fake.parent.mkdir()
-    fake.write_text(f"""#!{sys.executable}
-import json, os, sys
+PIPELINE = """
 if len(sys.argv) > 1 and sys.argv[1] == "train/push_t_pipeline.py":
     a = sys.argv[2:]
     root = a[a.index("--root") + 1]
@@ -269,15 +267,17 @@ if len(sys.argv) > 1 and sys.argv[1] == "train/push_t_pipeline.py":
         open(os.path.join(root, f), "w").write("x")
     json.dump(a, open(os.path.join(root, "argv.json"), "w"))
     sys.exit(0)
-os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
-""")
-    fake.chmod(0o755)
-    work = tmp_path / "work"
-    work.mkdir()
-    for d in ("eval", "wpjax", "scripts", "configs", "train"):
-        (work / d).symlink_to(ROOT / d)
-    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}"}
-    env.pop("WHEELS", None)
+"""
+
+
+def test_pipeline_runs_the_training_stages_and_returns_the_run_without_models(tmp_path):
+    """The pipeline step with a stand-in train/push_t_pipeline.py: every stage but the table,
+    three at once by default, and the run comes back without parameters, checkpoints or
+    data."""
+    import json
+    import tarfile
+
+    work, env = stand_in(tmp_path, PIPELINE)
     r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "200", "pipeline"],
                        capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
