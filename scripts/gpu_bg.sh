@@ -24,7 +24,7 @@
 # chain's budget:
 #
 #   COMMIT=<sha> WHEELS=.whl_min SCENE=push_cubes WM_MINUTES=5 MODELS_WAIT=60 \
-#     SCENE_LIMIT=1500 bash scripts/gpu_bg.sh start 1500 data models sceneeval
+#     SCENE_LIMIT=1650 bash scripts/gpu_bg.sh start 1650 data models sceneeval
 #   bash scripts/gpu_bg.sh wait $OUT 580   # again until it exits with 0
 #
 # A chain's budget counts from `start`; the device session's time runs on regardless, so
