@@ -17,6 +17,11 @@ default) are the alternatives. CNN: 2×2 patchify → levels (32, 64, 128) at 32
 
 Budget: ``train.max_minutes=5`` stops training, evaluates, checkpoints and exports the
 parameters whatever ``train.steps`` is (the cosine schedule is laid out for ``steps``).
+``params/`` holds the evaluation (every 1,000 steps) with the lowest held-out loss
+(``train.keep_best``), the last step's encoder ``params_last/``: in December 2026 one of three
+push-cubes runs of this config (the same data and seed on an H200) jumped from a held-out loss
+of 0.0015 at step 3,000 to 0.0025 by step 5,000 and stayed there, its Spearman correlation
+with the pose distance falling from 0.90 to 0.45 by the end; the other two ended at 0.0009.
 The same config at 32 px for a CPU check: ``data.resolution=32 model.resolution=32
 train.batch_size=32``.
 """
@@ -41,5 +46,5 @@ CONFIG = EncoderTrainConfig(
                       final_lr_fraction=0.05, grad_clip=1.0),
     train=LoopConfig(steps=20_000, batch_size=128, seed=0, log_every=100, eval_every=1000,
                      eval_batches=1, sample_every=0, checkpoint_every=5000, keep_checkpoints=2,
-                     max_minutes=5.0),
+                     max_minutes=5.0, keep_best="held_out_loss"),
 )

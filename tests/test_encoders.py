@@ -260,6 +260,37 @@ def test_cli_reconstruction_exports_only_the_encoder(data, tmp_path):
     assert max(jax.tree.leaves(moved)) > 0  # the resumed steps trained the encoder
 
 
+def test_cli_keep_best_exports_the_encoder_of_the_lowest_held_out_loss(data, tmp_path):
+    """``train.keep_best=held_out_loss``: ``params/`` and ``best_params/`` hold the encoder
+    (no decoder) of the evaluation with the lowest held-out loss in metrics.jsonl,
+    ``params_last/`` the last step's; ``configs/encoder_push_t.py`` sets it."""
+    out = tmp_path / "best"
+    recon = ["objective.kind=reconstruction", "objective.recon_resolution=8"]
+    assert script.main(["--config", TINY, "--data", data, "--out", str(out), *recon,
+                        "train.steps=6", "train.eval_every=1", "optim.lr=0.05",
+                        "train.keep_best=held_out_loss"]) == 0  # fmt: skip
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    evals = {r["step"]: r["held_out_loss"] for r in log if "held_out_loss" in r}
+    assert sorted(evals) == [1, 2, 3, 4, 5, 6]
+    step = min(evals, key=evals.get)
+    info = json.loads((out / "params" / "config.json").read_text())
+    assert info["kind"] == "latent_encoder" and info["last_step"] == 6
+    assert info["best"]["step"] == info["step"] == step
+    assert info["best"]["value"] == pytest.approx(evals[step], rel=1e-5)
+    assert json.loads((out / "params_last" / "config.json").read_text())["step"] == 6
+    _, best = load_encoder(out / "params")
+    _, kept = load_encoder(out / "best_params")
+    _, last = load_encoder(out / "params_last")
+    assert "decoder" not in str(jax.tree_util.tree_structure(kept))
+    for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(kept), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    if step != 6:
+        assert any(not np.array_equal(np.asarray(x), np.asarray(y))
+                   for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(last), strict=True))
+    assert C.load_config(ROOT / "configs" / "encoder_push_t.py").train.keep_best == (
+        "held_out_loss")
+
+
 def test_cli_bad_input(data, tmp_path):
     args = ["--config", TINY, "--data", data, "--out", str(tmp_path / "x")]
     with pytest.raises(DatasetError, match="data.resolution=32"):

@@ -31,6 +31,10 @@ receives::
     checkpoints/<N>/   Orbax training checkpoints (the newest few)
     params/            inference-only parameters + config.json
                        (:func:`wpjax.rewards.encoders.load_encoder`)
+    best_params/       with train.keep_best=METRIC (the shipped configs: held_out_loss): the
+                       encoder at the evaluation with the lowest METRIC; params/ then holds it
+                       (its config.json says "best": {metric, value, step}, and "last_step"),
+                       and the last step's encoder goes to params_last/
 
 If ``--out`` already holds a checkpoint the run resumes from it; ``--resume`` insists on one.
 ``train.max_minutes`` stops cleanly within a budget.
@@ -51,7 +55,7 @@ from flax import nnx
 import wpjax  # noqa: F401  (sets XLA flags before JAX starts)
 from wpjax import config as config_lib
 from wpjax import train_loop as tl
-from wpjax.checkpoint import CheckpointError, portable_path, read_params_config, save_params
+from wpjax.checkpoint import CheckpointError, portable_path, read_params_config
 from wpjax.data import Dataset, DatasetError, load_dataset
 from wpjax.rewards.encoders import (
     EncoderTrainConfig,
@@ -74,8 +78,10 @@ from wpjax.rewards.latent import (
     spearman,
 )
 from wpjax.runs import (
+    best_tracker,
     check_batch_size,
     cli,
+    export_params,
     last_record,
     load_train_config,
     open_checkpoints,
@@ -377,22 +383,26 @@ def main(argv: list[str] | None = None) -> int:
             batch = with_turns(batch, turner, cfg.objective.turns, rng)
         return tl.shard_batch(batch, mesh)
 
+    info = checkpoint_info(cfg.model, scene=scene, object_names=objects,
+                           objective=config_lib.to_dict(cfg.objective),
+                           run=portable_path(out), dataset=portable_path(ds.path))
+    select = functools.partial(encoder_params, objective=cfg.objective)
+    best = best_tracker(out, cfg, info, evaluate, state, resume, select)
+
     state, reason = tl.fit(
         c, state, train_step, next_batch, checkpointer, log,
         run_config=config_lib.to_dict(cfg), evaluate=evaluate, start_time=start_time,
-        desc="encoder",
+        desc="encoder", best=best,
     )  # fmt: skip
     checkpointer.close()
-    info = checkpoint_info(cfg.model, scene=scene, object_names=objects,
-                           objective=config_lib.to_dict(cfg.objective), step=state.step,
-                           run=portable_path(out), dataset=portable_path(ds.path))
-    save_params(out / "params", encoder_params(state.params, cfg.objective), info, overwrite=True)
+    exported = export_params(out, state.params, info, state.step, best, select)
     summary = ""
     if r := last_record(log):
         summary = f", held-out loss {r['held_out_loss']:.4f}"
         if "held_out_spearman" in r:
             summary += (f", spearman {r['held_out_spearman']:.3f} "
                         f"(masked {r['held_out_spearman_masked']:.3f})")
+    summary += exported
     minutes = (time.monotonic() - start_time) / 60
     print(f"encoder: {reason} at step {state.step}/{c.steps} after {minutes:.1f} min{summary}; "
           f"run dir {out}")

@@ -259,9 +259,11 @@ def start_state(
 
 
 def best_tracker(out: Path, cfg: Any, info: dict, evaluate: Any, state: Any,
-                 resume: bool) -> tl.BestParams | None:  # fmt: skip
+                 resume: bool, select: Callable[[Any], Any] | None = None,
+                 ) -> tl.BestParams | None:  # fmt: skip
     """With ``train.keep_best`` set, the :class:`~wpjax.train_loop.BestParams` keeping the best
-    evaluation's parameters in ``out/best_params``; else None.
+    evaluation's parameters (mapped by ``select``, as :func:`export_params` exports them) in
+    ``out/best_params``; else None.
 
     Raises:
         ConfigError: ``keep_best`` without any evaluation (no held-out episodes, no validation).
@@ -275,22 +277,26 @@ def best_tracker(out: Path, cfg: Any, info: dict, evaluate: Any, state: Any,
             "(data.held_out_fraction > 0) or closed-loop validation (val.starts > 0, BC trainers)"
         )
     return tl.BestParams(out / "best_params", metric, info,
-                         resume_step=state.step if resume else None)  # fmt: skip
+                         resume_step=state.step if resume else None, select=select)  # fmt: skip
 
 
 def export_params(out: Path, params: Any, info: dict, step: int,
-                  best: tl.BestParams | None) -> str:  # fmt: skip
+                  best: tl.BestParams | None,
+                  select: Callable[[Any], Any] | None = None) -> str:  # fmt: skip
     """Writes the inference parameters ``out/params``: those of the best evaluation when
     ``best`` kept any (the last ones then go to ``out/params_last``; ``config.json`` records
-    ``best`` {metric, value, step} and ``last_step``), else ``params`` of ``step``. Returns a
-    note for the trainer's summary line ("" or "; exported step N (metric value)")."""
+    ``best`` {metric, value, step} and ``last_step``), else ``params`` of ``step``. ``select``
+    maps the trained parameters to the exported ones (e.g. the encoder without its
+    training-only decoder), the same as ``best``'s; by default all of them are exported.
+    Returns a note for the trainer's summary line ("" or "; exported step N (metric value)")."""
     from wpjax.checkpoint import load_params, save_params
 
+    select = select or (lambda p: p)
     if best is None or best.step is None:
-        save_params(out / "params", params, {**info, "step": step}, overwrite=True)
+        save_params(out / "params", select(params), {**info, "step": step}, overwrite=True)
         return ""
-    save_params(out / "params_last", params, {**info, "step": step}, overwrite=True)
-    kept = load_params(best.path, params)
+    save_params(out / "params_last", select(params), {**info, "step": step}, overwrite=True)
+    kept = load_params(best.path, select(params))
     chosen = {"metric": best.metric, "value": best.value, "step": best.step}
     save_params(out / "params", kept, {**info, "step": best.step, "best": chosen,
                                        "last_step": step}, overwrite=True)  # fmt: skip

@@ -267,13 +267,17 @@ class BestParams:
         resume_step: when resuming from a checkpoint at this step, a kept copy from a later step
             (of the interrupted run, whose records were dropped) is discarded; None starts
             afresh (an existing copy is replaced at the first evaluation).
+        select: maps the trained parameters to those kept (e.g. an encoder without its
+            training-only decoder); None keeps them all.
     """
 
     def __init__(self, path: str | os.PathLike, metric: str, info: dict[str, Any],
-                 resume_step: int | None = None):  # fmt: skip
+                 resume_step: int | None = None,
+                 select: Callable[[Any], Any] | None = None):  # fmt: skip
         from wpjax.checkpoint import read_params_config
 
         self.path, self.metric, self.info = Path(path), metric, dict(info)
+        self.select = select or (lambda p: p)
         self.value, self.step = math.inf, None
         if resume_step is not None and (self.path / "config.json").is_file():
             best = read_params_config(self.path).get("best", {})
@@ -292,8 +296,8 @@ class BestParams:
         if not (math.isfinite(value) and value < self.value):
             return False
         best = {"metric": self.metric, "value": value, "step": int(step)}
-        save_params(self.path, jax.device_get(params), {**self.info, "best": best},
-                    overwrite=True)  # fmt: skip
+        save_params(self.path, jax.device_get(self.select(params)),
+                    {**self.info, "best": best}, overwrite=True)  # fmt: skip
         self.value, self.step = value, int(step)
         return True
 
