@@ -20,7 +20,7 @@ parameters whatever ``train.steps`` is (the cosine schedule is laid out for ``st
 ``params/`` holds the evaluation (every 1,000 steps) with the lowest held-out loss
 (``train.keep_best``), the last step's encoder ``params_last/``: in December 2026 one of three
 push-cubes runs of this config (the same data and seed on an H200) jumped from a held-out loss
-of 0.0015 at step 3,000 to 0.0025 by step 5,000 and stayed there, its Spearman correlation
+of 0.0015 at step 3,000 to 0.0025 at step 4,000 and stayed there, its Spearman correlation
 with the pose distance falling from 0.90 to 0.45 by the end; the other two ended at 0.0009.
 The same config at 32 px for a CPU check: ``data.resolution=32 model.resolution=32
 train.batch_size=32``.
