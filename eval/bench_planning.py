@@ -36,7 +36,16 @@ rest is the device waiting), and the kernels that took the most time
 
 ``--mpc-variants V ...`` (with ``--only mpc``) times the MPC rows once per variant of
 :data:`MPC_VARIANTS` in one process, which sets up once for all of them (each row names its
-``variant``; the search's model and the flags' settings are the base each changes).
+``variant``; the search's model and the flags' settings are the base each changes). The
+``lean*`` variants track in a leaner network than the search's (one res block a level, and
+three levels for ``lean3``), built with random parameters: an update's time does not depend
+on the weights, so they say which network is worth training for the MPC before any is.
+
+``--mpc-world-model PATH`` makes the MPC track in a trained world model of its own (e.g.
+``configs/world_model_push_t_lean.py``'s, :attr:`wpjax.agent.Agent.tracking_model` with
+:attr:`wpjax.agent.AgentParams.tracking`) while the search keeps ``--world-model``. Every MPC
+row says what it tracked in (``tracking_network``: the search's network, or its own with its
+levels, res blocks, parameter count and weights).
 
 Each timing is the best of ``--repeats`` runs (the MPC rows: at least 10) of the
 ahead-of-time compiled computation; the compile is timed apart (``compile_s``), and so is
@@ -80,8 +89,12 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH_BUDGETS = dataclasses.replace(AGENT_BUDGETS, mpc_samples=16, mpc_zero_mean=0,
                                     mpc_iterations=10)  # the issue's MPC update: 16 × 10
 # --mpc-variants: what each changes from the flags' settings, in the MPC's world model
-# (wm_num_steps, fast_variance) or its budgets (mpc_*); the mpcsweep variants of
-# scripts/gpu_jobs.sh that need no XLA flags of their own (eval/mpc_sweep_summary.py CHANGES)
+# (wm_num_steps, fast_variance), its network (denoiser: DenoiserConfig fields of a leaner
+# tracking model, timed with random parameters) or its budgets (mpc_*); the first eight are
+# the mpcsweep variants of scripts/gpu_jobs.sh that need no XLA flags of their own
+# (eval/mpc_sweep_summary.py CHANGES)
+LEAN = dict(res_blocks=1)  # 1 res block down / 2 up a level: 2/3 of the convolutions
+LEAN3 = dict(res_blocks=1, levels=(64, 64, 64))  # and 3 levels: 1/2 of them (CPU HLO count)
 MPC_VARIANTS = {
     "base": {},
     "iters3": dict(mpc_iterations=3),
@@ -91,6 +104,10 @@ MPC_VARIANTS = {
     "euler1_fastvar": dict(wm_num_steps=1, fast_variance=True),
     "euler1_window2": dict(wm_num_steps=1, mpc_window=2),
     "euler1_window2_fastvar": dict(wm_num_steps=1, mpc_window=2, fast_variance=True),
+    "lean_euler1": dict(denoiser=LEAN, wm_num_steps=1),
+    "lean3_euler1": dict(denoiser=LEAN3, wm_num_steps=1),
+    "lean3_euler1_fastvar": dict(denoiser=LEAN3, wm_num_steps=1, fast_variance=True),
+    "lean3": dict(denoiser=LEAN3),
 }
 
 
@@ -117,6 +134,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also profile one update of the one-problem MPC row into this folder "
                         "(jax.profiler, Perfetto trace) and add where its device time went to "
                         "the JSON (profiles)")
+    p.add_argument("--mpc-world-model", type=Path, default=None, metavar="PATH",
+                   help="the MPC tracks in this world model (a network of its own, e.g. "
+                        "configs/world_model_push_t_lean.py's, trained on the same data; "
+                        "--wm-num-steps and --fast-variance apply to it too), the search in "
+                        "--world-model")
     p.add_argument("--mpc-variants", nargs="+", default=None, choices=list(MPC_VARIANTS),
                    metavar="VARIANT",
                    help="with --only mpc: the MPC rows once per variant, in one process "
@@ -132,6 +154,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error("--mpc-variants: profile one variant at a time (without --mpc-variants)")
         if len(set(args.mpc_variants)) != len(args.mpc_variants):
             p.error(f"--mpc-variants: a variant is named twice in {args.mpc_variants}")
+        lean = [v for v in args.mpc_variants if "denoiser" in MPC_VARIANTS[v]]
+        if lean and args.mpc_world_model is not None:
+            p.error(f"--mpc-variants {' '.join(lean)} time networks of their own; "
+                    "--mpc-world-model gives one already")
     args.batch = args.batch or (2 if args.tiny else 100)
     args.repeats = args.repeats or (1 if args.tiny else 3)
     if min(args.batch, args.repeats) < 1:
@@ -198,8 +224,15 @@ def main(argv: list[str] | None = None) -> int:
     scene = make_scene("push_t", resolution=int(tracker.image_shape[0]))
     limit = float(scene.action_limit)
     method = geometric_method(tracker, t_params, GeometricRewardConfig(action_limit=limit))
-    agent = ag.Agent(wm, prior, method.value_fn, ag.AgentConfig(action_limit=limit))
-    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=t_params)
+    tm, tm_params = None, None
+    if args.mpc_world_model is not None:  # --wm-num-steps and --fast-variance apply to it too
+        tm, tm_params = wm_lib.load(args.mpc_world_model)
+        tm = wm_lib.with_sampler(tm, num_steps=args.wm_num_steps)
+        tm = wm_lib.with_fast_variance(tm, args.fast_variance or tm.config.denoiser.fast_variance)
+    agent = ag.Agent(wm, prior, method.value_fn, ag.AgentConfig(action_limit=limit),
+                     tracking_model=tm)  # fmt: skip
+    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=t_params,
+                            tracking=tm_params)  # fmt: skip
     mcts, _ = planner_configs(args.budgets, limit)
     b = args.batch
     print(f"bench_planning: {b} problems on {jax.devices()[0].platform}; {mcts}", flush=True)
@@ -227,15 +260,21 @@ def main(argv: list[str] | None = None) -> int:
         rows += mpc_rows(args, agent, params, roots, frames, pkeys, limit)
     for v in args.mpc_variants or []:
         spec = MPC_VARIANTS[v]
-        tm = wm_lib.with_sampler(wm, num_steps=spec.get("wm_num_steps"))
-        fast = spec.get("fast_variance", tm.config.denoiser.fast_variance)
-        tm = wm_lib.with_fast_variance(tm, fast)
-        a_v = ag.Agent(wm, prior, method.value_fn, agent.config, tracking_model=tm)
+        src, p_v = agent.mpc_model, params
+        if "denoiser" in spec:  # a leaner network; its time does not depend on its weights
+            cfg = dataclasses.replace(wm.config, denoiser=dataclasses.replace(
+                wm.config.denoiser, **spec["denoiser"]))  # fmt: skip
+            src, own = wm_lib.WorldModel.create(cfg, jax.random.key(0))
+            p_v = dataclasses.replace(params, tracking=own)
+        v_tm = wm_lib.with_sampler(src, num_steps=spec.get("wm_num_steps"))
+        fast = spec.get("fast_variance", v_tm.config.denoiser.fast_variance)
+        v_tm = wm_lib.with_fast_variance(v_tm, fast)
+        a_v = ag.Agent(wm, prior, method.value_fn, agent.config, tracking_model=v_tm)
         bu = dataclasses.replace(args.budgets, **{k: x for k, x in spec.items()
                                                   if k.startswith("mpc_")})  # fmt: skip
         print(f"  variant {v}", flush=True)
         rows += [dict(variant=v, **r)
-                 for r in mpc_rows(args, a_v, params, roots, frames, pkeys, limit, bu)]
+                 for r in mpc_rows(args, a_v, p_v, roots, frames, pkeys, limit, bu)]
     profiles = [dict(what=r["what"], batch=r["batch"], **r.pop("profile"))
                 for r in rows if "profile" in r]  # fmt: skip
     write_results(args.out, rows, extra=dict(
@@ -298,11 +337,25 @@ def mpc_rows(args, agent, params, roots, frames, pkeys, limit, budgets=None) -> 
                          iterations=cem.num_iterations, window=cem.window, target_ms=50.0,
                          meets_target=bool(1000 * t <= 50.0) if n == 1 else None,
                          wm_num_steps=int(tm.config.edm.num_steps),
-                         fast_variance=bool(tm.config.denoiser.fast_variance)))  # fmt: skip
+                         fast_variance=bool(tm.config.denoiser.fast_variance),
+                         tracking_network=tracking_network(agent, params, args)))  # fmt: skip
         print(f"  mpc batch {n}: {1000 * t:.1f} ms per update", flush=True)
         if n == 1 and args.profile is not None:
             rows[-1]["profile"] = mpc_profile(fn, sub, args.profile, cem, agent)
     return rows
+
+
+def tracking_network(agent: ag.Agent, params: ag.AgentParams, args) -> dict:
+    """What the MPC row's model is: ``world_model`` (the search's network), or a network of
+    its own with its levels, res blocks and parameter count, trained (``--mpc-world-model``)
+    or random (a lean variant, timed only)."""
+    if not agent.tracking_network_own:
+        return {"network": "world_model"}
+    d = agent.mpc_model.config.denoiser
+    return {"network": "own", "levels": list(d.levels), "res_blocks": d.res_blocks,
+            "params": int(sum(x.size for x in jax.tree.leaves(params.tracking))),
+            "weights": (portable_path(args.mpc_world_model) if args.mpc_world_model
+                        else "random (timing only)")}  # fmt: skip
 
 
 def mpc_profile(fn, args, trace_dir: Path, cem: CEMConfig, agent: ag.Agent) -> dict:

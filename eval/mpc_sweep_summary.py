@@ -47,6 +47,10 @@ CHANGES = {
     "euler1_fastvar": "1 Euler step and one-pass group-norm statistics",
     "euler1_window2": "1 Euler step and a 2-step window",
     "euler1_window2_fastvar": "1 Euler step, a 2-step window and one-pass group-norm statistics",
+    "lean_euler1": "1 Euler step in a leaner network of random weights (1 res block a level)",
+    "lean3_euler1": "1 Euler step in a leaner network of random weights (3 levels, 1 res block)",
+    "lean3_euler1_fastvar": "the same with one-pass group-norm statistics",
+    "lean3": "3 Euler steps in the leaner network of 3 levels and 1 res block",
 }
 NAME = re.compile(r"^bench_mpc_(.+)\.json$")
 # an absolute --out path of the machine (the device tool's output folder), written $OUT

@@ -27,7 +27,9 @@ scene, re-planning on drift (budgets: the flags, defaults :data:`wpjax.agent.tas
 ``--wm-num-steps N`` makes the world model sample with N Euler steps for search and MPC alike;
 ``--mpc-wm-num-steps N`` only for the MPC (:attr:`wpjax.agent.Agent.tracking_model`), which
 makes each control update cheaper while the search keeps the checkpoint's sampler, and
-``--mpc-fast-variance`` gives the MPC's model one-pass group-norm statistics.
+``--mpc-fast-variance`` gives the MPC's model one-pass group-norm statistics;
+``--mpc-world-model PATH`` makes the MPC track in a leaner network of its own
+(``configs/world_model_push_t_lean.py``), to which the other two then apply.
 
 Starts: ``--num-starts`` (100) states of held-out play episodes
 (:func:`wpjax.agent.tasks.held_out_starts`: the world model's episode split,
@@ -113,7 +115,7 @@ import wpjax  # noqa: E402,F401  (XLA flags before JAX starts)
 from wpjax import agent as ag  # noqa: E402
 from wpjax.agent import tasks  # noqa: E402
 from wpjax.baselines import rollout as ro  # noqa: E402
-from wpjax.checkpoint import CheckpointError  # noqa: E402
+from wpjax.checkpoint import CheckpointError, portable_path  # noqa: E402
 from wpjax.config import ConfigError  # noqa: E402
 from wpjax.fileio import atomic_path  # noqa: E402
 from wpjax.parallel import add_devices_flag, mesh_from_args  # noqa: E402
@@ -155,7 +157,8 @@ MCTS_METHODS = tuple(METHOD_REWARDS)
 # of these, whichever reward a method uses; the list stays as it was so that their committed
 # slices can still be resumed. A checkpoint added later is stamped only into the digest of the
 # method that uses it (``progress_turns``, ``progress_turns_any``, ``encoder_turns_any``).
-DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder")
+DIGEST_FILES = ("data", "world_model", "prior", "tracker", "progress", "encoder",
+                "mpc_world_model")  # the last only when given (the digests before it hold)
 START_HISTORY = tasks.START_HISTORY  # see --starts
 
 
@@ -224,6 +227,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "the search keeps its own (--wm-num-steps, else the checkpoint's): a "
                    "faster control update for less fidelity over the MPC's window; part of "
                    "the settings digest; write such runs to their own --out")
+    p.add_argument("--mpc-world-model", type=Path, default=None, metavar="PATH",
+                   help="the MPC tracks in this world model, a network of its own trained on "
+                   "the same data (e.g. configs/world_model_push_t_lean.py's), with "
+                   "--mpc-wm-num-steps and --mpc-fast-variance applied to it; the search "
+                   "keeps --world-model; part of the settings digest (by content)")
     p.add_argument("--mpc-fast-variance", action="store_true",
                    help="the MPC's world model takes one-pass group-norm statistics "
                    "(DenoiserConfig.fast_variance: the same parameters, fewer kernels a "
@@ -404,6 +412,23 @@ def markdown_table(rows: list[dict], num_starts: int, timing: list[dict] | None 
     return "\n".join(lines) + "\n"
 
 
+def mpc_model(args, wm):
+    """``(tracking_model, its own parameters)`` of :class:`wpjax.agent.Agent` from
+    ``--mpc-world-model`` (a network of its own, else ``wm``), ``--mpc-wm-num-steps`` and
+    ``--mpc-fast-variance`` (else the checkpoint's statistics); ``(None, None)`` without any
+    of them (the MPC tracks in ``wm``)."""
+    steps, fast = getattr(args, "mpc_wm_num_steps", None), getattr(args, "mpc_fast_variance", False)
+    own = getattr(args, "mpc_world_model", None)
+    if steps is None and not fast and own is None:
+        return None, None
+    from wpjax import world_model as wm_lib
+
+    tracking, params = (wm, None) if own is None else wm_lib.load(own)
+    tracking = wm_lib.with_fast_variance(wm_lib.with_sampler(tracking, num_steps=steps),
+                                         fast or tracking.config.denoiser.fast_variance)
+    return tracking, params
+
+
 def settings_digest(name: str, args, n: int, batch: int) -> str:
     """A hash of everything a method's episodes depend on: checkpoints (by content), the
     dataset (by file names and sizes), starts, seeds, slice size and budgets."""
@@ -500,16 +525,12 @@ def run_mcts(name: str, args, scene, wm, prior_params, prior, starts, wm_params,
     from wpjax.rewards import load_tracker
 
     method = reward_method(name, args, scene)
-    tracking = None
-    steps, fast = getattr(args, "mpc_wm_num_steps", None), getattr(args, "mpc_fast_variance", False)
-    if steps is not None or fast:
-        from wpjax import world_model as wm_lib
-
-        tracking = wm_lib.with_fast_variance(wm_lib.with_sampler(wm, num_steps=steps), fast)
+    tracking, tracking_params = mpc_model(args, wm)
     agent = ag.Agent(wm, prior, method.value_fn,
                      ag.AgentConfig(action_limit=float(scene.action_limit)),
                      tracking_model=tracking)  # fmt: skip
-    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params)
+    params = ag.AgentParams(world_model=wm_params, prior=prior_params, reward=method.params,
+                            tracking=tracking_params)  # fmt: skip
     mcts, runner = planner_configs(args.budgets, float(scene.action_limit))
     tracker, t_params = load_tracker(args.tracker)
 
@@ -802,6 +823,8 @@ def main(argv: list[str] | None = None) -> int:
     for k in ("wm_num_steps", "mpc_wm_num_steps"):
         if getattr(args, k) is not None:
             config[k] = getattr(args, k)
+    if args.mpc_world_model is not None:
+        config["mpc_world_model"] = portable_path(args.mpc_world_model)
     if args.mpc_fast_variance:
         config["mpc_fast_variance"] = True
 

@@ -95,7 +95,10 @@
 #                 MPC_WM_NUM_STEPS=N (--mpc-wm-num-steps, the search keeps 3 steps; _mN),
 #                 MPC_ITERATIONS=N (--mpc-iterations, the table's 3; _iN), MPC_WINDOW=N
 #                 (--mpc-window, the table's 4; _wN), MPC_FAST_VARIANCE=1 (--mpc-fast-variance,
-#                 one-pass group-norm statistics in the MPC's model; _fv)
+#                 one-pass group-norm statistics in the MPC's model; _fv), MPC_WM=PATH
+#                 (--mpc-world-model: the MPC tracks in a network of its own, e.g. the lean
+#                 step's runs/wm_lean_push_t/params; _lean); at most TUNE_LIMIT s (590; a
+#                 gpu_bg.sh chain's budget), and a call starts no slice it cannot finish
 #   data      3-8 play data: 4 h at 64 px, seed 0 (skipped if data/<scene>_play exists)
 #   wm        3,8 the world model (configs/world_model_push_t.py, any scene) on that data for
 #                 WM_MINUTES (whole minutes, default 8; auto: what the budget left holds, 1
@@ -118,6 +121,15 @@
 #                 CEM-MPC update with it
 #                 (eval/bench_planning.py --only mpc --batch 1 --world-model ...); the run
 #                 without its checkpoints as OUT/wm_distill_push_t_run.tgz
+#   lean      7   the lean push-T world model that only the MPC tracks in
+#                 (configs/world_model_push_t_lean.py) on data/push_t_play (the data step)
+#                 for LEAN_MINUTES (default 8) into runs/wm_lean_push_t, then its fidelity with
+#                 one Euler step on the committed fixed windows (--min-coverage 0.2, as the
+#                 committed rows of world_model_fidelity_windows_*cov02_cpu.json), and one
+#                 CEM-MPC update (16 × 10, the setting) tracking in it with one Euler
+#                 step, beside the lean3_euler1 variant with random weights and the search
+#                 model's euler1 (eval/bench_planning.py --only mpc --batch 1); the run without
+#                 its checkpoints as OUT/wm_lean_push_t_run.tgz (its params are 9 MB)
 #   prior     5,8 train/prior.py configs/prior_<scene>.py; the run (without its checkpoints)
 #                 as OUT/prior_<scene>_run.tgz
 #   encoder   6,8 train/encoder.py configs/encoder_push_t.py (any scene) into
@@ -217,7 +229,7 @@ if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 # every step named is checked before anything runs (a typo would otherwise stop the call
 # only after the steps before it)
-STEPS="bench data wm distill prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval pipeline scaling"
+STEPS="bench data wm distill lean prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval pipeline scaling"
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
@@ -230,7 +242,8 @@ esac
 cb=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,CONDITIONAL,WHILE
 mpc_sweep=("base:" "cmdbuf_while:--xla_gpu_enable_command_buffer=$cb"
            "cmdbuf_off:--xla_gpu_enable_command_buffer=" "iters3:" "euler1:" "window2:"
-           "fastvar:" "euler1_fastvar:" "euler1_window2:" "euler1_window2_fastvar:")
+           "fastvar:" "euler1_fastvar:" "euler1_window2:" "euler1_window2_fastvar:"
+           "lean_euler1:" "lean3_euler1:" "lean3_euler1_fastvar:" "lean3:")
 known=$(for v in "${mpc_sweep[@]}"; do printf '%s ' "${v%%:*}"; done)
 for m in ${MPC_VARIANTS:-}; do
   [[ " $known" == *" $m "* ]] || { echo "unknown MPC_VARIANTS entry $m (known: ${known% })"; exit 2; }
@@ -246,6 +259,7 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
          TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES SCENE_LIMIT GYM_LIMIT GPU_BG \
+         MPC_WM TUNE_LIMIT LEAN_MINUTES \
          PIPELINE_JOBS PIPELINE_STAGES PIPELINE_LIMIT XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
   q=${!v//$PWD/\$PWD}  # double-quoted where it holds more than a shell word's plain characters
@@ -408,6 +422,21 @@ for s in "$@"; do
                --out "$d/bench_mpc.json"
              [ -d "$d/params" ] && tar czf "$OUT/wm_distill_push_t_run.tgz" -C runs \
                --exclude=wm_distill_push_t/checkpoints wm_distill_push_t ;;
+    lean) m=${LEAN_MINUTES:-8} d=runs/wm_lean_push_t
+          step lean $((m * 60 + 60)) python3 train/world_model.py --config \
+            configs/world_model_push_t_lean.py --data data/push_t_play --out "$d" \
+            train.max_minutes="$m" \
+          && step leanfid 150 python3 eval/world_model_fidelity.py --params "$d/params" \
+            --windows eval/windows/push_t_fidelity_seed0.npz --gif-episodes 0 --num-steps 1 \
+            --min-coverage 0.2 --out "$d/fidelity/world_model_fidelity_windows_euler1.json" \
+          ; [ -d "$d/params" ] && step leanmpc 200 python3 eval/bench_planning.py \
+            --only mpc --batch 1 --repeats 10 --wm-num-steps 1 --mpc-world-model "$d/params" \
+            --out "$d/bench_mpc_lean.json" \
+          && step leanvar 240 python3 eval/bench_planning.py --only mpc --batch 1 \
+            --repeats 10 --mpc-variants euler1 lean_euler1 lean3_euler1 lean3_euler1_fastvar \
+            --out "$d/bench_mpc_lean_variants.json"
+          [ -d "$d/params" ] && tar czf "$OUT/wm_lean_push_t_run.tgz" -C runs \
+            --exclude=wm_lean_push_t/checkpoints wm_lean_push_t ;;
     prior) train_prior ;;
     encoder) train_encoder ;;
     sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
@@ -549,12 +578,13 @@ for s in "$@"; do
           [ -n "${MPC_WINDOW:-}" ] && { e+=(--mpc-window "$MPC_WINDOW")
             name=${name}_w$MPC_WINDOW; }
           [ -n "${MPC_FAST_VARIANCE:-}" ] && { e+=(--mpc-fast-variance); name=${name}_fv; }
+          [ -n "${MPC_WM:-}" ] && { e+=(--mpc-world-model "$MPC_WM"); name=${name}_lean; }
           mkdir -p runs/tune
           # the seed's start file where there is one (eval/starts/push_t_seed8.npz: 20 starts)
           src=(--data data/push_t_play); f=eval/starts/push_t_seed${TUNE_SEED:-8}.npz
           [ -f "$f" ] && src=(--starts "$f")
           mirror "runs/tune/$name.json"  # its slices come back as they land, as for table
-          tl=$(cut 590)
+          tl=$(cut "${TUNE_LIMIT:-590}")
           step tune "$tl" python3 eval/push_t_table.py "${src[@]}" --resume \
             --time-limit $((tl > 35 ? tl - 5 : 30)) "${e[@]}" \
             --methods ${METHODS:-mcts_geometric} --start-seed "${TUNE_SEED:-8}" \

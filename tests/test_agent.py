@@ -216,7 +216,7 @@ def test_external_environment_reproduces_the_sim_episode(setup):
         External(env).render(None)
 
 
-def test_the_mpc_can_track_in_a_cheaper_sampler_of_the_same_network(setup):
+def test_the_mpc_can_track_in_a_cheaper_sampler_or_a_network_of_its_own(setup):
     from wpjax.world_model import with_sampler
 
     agent, params = setup["agent"], setup["params"]
@@ -238,11 +238,35 @@ def test_the_mpc_can_track_in_a_cheaper_sampler_of_the_same_network(setup):
     assert not np.array_equal(tracked, searched)
     assert agent.fns["tracking_step_fn"] is agent.fns["step_fn"]  # no tracking model: the same
     assert agent.mpc_model is wm and cheap.mpc_model is one_step
-    # another network cannot take the world model's parameters
-    other, _ = WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
+    # a network of its own (a leaner one) steps in its own parameters, AgentParams.tracking
+    other, other_params = WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
         history=H, levels=(8, 16), res_blocks=1, cond_dim=16)), jax.random.key(1))  # fmt: skip
-    with pytest.raises(ValueError, match="tracking_model must be world_model's network"):
-        Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=other)
+    lean = Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=other)
+    assert lean.tracking_network_own and not cheap.tracking_network_own
+    with_own = dataclasses.replace(params, tracking=other_params)
+    tracked_own = np.asarray(lean.tracking_problem(with_own).step_fn(
+        with_own, state, action, key)[1].image)  # fmt: skip
+    alone = Agent(other, agent.prior, agent.value_fn, agent.config)
+    other_only = dataclasses.replace(params, world_model=other_params)
+    np.testing.assert_array_equal(tracked_own, np.asarray(alone.planning_problem(
+        other_only, state).step_fn(other_only, state, action, key)[1].image))  # fmt: skip
+    np.testing.assert_array_equal(  # the search still steps in the world model
+        frame(lean.planning_problem(with_own, state).step_fn), searched)
+    with pytest.raises(ValueError, match="give its parameters as AgentParams.tracking"):
+        lean.tracking_problem(params).step_fn(params, state, action, key)
+    # the same sampler of the network, with parameters of its own (e.g. a fine-tuned copy)
+    moved = jax.tree.map(lambda x: x * 0.5, params.world_model)
+    halved = dataclasses.replace(params, tracking=moved)
+    np.testing.assert_array_equal(
+        np.asarray(cheap.tracking_problem(halved).step_fn(halved, state, action, key)[1].image),
+        np.asarray(plain_1.tracking_problem(dataclasses.replace(params, world_model=moved))
+                   .step_fn(dataclasses.replace(params, world_model=moved), state, action,
+                            key)[1].image))  # fmt: skip
+    # it must step the same state: the world model's history, channels and action size
+    short, _ = WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
+        history=H + 1, levels=(8, 16), res_blocks=1, cond_dim=24)), jax.random.key(1))  # fmt: skip
+    with pytest.raises(ValueError, match=f"history {H + 1} against {H}"):
+        Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=short)
 
 
 def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():

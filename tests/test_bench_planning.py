@@ -39,16 +39,22 @@ def test_bad_sampler_steps_exit_naming_the_flag(tmp_path):
     assert not out.exists()
 
 
-@pytest.mark.slow  # two variants x (compile + ten timed updates) at the tiny budget, one set-up
+@pytest.mark.slow  # three variants x (compile + ten timed updates) at the tiny budget, one set-up
 def test_mpc_variants_run_in_one_process_and_name_their_rows(tmp_path):
     out = tmp_path / "bench_mpc_variants.json"
     assert bench.main(["--tiny", "--only", "mpc", "--batch", "1", "--mpc-variants", "base",
-                       "euler1_window2_fastvar", "--out", str(out)]) == 0  # fmt: skip
+                       "euler1_window2_fastvar", "lean3_euler1", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
-    base, cheap = doc["rows"]
+    base, cheap, lean = doc["rows"]
     assert (base["variant"], cheap["variant"]) == ("base", "euler1_window2_fastvar")
     assert (base["wm_num_steps"], base["window"], base["fast_variance"]) == (3, 4, False)
     assert (cheap["wm_num_steps"], cheap["window"], cheap["fast_variance"]) == (1, 2, True)
+    assert base["tracking_network"] == cheap["tracking_network"] == {"network": "world_model"}
+    # a leaner network of its own, random weights (timed only)
+    net = lean["tracking_network"]
+    assert (net["network"], net["levels"], net["res_blocks"]) == ("own", [64, 64, 64], 1)
+    assert net["weights"] == "random (timing only)" and 0 < net["params"] < 4_405_891
+    assert (lean["wm_num_steps"], lean["window"]) == (1, 4)
     assert doc["setup_s"] > 0 and all(r["ms_per_update"] > 0 for r in doc["rows"])
 
 
@@ -57,6 +63,8 @@ def test_mpc_variants_run_in_one_process_and_name_their_rows(tmp_path):
     (["--only", "mpc", "--mpc-variants", "base", "base"], "named twice"),
     (["--only", "mpc", "--mpc-variants", "base", "--profile", "p"], "one variant at a time"),
     (["--only", "mpc", "--mpc-variants", "window3"], "invalid choice"),
+    (["--only", "mpc", "--mpc-variants", "lean3", "--mpc-world-model", "w"],
+     "gives one already"),
 ])  # fmt: skip
 def test_bad_mpc_variants_are_named(tmp_path, capsys, argv, match):
     with pytest.raises(SystemExit):

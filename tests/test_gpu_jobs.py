@@ -290,3 +290,58 @@ def test_pipeline_runs_the_training_stages_and_returns_the_run_without_models(tm
     assert {"pipeline/logs/world_model.log", "pipeline/wm/metrics.jsonl",
             "pipeline/pipeline_timing.json"} <= names  # fmt: skip
     assert not [n for n in names if "/params" in n or "/checkpoints" in n or "/data" in n]
+
+
+RECORDER = """
+if len(sys.argv) > 1 and sys.argv[1] in ("train/world_model.py", "eval/world_model_fidelity.py",
+                                         "eval/bench_planning.py", "eval/push_t_table.py"):
+    a = sys.argv[2:]
+    out = a[a.index("--out") + 1]
+    if sys.argv[1].startswith("train/"):
+        for d in ("params", "checkpoints/5"):
+            os.makedirs(os.path.join(out, d))
+        open(os.path.join(out, "metrics.jsonl"), "w").write("{}")
+    else:
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        open(out, "w").write("{}")
+    with open("runs/calls.jsonl", "a") as f:
+        f.write(json.dumps([sys.argv[1], *a]) + "\\n")
+    sys.exit(0)
+"""
+
+
+def test_lean_trains_the_mpc_model_and_tune_tracks_in_it(tmp_path):
+    """The lean step with stand-ins: trains configs/world_model_push_t_lean.py, measures its
+    one-step fidelity and the MPC update tracking in it, and returns the run without its
+    checkpoints; tune with MPC_WM tracks in it (its own file) within TUNE_LIMIT."""
+    import json
+    import tarfile
+
+    work, env = stand_in(tmp_path, RECORDER)
+    (work / "runs").mkdir()
+    env.update(MPC_WM="runs/wm_lean_push_t/params", REPLANS="4", MPC_WM_NUM_STEPS="1",
+               MPC_ITERATIONS="10", TUNE_LIMIT="800", LEAN_MINUTES="7")
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "900", "lean", "tune"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = [json.loads(x) for x in (work / "runs" / "calls.jsonl").read_text().splitlines()]
+    assert [c[0] for c in calls] == ["train/world_model.py", "eval/world_model_fidelity.py",
+                                     "eval/bench_planning.py", "eval/bench_planning.py",
+                                     "eval/push_t_table.py"]  # fmt: skip
+    train, fid, mpc, variants, tune = calls
+    assert train[train.index("--config") + 1] == "configs/world_model_push_t_lean.py"
+    assert "train.max_minutes=7" in train
+    lean = "runs/wm_lean_push_t/params"
+    assert fid[fid.index("--params") + 1] == lean and fid[fid.index("--num-steps") + 1] == "1"
+    assert mpc[mpc.index("--mpc-world-model") + 1] == lean
+    assert mpc[mpc.index("--wm-num-steps") + 1] == "1"
+    assert "lean3_euler1" in variants[variants.index("--mpc-variants") + 1:]
+    assert tune[tune.index("--mpc-world-model") + 1] == lean
+    assert tune[tune.index("--mpc-wm-num-steps") + 1] == "1"
+    name = "tune_mcts_geometric_seed8_r4_m1_i10_lean.json"
+    assert tune[tune.index("--out") + 1] == f"runs/tune/{name}"
+    assert 700 < float(tune[tune.index("--time-limit") + 1]) <= 795
+    with tarfile.open(tmp_path / "out" / "wm_lean_push_t_run.tgz") as t:
+        names = t.getnames()
+    assert "wm_lean_push_t/params" in names and not [n for n in names if "checkpoints" in n]
+    assert (tmp_path / "out" / name).is_file()

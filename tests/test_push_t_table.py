@@ -103,7 +103,7 @@ def _args(tmp_path, **kw):
     (data / "frames.npy").write_bytes(b"0" * 10)
     base = dict(data=data, world_model=None, prior=ckpt, tracker=None, progress=None,
                 progress_turns=None, progress_turns_any=None, encoder=None,
-                encoder_turns_any=None, start_seed=7,
+                encoder_turns_any=None, mpc_world_model=None, start_seed=7,
                 held_out_fraction=0.1, split_seed=0, plan_seed=1,
                 budgets=table.tasks.TINY_AGENT_BUDGETS)  # fmt: skip
     base.update(kw)
@@ -128,6 +128,15 @@ def test_settings_digest_and_resumable(tmp_path):
                                       100, 25)  # fmt: skip
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, mpc_fast_variance=True),
                                       100, 25)  # fmt: skip
+    lean = tmp_path / "lean"
+    lean.mkdir()
+    (lean / "params").write_bytes(b"lean")
+    with_lean = table.settings_digest("mcts_geometric", _args(tmp_path, mpc_world_model=lean),
+                                      100, 25)  # fmt: skip
+    assert d != with_lean
+    (lean / "params").write_bytes(b"leaner")  # by content
+    assert with_lean != table.settings_digest("mcts_geometric",
+                                              _args(tmp_path, mpc_world_model=lean), 100, 25)
     assert d != table.settings_digest("mcts_geometric", _args(tmp_path, prior_bytes=b"abd"),
                                       100, 25)  # fmt: skip
     # a checkpoint added after the first runs is stamped only into its own method's digest
@@ -148,6 +157,41 @@ def test_settings_digest_and_resumable(tmp_path):
     assert table.resumable(old, "mcts_geometric", "other") == ({}, [])
     assert table.resumable(old, "mcts_progress", d) == ({}, [])
     assert table.resumable(None, "mcts_geometric", d) == ({}, [])
+
+
+def test_mpc_model_of_the_flags(tmp_path):
+    """``--mpc-world-model`` loads a network of its own for the MPC, to which
+    ``--mpc-wm-num-steps`` / ``--mpc-fast-variance`` apply; without it they apply to the
+    search's model, and without any of the three the MPC tracks in the search's model."""
+    import jax
+
+    from wpjax.checkpoint import save_params
+    from wpjax.config import to_dict
+    from wpjax.nn import DenoiserConfig
+    from wpjax.world_model import WorldModel, WorldModelConfig
+
+    def make(levels, fast):
+        return WorldModel.create(WorldModelConfig(denoiser=DenoiserConfig(
+            history=2, levels=levels, res_blocks=1, cond_dim=16, fast_variance=fast)),
+            jax.random.key(0))  # fmt: skip
+
+    wm, _ = make((8, 16), False)
+    lean, lean_params = make((8,), True)
+    save_params(tmp_path / "lean", lean_params, {"model": to_dict(lean.config)})
+
+    def ns(**kw):
+        return types.SimpleNamespace(**{"mpc_wm_num_steps": None, "mpc_fast_variance": False,
+                                        "mpc_world_model": None, **kw})
+
+    assert table.mpc_model(ns(), wm) == (None, None)
+    tm, own = table.mpc_model(ns(mpc_wm_num_steps=1, mpc_fast_variance=True), wm)
+    assert own is None and tm.config.edm.num_steps == 1 and tm.config.denoiser.fast_variance
+    assert tm.config.denoiser.levels == (8, 16)
+    tm, own = table.mpc_model(ns(mpc_world_model=tmp_path / "lean", mpc_wm_num_steps=1), wm)
+    assert tm.config.denoiser.levels == (8,) and tm.config.edm.num_steps == 1
+    assert tm.config.denoiser.fast_variance  # its checkpoint's statistics
+    for x, y in zip(jax.tree.leaves(own), jax.tree.leaves(lean_params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_time_limit_skips_a_slice_that_cannot_finish(capsys):

@@ -119,11 +119,15 @@ class AgentParams:
         world_model: the denoiser's parameters.
         prior: the action prior's parameters.
         reward: the reward's parameters (tracker, encoder, progress network, or ``None``).
+        tracking: the parameters of :attr:`Agent.tracking_model` when it is a network of its
+            own (a smaller world model that only the MPC steps in); ``None``: the MPC takes
+            ``world_model``'s.
     """
 
     world_model: PyTree
     prior: PyTree
     reward: PyTree
+    tracking: PyTree = None
 
 
 def state_value(reward_fn: Callable, action_dim: int) -> ValueFn:
@@ -181,11 +185,15 @@ class Agent:
         prior: the play action prior (its chunks are the tree's edges).
         value_fn: ``φ`` (see :func:`state_value`).
         config: the shaped reward's settings.
-        tracking_model: the world model the MPC tracks in (:meth:`tracking_problem`), with
-            the parameters of ``world_model``: the same network, another sampler (e.g. one
-            Euler step, :func:`wpjax.world_model.with_sampler`) or group-norm statistics
-            (:func:`wpjax.world_model.with_fast_variance`), to trade the MPC's fidelity for
-            its latency while the search keeps its own. ``None``: ``world_model``.
+        tracking_model: the world model the MPC tracks in (:meth:`tracking_problem`), to
+            trade the MPC's fidelity over its short window for its latency while the search
+            keeps its own model. Either ``world_model``'s network with another sampler (e.g.
+            one Euler step, :func:`wpjax.world_model.with_sampler`) or group-norm statistics
+            (:func:`wpjax.world_model.with_fast_variance`), which takes ``world_model``'s
+            parameters unless :attr:`AgentParams.tracking` is given; or a network of its own
+            (fewer levels or res blocks, trained on the same data) with the same history,
+            frame channels and action size, which takes :attr:`AgentParams.tracking`.
+            ``None``: ``world_model``.
     """
 
     world_model: WorldModel
@@ -196,14 +204,15 @@ class Agent:
 
     def __post_init__(self) -> None:
         if self.tracking_model is not None:
-            mine, theirs = self.world_model.config, self.tracking_model.config
-            same = dataclasses.replace(theirs.denoiser, fast_variance=mine.denoiser.fast_variance)
-            if same != mine.denoiser:
+            mine, theirs = self.world_model.config.denoiser, self.tracking_model.config.denoiser
+            keys = ("history", "frame_channels", "action_dim")
+            if any(getattr(mine, k) != getattr(theirs, k) for k in keys):
                 raise ValueError(
-                    "tracking_model must be world_model's network (it takes world_model's "
-                    f"parameters); only its sampler or group-norm statistics may differ: "
-                    f"{theirs.denoiser} against {mine.denoiser}"
-                )
+                    "tracking_model steps the world model's state, so its "
+                    + ", ".join(keys) + " must be world_model's: "
+                    + ", ".join(f"{k} {getattr(theirs, k)} against {getattr(mine, k)}"
+                                for k in keys)
+                )  # fmt: skip
         wm, pr = self.world_model.config.denoiser, self.prior.config.net
         if pr.context > wm.history:
             raise ValueError(
@@ -231,12 +240,30 @@ class Agent:
         """The world model the MPC tracks in: :attr:`tracking_model`, else the world model."""
         return self.world_model if self.tracking_model is None else self.tracking_model
 
-    def _step_fn(self, wm: WorldModel) -> Callable:
-        """One agent step in world model ``wm``: the next frame and its value."""
-        value_fn = self.value_fn
+    @property
+    def tracking_network_own(self) -> bool:
+        """Whether :attr:`tracking_model` is another network than the world model's (it then
+        needs :attr:`AgentParams.tracking`)."""
+        if self.tracking_model is None:
+            return False
+        mine, theirs = self.world_model.config.denoiser, self.tracking_model.config.denoiser
+        return dataclasses.replace(theirs, fast_variance=mine.fast_variance) != mine
+
+    def _step_fn(self, wm: WorldModel, tracking: bool = False) -> Callable:
+        """One agent step in world model ``wm``: the next frame and its value; ``tracking``:
+        with :attr:`AgentParams.tracking` where it is given."""
+        value_fn, own = self.value_fn, tracking and self.tracking_network_own
 
         def step_fn(params: AgentParams, state: AgentState, action: Array, key: Array):
-            model, image = wm.step(params.world_model, state.model, action, key)
+            wm_params = params.world_model
+            if tracking and params.tracking is not None:
+                wm_params = params.tracking
+            elif own:
+                raise ValueError(
+                    "the agent's tracking_model is a network of its own "
+                    f"({wm.config.denoiser}); give its parameters as AgentParams.tracking"
+                )
+            model, image = wm.step(wm_params, state.model, action, key)
             value = value_fn(params.reward, image[None], state.goal)[0]
             frame = AgentFrame(image=image, value=value, prev_value=state.value)
             return AgentState(model=model, value=value, goal=state.goal), frame
@@ -250,7 +277,8 @@ class Agent:
         prior = self.prior
         w_a, a_max = self.config.action_weight, self.config.action_limit
         step_fn = self._step_fn(self.world_model)
-        tracking_step_fn = step_fn if self.tracking_model is None else self._step_fn(self.mpc_model)
+        tracking_step_fn = (step_fn if self.tracking_model is None
+                            else self._step_fn(self.mpc_model, tracking=True))  # fmt: skip
 
         def prior_fn(params: PyTree, state: AgentState, key: Array, num: int) -> Array:
             return prior.sample(params, state.model, key, num)
