@@ -19,9 +19,9 @@
 # gpu_jobs.sh's OUT would otherwise exceed the 8 files that come back) and prints the log's
 # tail. Its exit status: 0 when the chain ended with 0, the chain's own status when it ended
 # otherwise, 3 while it still runs (call `wait` again, at once: the machine goes after 30 s
-# idle). A step's own limits still hold (e.g. 590 s for the data step); sceneeval and
-# gymeval take SCENE_LIMIT / GYM_LIMIT (default 590) instead, so in a chain set them to the
-# chain's budget:
+# idle). A step's own limits still hold (e.g. 590 s for the data step); sceneeval, gymeval
+# and tune take SCENE_LIMIT / GYM_LIMIT / TUNE_LIMIT (default 590) instead, so in a chain set
+# them to the chain's budget:
 #
 #   COMMIT=<sha> WHEELS=.whl_min SCENE=push_cubes WM_MINUTES=5 MODELS_WAIT=60 \
 #     SCENE_LIMIT=1650 bash scripts/gpu_bg.sh start 1650 data models sceneeval
