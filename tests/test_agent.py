@@ -296,3 +296,44 @@ def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():
     assert c1 > 0 and c2 == 0 and list(cache) == [2]
     np.testing.assert_array_equal(second.log.actions, first.log.actions)
     np.testing.assert_array_equal(second.poses, first.poses)
+
+
+def test_run_method_compiled_with_other_parameters_of_the_same_config_runs_the_real_ones():
+    """``compile_only`` with the initial parameters of another key (the models of a run that
+    is still training) keeps a program that then runs the real parameters exactly as a
+    program compiled with them does; without a ``compiled`` dict it is an error."""
+    from wpjax.agent import tasks
+
+    s = tiny_problems()
+    scene, agent = s["scene"], s["agent"]
+    method = tasks.RewardMethod("latent", agent.value_fn, s["params"].reward,
+                                lambda p, f, g_frame, g_poses: g_frame)  # fmt: skip
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(5), 2))
+    frames = jax.vmap(lambda x: jnp.stack([scene.render(x)] * H))(sims)
+    starts = tasks.StartSet(sim=jax.tree.map(np.asarray, sims), frames=np.asarray(frames),
+                            actions=np.zeros((2, H, 2), np.float32), episode=np.arange(2),
+                            step=np.zeros(2, np.int64), seed=0)  # fmt: skip
+    goal_poses = np.broadcast_to(np.asarray(scene.goal), (2, *np.shape(scene.goal)))
+    goal_frames = np.stack([np.asarray(s["goal_img"])] * 2)
+    key = jax.random.key(7, impl="unsafe_rbg")
+    wm, wm_init = WorldModel.create(agent.world_model.config, key)
+    prior, prior_init = ActionPrior.create(agent.prior.config, key)
+    assert not all(np.array_equal(a, b) for a, b in zip(
+        jax.tree.leaves(wm_init), jax.tree.leaves(s["params"].world_model), strict=True))
+
+    def run(wm, wm_p, prior, prior_p, cache, **kw):
+        return tasks.run_method(scene, wm, wm_p, prior, prior_p, method, starts, goal_poses,
+                                goal_frames, tasks.TINY_AGENT_BUDGETS, jax.random.PRNGKey(2),
+                                min_plan_return=None, verbose=False, compiled=cache, **kw)
+
+    with pytest.raises(ValueError, match="compile_only needs a `compiled` dict"):
+        run(wm, wm_init, prior, prior_init, None, compile_only=True)
+    early: dict = {}
+    ep, c_early, wall = run(wm, wm_init, prior, prior_init, early, compile_only=True)
+    assert ep is None and c_early > 0 and wall == 0 and list(early) == [2]
+    real = (agent.world_model, s["params"].world_model, agent.prior, s["params"].prior)
+    got, c_got, _ = run(*real, early)
+    want, _, _ = run(*real, {})
+    assert c_got == 0
+    np.testing.assert_array_equal(got.log.actions, want.log.actions)
+    np.testing.assert_array_equal(got.poses, want.poses)

@@ -425,10 +425,18 @@ class ActionPrior(StaticModel):
 def load(path: str | os.PathLike) -> tuple[ActionPrior, nnx.State]:
     """``(prior, params)`` from an inference checkpoint written by ``train/prior.py``
     (``<run>/params``: its ``config.json`` holds the :class:`PriorConfig` under ``"prior"``)."""
+    info = read_params_config(path)
+    prior, like = from_config(info["prior"])
+    return prior, load_params(path, like)
+
+
+def from_config(prior: dict) -> tuple[ActionPrior, nnx.State]:
+    """``(prior, initial params)`` of a :class:`PriorConfig` dict: a checkpoint's ``"prior"``,
+    or the ``"model"`` of the ``config.json`` a training run writes when it starts (the
+    structure, shapes and dtypes to load or to compile against, as
+    :func:`wpjax.world_model.from_config`)."""
     from wpjax import config as config_lib
 
-    info = read_params_config(path)
-    cfg = config_lib.from_dict(PriorConfig, info["prior"])
+    cfg = config_lib.from_dict(PriorConfig, prior)
     # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
-    prior, like = ActionPrior.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
-    return prior, load_params(path, like)
+    return ActionPrior.create(cfg, jax.random.key(0, impl="unsafe_rbg"))

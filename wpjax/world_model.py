@@ -460,13 +460,22 @@ def load(path: str | os.PathLike) -> tuple[WorldModel, nnx.State]:
     Raises:
         wpjax.checkpoint.CheckpointError: on a missing or corrupt checkpoint.
     """
-    from wpjax import config as config_lib
     from wpjax.checkpoint import CheckpointError, load_params, read_params_config
 
     info = read_params_config(path)
     if "model" not in info:
         raise CheckpointError(f"{path}: config.json has no 'model'; not a world-model checkpoint")
-    cfg = config_lib.from_dict(WorldModelConfig, info["model"])
-    # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
-    wm, like = WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))
+    wm, like = from_config(info["model"])
     return wm, load_params(path, like)
+
+
+def from_config(model: dict) -> tuple[WorldModel, nnx.State]:
+    """``(world_model, initial params)`` of a :class:`WorldModelConfig` dict: a checkpoint's
+    ``"model"``, or that of the ``config.json`` a training run writes when it starts. The
+    parameters give the structure, shapes and dtypes to load (:func:`load`) or to compile a
+    program against before the trained ones exist."""
+    from wpjax import config as config_lib
+
+    cfg = config_lib.from_dict(WorldModelConfig, model)
+    # Unsafe RBG: initialising only to get the structure (threefry compiles slowly on the CPU).
+    return WorldModel.create(cfg, jax.random.key(0, impl="unsafe_rbg"))

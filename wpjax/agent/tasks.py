@@ -460,7 +460,8 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
                method: RewardMethod, starts: StartSet, goal_poses, goal_frames, budgets,
                key: Array, min_plan_return: float | None = 0.0,
                goal_extra: Any = None, verbose: bool = True,
-               mesh: Any = None, compiled: dict | None = None) -> tuple[Any, float, float]:
+               mesh: Any = None, compiled: dict | None = None,
+               compile_only: bool = False) -> tuple[Any, float, float]:
     """The agent with ``method``'s reward on a batch of problems, closed loop on ``scene``.
 
     Problem ``b`` starts at ``starts[b]`` and aims at ``goal_poses[b]`` (``[n_bodies, 3]``)
@@ -472,7 +473,10 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
     batch over its devices (:func:`wpjax.parallel.planning_mesh`; ``None``: one device).
     ``compiled``: a dict that keeps the compiled agent by batch size, for the next call with
     the same models, method, budgets and batch size (e.g. the slices of one evaluation); it
-    is then not compiled again, and ``compile_s`` is 0.
+    is then not compiled again, and ``compile_s`` is 0. ``compile_only`` compiles into
+    ``compiled`` and runs nothing (episode ``None``, ``wall_s`` 0): only the shapes and dtypes
+    of the parameters count then, so a program compiled with a model's initial parameters
+    (e.g. while it trains) runs the trained ones of the same config.
 
     Returns:
         ``(episode, compile_s, wall_s)``: the :class:`~wpjax.agent.AgentEpisode` on the host
@@ -480,6 +484,8 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
     """
     import time
 
+    if compile_only and compiled is None:
+        raise ValueError("run_method: compile_only needs a `compiled` dict to keep the program")
     from wpjax.agent.core import Agent, AgentConfig, AgentParams
     from wpjax.agent.episode import run_agent
     from wpjax.planning.oracle_settings import planner_configs
@@ -514,6 +520,8 @@ def run_method(scene: Scene, world_model, wm_params, prior, prior_params,
         compile_s = time.perf_counter() - t0
         if compiled is not None:
             compiled[b] = program
+    if compile_only:
+        return None, compile_s, 0.0
     if verbose:
         print(f"agent: compiled in {compile_s:.1f} s; running the {b} problems as one jitted "
               f"batch (no progress is reported inside it)", flush=True)  # fmt: skip

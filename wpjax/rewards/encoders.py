@@ -470,8 +470,16 @@ def load_encoder(path: str | os.PathLike) -> tuple[EncodeFn, nnx.State]:
     if info.get("kind") != "latent_encoder":
         raise config_lib.ConfigError(f"{path}: not a latent-encoder checkpoint (kind "
                                      f"{info.get('kind')!r})")
-    encode, like = _build(config_lib.from_dict(EncoderConfig, info["model"]))
+    encode, like = encoder_from_config(info["model"])
     return encode, load_params(path, like)
+
+
+def encoder_from_config(model: dict) -> tuple[EncodeFn, nnx.State]:
+    """``(encode, initial params)`` of an :class:`EncoderConfig` dict: a checkpoint's
+    ``"model"``, or that of the ``config.json`` a training run writes when it starts (the
+    structure, shapes and dtypes to load or to compile against, as
+    :func:`wpjax.world_model.from_config`)."""
+    return _build(config_lib.from_dict(EncoderConfig, model))
 
 
 def yaw_periods(scene: str, n_bodies: int) -> tuple[float, ...]:
