@@ -56,12 +56,15 @@ def check_model_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
         if (args.data is None) == (args.starts is None):
             p.error("give one of --data (draw the problems) and --starts (a problem file)")
         names = ("data" if args.data is not None else "starts", "world_model", "prior")
+    wait = getattr(args, "wait_for_models", None)  # the models may not exist yet
+    if wait is not None and not wait > 0:
+        p.error(f"--wait-for-models must be > 0 seconds, got {wait}")
     for name in names:
         value = getattr(args, name)
-        if value is None or not value.exists():
+        if value is None or not (value.exists() or (wait and name in CONFIG_KEYS)):
             p.error(f"--{name.replace('_', '-')}: {value} does not exist" if value is not None
                     else f"--{name.replace('_', '-')} is needed")  # fmt: skip
-    if args.encoder != "pixel" and not Path(args.encoder).exists():
+    if args.encoder != "pixel" and not (Path(args.encoder).exists() or wait):
         p.error(f"--encoder: {args.encoder} does not exist (or give 'pixel')")
     args.budgets = budgets_from_args(args, args.tiny, tasks.AGENT_BUDGETS,
                                      tasks.TINY_AGENT_BUDGETS)  # fmt: skip
@@ -89,13 +92,15 @@ def load_dataset_arg(args: argparse.Namespace, scene: str, verify: bool = False)
 def load_models(args: argparse.Namespace, scene: str):
     """``(dataset or None, world_model, wm_params, prior, prior_params)`` (the dataset as
     :func:`load_dataset_arg` checks it for ``scene``)."""
+    return (load_dataset_arg(args, scene), *load_trained(args))
+
+
+def load_trained(args: argparse.Namespace) -> tuple:
+    """``(world_model, wm_params, prior, prior_params)`` of ``--world-model`` and ``--prior``."""
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
 
-    ds = load_dataset_arg(args, scene)
-    wm, wm_params = wm_lib.load(args.world_model)
-    prior, prior_params = prior_lib.load(args.prior)
-    return ds, wm, wm_params, prior, prior_params
+    return (*wm_lib.load(args.world_model), *prior_lib.load(args.prior))
 
 
 def saved_history(args: argparse.Namespace) -> int:
@@ -193,10 +198,99 @@ def models_record(args: argparse.Namespace) -> dict:
     an evaluation's ``config``: ``--merge`` then keeps only results of the same models."""
     from wpjax.results import files_digest
 
-    paths = dict(world_model=args.world_model, prior=args.prior)
+    return {k: files_digest(v, content=True) for k, v in model_paths(args).items()}
+
+
+def model_paths(args: argparse.Namespace) -> dict[str, Path]:
+    """``{name: checkpoint}`` of ``--world-model``, ``--prior`` and a trained ``--encoder``."""
+    paths = dict(world_model=Path(args.world_model), prior=Path(args.prior))
     if str(args.encoder) != "pixel":
         paths["encoder"] = Path(args.encoder)
-    return {k: files_digest(Path(v), content=True) for k, v in paths.items()}
+    return paths
+
+
+# the key each model's checkpoint config.json keeps its config under (its training run's
+# config.json keeps it under "model")
+CONFIG_KEYS = dict(world_model="model", prior="prior", encoder="model")
+
+
+def add_wait_flag(p: argparse.ArgumentParser) -> None:
+    """``--wait-for-models S`` (:func:`models_ahead`, :func:`wait_for_models`)."""
+    p.add_argument("--wait-for-models", type=float, default=None, metavar="S",
+                   help="the models are still training: build them from their runs' "
+                   "config.json (the folder above each checkpoint), compile the agent, then "
+                   "wait for the checkpoints, until S seconds after the script started")
+
+
+def _wait(paths: dict[str, Path], what: str, deadline: float, poll_s: float) -> float:
+    """Waits until every path exists, saying so every minute; the seconds waited. SystemExit
+    at ``deadline`` (:func:`now`) names the paths still missing."""
+    t0, said = now(), None
+    while missing := [f"{k} {v}" for k, v in paths.items() if not v.exists()]:
+        if now() >= deadline:
+            raise SystemExit(f"--wait-for-models: after {now() - t0:.0f} s, still no "
+                             f"{what} for: {', '.join(missing)}")  # fmt: skip
+        if said is None or now() - said >= 60:
+            print(f"waiting for the {what} of: {', '.join(missing)}", flush=True)
+            said = now()
+        pause(poll_s)
+    return now() - t0
+
+
+def models_ahead(args: argparse.Namespace, deadline: float, poll_s: float = 2.0) -> dict:
+    """``{name: (model, initial params, config dict)}`` of :func:`model_paths`, for compiling
+    the agent while they train (``--wait-for-models``): each built from its checkpoint's
+    config if it is there already, else from its training run's ``config.json`` (the
+    trainers write it when they start; waited for until ``deadline``). Only the parameters'
+    structure, shapes and dtypes count: a program compiled with them runs the trained ones
+    (:func:`wait_for_models` checks that they are of the same config)."""
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+    from wpjax.checkpoint import CheckpointError, read_params_config
+    from wpjax.rewards import encoder_from_config
+
+    build = dict(world_model=wm_lib.from_config, prior=prior_lib.from_config,
+                 encoder=encoder_from_config)  # fmt: skip
+    paths = model_paths(args)
+    runs = {k: v.parent / "config.json" for k, v in paths.items() if not v.exists()}
+    _wait(runs, "training run's config.json", deadline, poll_s)
+    out = {}
+    for k, path in paths.items():
+        try:
+            d = (read_params_config(path)[CONFIG_KEYS[k]] if k not in runs
+                 else json.loads(runs[k].read_text())["model"])  # fmt: skip
+            out[k] = (*build[k](d), d)
+        except (OSError, ValueError, KeyError, TypeError, CheckpointError) as e:
+            where = runs.get(k, path)
+            raise SystemExit(f"--wait-for-models: {k}: {where} gives no model config ({e})") from e
+    return out
+
+
+def wait_for_models(args: argparse.Namespace, ahead: dict, deadline: float,
+                    poll_s: float = 5.0) -> float:
+    """Waits until every checkpoint of :func:`model_paths` is there (the trainers build each
+    under a temporary name and rename it into place, so one that exists is complete), then
+    checks that each holds the config :func:`models_ahead` built its model from; returns the
+    seconds waited.
+
+    Raises:
+        SystemExit: at ``deadline`` with checkpoints missing (named), or a checkpoint whose
+            config differs from its run's (the program compiled ahead is not for it).
+    """
+    from wpjax.checkpoint import CheckpointError, read_params_config
+
+    paths = model_paths(args)
+    waited = _wait(paths, "trained checkpoint", deadline, poll_s)
+    for k, path in paths.items():
+        try:
+            got = read_params_config(path).get(CONFIG_KEYS[k])
+        except CheckpointError as e:
+            raise SystemExit(f"--wait-for-models: {k}: {e}") from e
+        if got != ahead[k][2]:
+            raise SystemExit(f"--wait-for-models: {k}: the config in {path} differs from the "
+                             f"one the agent was compiled for ({path.parent / 'config.json'}); "
+                             f"run without --wait-for-models")  # fmt: skip
+    return waited
 
 
 def add_slice_flags(p: argparse.ArgumentParser) -> None:
@@ -218,10 +312,18 @@ def check_slice_flags(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
 
 
 def now() -> float:
-    """The clock of :func:`run_slices`' time limit (``time.monotonic``)."""
+    """The clock of :func:`run_slices`' time limit and of ``--wait-for-models``
+    (``time.monotonic``)."""
     import time
 
     return time.monotonic()
+
+
+def pause(seconds: float) -> None:
+    """How ``--wait-for-models`` waits between looks (``time.sleep``)."""
+    import time
+
+    time.sleep(seconds)
 
 
 def run_slices(total: int, batch: int, plan_seed: int, slices: list[dict], done, run, write,

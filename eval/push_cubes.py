@@ -51,6 +51,16 @@ the program is compiled, plus 5%; :func:`push_t_table.slice_time_short`). On an 
 problem takes about 10 s at the agent's budgets (200 s a slice of 20), so the 100 problems
 of both tasks take about 17 minutes.
 
+Models still training: ``--wait-for-models S`` builds the world model, the prior and a
+trained encoder from their runs' ``config.json`` (written when a trainer starts, in the folder
+above each checkpoint; :func:`agent_common.models_ahead`), compiles the agent for the first
+slice with their initial parameters, then waits for the checkpoints (each appears complete,
+renamed into place), checks that they hold the configs it compiled for, and runs them
+(:func:`agent_common.wait_for_models`); S counts from the script's start. The compile
+(100-145 s on one GPU) then overlaps the training instead of following it: what
+``scripts/gpu_jobs.sh``'s ``modelseval`` step does. The results record it as
+``compiled_ahead`` (compile and wait seconds); each slice's ``compile_s`` is then 0.
+
 Problem file: ``--data D --save-starts FILE.npz`` draws the starts (``--num-problems``, seed
 ``--start-seed``, histories as long as ``--world-model``'s if given, else 4 frames) and
 writes them with the dataset's record
@@ -138,13 +148,14 @@ def contact_moves(scene, sim0, actions, num_steps):
     return free & (jnp.arange(actions.shape[0]) < num_steps)[:, None]
 
 
-def reward_method(args, scene) -> tasks.RewardMethod:
+def reward_method(args, scene, encoder=None) -> tasks.RewardMethod:
     """The masked latent distance over the cubes; each problem's goal
     (:class:`~wpjax.rewards.ObjectGoal`) selects its cubes of interest, so both tasks and
-    every chosen cube share one reward (and one compiled agent per batch shape)."""
+    every chosen cube share one reward (and one compiled agent per batch shape). ``encoder``:
+    ``(encode, params)``, by default ``--encoder``'s."""
     from wpjax.rewards import LatentRewardConfig, ObjectGoal, latent_reward, scene_segmenter
 
-    encode, params = agent_common.encoder(args.encoder)
+    encode, params = encoder or agent_common.encoder(args.encoder)
     reward = latent_reward(encode, LatentRewardConfig(masked=True),
                            scene_segmenter(scene.object_names))  # fmt: skip
 
@@ -155,10 +166,12 @@ def reward_method(args, scene) -> tasks.RewardMethod:
 
 
 def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cubes, key,
-             compiled: dict | None = None):
+             compiled: dict | None = None, encoder=None, compile_only: bool = False):
     """Problems in one batch: problem ``b`` is about the cubes ``cubes[b]`` (its reward's
     mask selects them). ``compiled`` (a dict kept across the slices of a run) holds the
-    compiled agent, so that a later batch of the same size does not compile it again.
+    compiled agent, so that a later batch of the same size does not compile it again;
+    ``compile_only`` compiles it and returns its compile time (``encoder``, the models and
+    their parameters may then be those of :func:`agent_common.models_ahead`).
 
     Returns:
         ``(episode, free, compile_s, wall_s, chunk)``: ``free`` of :func:`contact_moves`,
@@ -168,11 +181,13 @@ def run_task(args, scene, wm, wm_params, prior, prior_params, starts, goals, cub
     select = np.zeros((len(cubes), len(scene.object_names)), np.float32)
     for b, c in enumerate(cubes):
         select[b, c] = 1.0
-    method = reward_method(args, scene)
+    method = reward_method(args, scene, encoder)
     ep, compile_s, wall = tasks.run_method(
         scene, wm, wm_params, prior, prior_params, method, starts, goals, None, args.budgets,
         key, min_plan_return=args.min_plan_return, goal_extra=select, mesh=args.mesh,
-        compiled=compiled)  # fmt: skip
+        compiled=compiled, compile_only=compile_only)  # fmt: skip
+    if compile_only:
+        return compile_s
     print(f"  compiled in {compile_s:.1f} s, ran in {wall:.1f} s", flush=True)
     free = np.asarray(jax.jit(jax.vmap(lambda s, a, n: contact_moves(scene, s, a, n)))(
         jax.tree.map(jnp.asarray, starts.sim), jnp.asarray(ep.log.actions),
@@ -236,6 +251,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plan-seed", type=int, default=1)
     p.add_argument("--figures", type=int, default=4, help="problems in each task's figure")
     agent_common.add_slice_flags(p)
+    agent_common.add_wait_flag(p)
     p.add_argument("--out", type=Path, default=ROOT / "eval" / "results" / "push_cubes.json")
     args = p.parse_args(argv)
     args.num_problems = args.num_problems or (3 if args.tiny else 50)
@@ -262,16 +278,23 @@ def main(argv=None) -> int:
     config = dict(num_problems=n, start_seed=args.start_seed, goal_seed=args.goal_seed,
                   plan_seed=args.plan_seed, encoder=str(args.encoder),
                   budgets=dataclasses.asdict(args.budgets), success_m=SUCCESS_M, move_m=MOVE_M,
-                  min_goal_shift_m=MIN_GOAL_SHIFT_M,
-                  models=agent_common.models_record(args))  # fmt: skip
+                  min_goal_shift_m=MIN_GOAL_SHIFT_M)  # fmt: skip
     if args.batch is not None:  # as given: a part of other tasks may merge with the same flag
         config["batch"] = args.batch
     if args.held_out_fraction != 0.1 or args.split_seed != 0:
         config |= dict(held_out_fraction=args.held_out_fraction, split_seed=args.split_seed)
     if args.starts is not None:
         config["starts_file"] = agent_common.problems_record(args)
-    old = agent_common.merge_base(args, config)  # before any work
-    ds, wm, wm_params, prior, prior_params = agent_common.load_models(args, "push_cubes")
+    compiled: dict = {}
+    if args.wait_for_models is None:
+        config["models"] = agent_common.models_record(args)
+        old = agent_common.merge_base(args, config)  # before any work
+        ds, wm, wm_params, prior, prior_params = agent_common.load_models(args, "push_cubes")
+    else:  # the models as their runs' configs build them, until the trained ones are there
+        deadline = T0 + args.wait_for_models
+        ahead = agent_common.models_ahead(args, deadline)
+        ds = agent_common.load_dataset_arg(args, "push_cubes")
+        (wm, wm_params, _), (prior, prior_params, _) = ahead["world_model"], ahead["prior"]
     if ds is None:  # --starts
         starts, _ = agent_common.load_problems(args, "push_cubes", args.start_seed, n,
                                                wm.history)  # fmt: skip
@@ -286,6 +309,21 @@ def main(argv=None) -> int:
     goals = np.stack([g for _, _, g, _ in made])
     cubes = [c for _, _, _, c in made]
     both = starts.take(np.tile(np.arange(n), len(args.tasks)))
+    early = None
+    if args.wait_for_models is not None:  # compile for the first slice, wait, load
+        first = np.arange(batch)
+        encoder = ahead["encoder"][:2] if "encoder" in ahead else None
+        print("agent: compiling for the models' configs while they train", flush=True)
+        c_s = run_task(args, scene, wm, wm_params, prior, prior_params, both.take(first),
+                       goals[first], [cubes[i] for i in first], jax.random.PRNGKey(0),
+                       compiled, encoder=encoder, compile_only=True)  # fmt: skip
+        print(f"agent: compiled in {c_s:.1f} s", flush=True)
+        waited = agent_common.wait_for_models(args, ahead, deadline)
+        print(f"models: there after {waited:.0f} s more", flush=True)
+        early = dict(compile_s=c_s, waited_s=waited)
+        wm, wm_params, prior, prior_params = agent_common.load_trained(args)
+        config["models"] = agent_common.models_record(args)
+        old = agent_common.merge_base(args, config)
     # --merge: the problems of this run already in --out (same settings) are kept, and a slice
     # whose problems are all there is not run again
     kept = {(r["task"], r["problem"]): r for r in (old or {}).get("per_problem", [])}
@@ -295,7 +333,6 @@ def main(argv=None) -> int:
     if isinstance(slices, dict):  # as the first sliced runs wrote them (index -> entry)
         slices = [dict(index=int(k), **slices[k]) for k in sorted(slices, key=int)]
     slices = list(slices)
-    compiled: dict = {}
     print(f"tasks {args.tasks}: {total} problems in slices of {batch}", flush=True)
 
     def write():
@@ -306,6 +343,8 @@ def main(argv=None) -> int:
                      slices=slices)  # fmt: skip
         if old is not None:
             extra["merged"] = agent_common.merged_provenance(old)
+        if early is not None:  # --wait-for-models: the compile ahead and the wait after it
+            extra["compiled_ahead"] = early
         write_results(args.out, rows, extra=extra)
 
     def run(s, idx, padded, key):

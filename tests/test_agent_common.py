@@ -1,5 +1,7 @@
-"""eval/agent_common.py: evaluations of the other scenes continue earlier files (``--merge``);
-their slices are checked in test_push_cubes_eval and test_push_chain_eval."""
+"""eval/agent_common.py: evaluations of the other scenes continue earlier files (``--merge``)
+and build their models from training runs before the checkpoints exist
+(``--wait-for-models``); their slices are checked in test_push_cubes_eval and
+test_push_chain_eval."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import argparse
 import json
 
 import pytest
+import tiny_runs
 
 from scripts import load_script
 from wpjax.results import write_results
@@ -55,3 +58,74 @@ def test_merge_refuses_other_settings_and_foreign_files(tmp_path):
     out.write_text(json.dumps({"rows": []}))  # no config
     with pytest.raises(SystemExit, match="not a results document"):
         common.merge_base(args, extra["config"])
+
+
+def test_models_built_ahead_from_their_runs_match_the_checkpoints_they_export(tmp_path,
+                                                                              monkeypatch):
+    """``models_ahead`` builds each model from its run's ``config.json`` before any checkpoint
+    exists, with the structure, shapes and dtypes the loaders give the exported checkpoints;
+    ``wait_for_models`` waits until those are there and says how long it waited."""
+    import jax
+
+    from wpjax import prior as prior_lib
+    from wpjax import world_model as wm_lib
+    from wpjax.rewards import load_encoder
+
+    cfgs, export, args = tiny_runs.make(tmp_path)
+    ahead = common.models_ahead(args, deadline=common.now() + 60)
+    assert set(ahead) == {"world_model", "prior", "encoder"}
+    clock = [0.0]
+    monkeypatch.setattr(common, "now", lambda: clock[0])
+
+    def pause(s):  # the trainers end while it waits
+        clock[0] += s
+        if clock[0] >= 20:
+            export()
+
+    monkeypatch.setattr(common, "pause", pause)
+    assert common.wait_for_models(args, ahead, deadline=100.0, poll_s=5.0) == 20.0
+    loaded = dict(world_model=wm_lib.load(args.world_model), prior=prior_lib.load(args.prior),
+                  encoder=load_encoder(args.encoder))  # fmt: skip
+    for k, (_, like, _) in ahead.items():
+        shapes = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype), t)  # noqa: E731
+        assert jax.tree.structure(like) == jax.tree.structure(loaded[k][1])
+        assert shapes(like) == shapes(loaded[k][1])
+    assert ahead["world_model"][0].config == loaded["world_model"][0].config == \
+        cfgs["world_model"].model
+    # once they exist, models_ahead builds them from the checkpoints themselves
+    assert common.models_ahead(args, deadline=0.0)["prior"][2] == ahead["prior"][2]
+
+
+def test_waiting_for_models_names_what_is_missing_or_exported_with_another_config(tmp_path,
+                                                                                  monkeypatch):
+    """A trainer that has not started, checkpoints that do not come, one of another config
+    than its run's, and a corrupt run config: each an error that names it."""
+    import dataclasses
+    import shutil
+
+    from wpjax import config as config_lib
+
+    cfgs, export, args = tiny_runs.make(tmp_path)
+    (tmp_path / "prior" / "config.json").unlink()  # this trainer has not started
+    clock = [0.0]
+    monkeypatch.setattr(common, "now", lambda: clock[0])
+    monkeypatch.setattr(common, "pause", lambda s: clock.__setitem__(0, clock[0] + s))
+    with pytest.raises(SystemExit, match=r"after 30 s, still no training run's config.json "
+                       r"for: prior .*prior/config\.json$"):  # fmt: skip
+        common.models_ahead(args, deadline=30.0)
+    config_lib.save_json(cfgs["prior"], tmp_path / "prior" / "config.json")  # it starts
+    ahead = common.models_ahead(args, deadline=60.0)
+    with pytest.raises(SystemExit, match="still no trained checkpoint for: world_model .*, "
+                       "prior .*, encoder"):  # fmt: skip
+        common.wait_for_models(args, ahead, deadline=90.0)
+    wm = cfgs["world_model"].model
+    other = dataclasses.replace(wm, denoiser=dataclasses.replace(wm.denoiser, cond_dim=24))
+    export(world_model=other)  # a config other than the run's
+    with pytest.raises(SystemExit, match="world_model: the config in .* differs from the one "
+                       "the agent was compiled for"):  # fmt: skip
+        common.wait_for_models(args, ahead, deadline=200.0)
+    with (tmp_path / "encoder" / "config.json").open("w") as f:
+        f.write("{")  # a corrupt run config is named
+    shutil.rmtree(tmp_path / "encoder" / "params")
+    with pytest.raises(SystemExit, match="encoder: .*encoder/config.json gives no model config"):
+        common.models_ahead(args, deadline=300.0)

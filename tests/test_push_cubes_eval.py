@@ -212,3 +212,59 @@ def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tm
         with pytest.raises(SystemExit):
             pc.parse_args([*argv, *bad])
         assert match in capsys.readouterr().err
+
+
+
+def test_wait_for_models_compiles_ahead_then_runs_the_checkpoints_that_appear(
+        tmp_path, monkeypatch, capsys):
+    """``--wait-for-models``, as scripts/gpu_jobs.sh's ``modelseval`` step runs it: the agent
+    is compiled from the runs' ``config.json`` before any checkpoint exists, then runs the
+    checkpoints that appear while it waits (other parameter values than those it compiled
+    with; that such a program runs them as one compiled for them does is test_agent's
+    ``test_run_method_compiled_with_other_parameters_of_the_same_config_runs_the_real_ones``),
+    and the results name those checkpoints and the compile ahead."""
+    import json
+
+    import tiny_runs
+
+    from wpjax import world_model as wm_lib
+    from wpjax.rewards import load_encoder
+
+    _, export, paths = tiny_runs.make(tmp_path, history=4, resolution=64)  # the problem file's
+    starts = pc.ROOT / "eval" / "starts" / "push_cubes_seed11.npz"
+    looks, calls = [], []
+
+    def pause(s):  # the trainers end while it waits
+        looks.append(s)
+        if len(looks) == 2:
+            export()
+
+    run_method = pc.tasks.run_method
+
+    def spy(scene, wm, wm_params, prior, prior_params, method, *a, compile_only=False, **k):
+        calls.append((compile_only, jax.tree.leaves(wm_params), jax.tree.leaves(method.params)))
+        return run_method(scene, wm, wm_params, prior, prior_params, method, *a,
+                          compile_only=compile_only, **k)  # fmt: skip
+
+    monkeypatch.setattr(pc.agent_common, "pause", pause)
+    monkeypatch.setattr(pc.tasks, "run_method", spy)
+    out = tmp_path / "push_cubes.json"
+    assert pc.main(["--starts", str(starts), "--world-model", str(paths.world_model),
+                    "--prior", str(paths.prior), "--encoder", str(paths.encoder), "--tiny",
+                    "--num-problems", "2", "--tasks", "one", "--figures", "0",
+                    "--wait-for-models", "600", "--out", str(out)]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert printed.index("agent: compiled in") < printed.index("waiting for the trained")
+    assert len(looks) == 2 and [c[0] for c in calls] == [True, False]
+    trained = (jax.tree.leaves(wm_lib.load(paths.world_model)[1]),
+               jax.tree.leaves(load_encoder(paths.encoder)[1]))
+    for got, want in zip(calls[1][1:], trained, strict=True):  # the run had the checkpoints'
+        assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert not all(np.array_equal(g, w) for g, w in zip(calls[0][1], trained[0], strict=True))
+    doc = json.loads(out.read_text())
+    assert doc["compiled_ahead"]["compile_s"] > 0 and doc["slices"][0]["compile_s"] == 0
+    assert doc["config"]["models"] == common.models_record(pc.parse_args(
+        ["--starts", str(starts), "--world-model", str(paths.world_model), "--prior",
+         str(paths.prior), "--encoder", str(paths.encoder)]))  # fmt: skip
+    assert [r["problem"] for r in doc["per_problem"]] == [0, 1]
+    assert all(r["steps"] > 0 for r in doc["per_problem"])
