@@ -164,6 +164,15 @@
 #                 the problems come from the committed problem file
 #                 (eval/starts/push_cubes_seed11.npz, push_chain_seed13.npz: the same states
 #                 on every machine, so this step needs no play data), else from the data
+#   modelseval 8  models and sceneeval at once (push-cubes): eval/push_cubes.py starts with
+#                 the prior and the encoder, with --wait-for-models 600 (the world model's
+#                 limit with WM_MINUTES 8 is 540 s, from before its start) and its GPU memory
+#                 allocated as it needs it; it builds the three models from their runs'
+#                 config.json, compiles the agent while they train and runs the slices once
+#                 their checkpoints are there. On an H100 (2026-12-25, run 4) the compile
+#                 took 99 s after the 265-s models step, and the fifth slice (212 s) then no
+#                 longer fit in the session: the chain needed about 1,590 s of the 1,558 it
+#                 had
 #   priorev   5   eval/prior_play.py on the push-T prior run
 #   demos     5   100 push-T demonstrations, seed 200, resumed after the rounds kept in
 #                 checkpoints/push_t_demos_seed200.work, new rounds of DEMO_ROUND starts
@@ -229,7 +238,7 @@ if [ $# -lt 3 ]; then sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2; fi
 OUT=$1 TOTAL=$2; shift 2
 # every step named is checked before anything runs (a typo would otherwise stop the call
 # only after the steps before it)
-STEPS="bench data wm distill lean prior encoder models sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval pipeline scaling"
+STEPS="bench data wm distill lean prior encoder models modelseval sceneeval priorev demos progdemos progturns dp act bceval mpcsweep profile planbench table tablebc tune gymdata gymtrain gymeval pipeline scaling"
 for s in "$@"; do
   [[ " $STEPS " == *" $s "* ]] || { echo "unknown step $s (known: $STEPS)"; exit 2; }
 done
@@ -388,18 +397,53 @@ train_encoder() {
 # 150), so that they do not share the GPU with its compilation. One archive of the runs comes
 # back, without their parameters (the prior's run alone exceeds what a file from OUT may
 # hold; the models stay in runs/ for the steps after this one on the machine)
+# trainer... [-- command...]: the command (modelseval: scene_eval --wait-for-models) starts
+# with the trainers named, its memory allocated as it needs it (the trainers hold .9 of it
+# until they end)
 train_together() {
+  local trainers=() with=()
+  while [ $# -gt 0 ] && [ "$1" != -- ]; do trainers+=("$1"); shift; done
+  [ "${1:-}" = -- ] && { shift; with=("$@"); }
   pack=1
   ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.5; train_wm ) &
   for _ in $(seq "${MODELS_WAIT:-150}"); do
     [ -s "runs/wm_$sc/metrics.jsonl" ] && break; sleep 1; done
-  for r in "$@"; do ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; "train_$r" ) & done
+  for r in "${trainers[@]}"; do ( export XLA_PYTHON_CLIENT_MEM_FRACTION=.2; "train_$r" ) & done
+  [ ${#with[@]} -gt 0 ] && ( export XLA_PYTHON_CLIENT_PREALLOCATE=false; "${with[@]}" ) &
   wait
   pack=
-  runs=(); for r in wm "$@"; do [ -d "runs/${r}_$sc" ] && runs+=("${r}_$sc"); done
+  runs=(); for r in wm "${trainers[@]}"; do [ -d "runs/${r}_$sc" ] && runs+=("${r}_$sc"); done
   [ ${#runs[@]} -gt 0 ] && tar czf "$OUT/models_${sc}.tgz" --exclude=checkpoints \
     --exclude='params*' --exclude='best_params*' --exclude=samples -C runs "${runs[@]}"
   return 0
+}
+
+scene_ok() {  # step: is SCENE one that eval/<scene>.py evaluates
+  case $sc in push_cubes|push_chain) ;; *) echo "$1: SCENE=$sc is not push_cubes or"\
+    "push_chain"; return 1 ;; esac
+}
+# [flag...]: the sceneeval step with these flags added
+scene_eval() {
+  # every call on this machine merges into runs/<scene>_eval/<scene>.json; not the committed
+  # eval/results/<scene>.json, whose models are not kept (a machine trains its own, and
+  # --merge refuses results of other models)
+  mkdir -p "runs/${sc}_eval"
+  local f probs tl sl
+  f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
+  probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
+  # slices of SCENE_BATCH runs, each written as it ends (and copied to OUT), starting none
+  # that cannot end in time; --merge continues it
+  tl=$(cut "${SCENE_LIMIT:-590}")
+  sl=(--batch "${SCENE_BATCH:-20}" --time-limit $((tl > 35 ? tl - 5 : 30)))
+  mirror "runs/${sc}_eval/$sc.json"
+  step sceneeval "$tl" python3 "eval/$sc.py" "${probs[@]}" \
+    --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
+    --encoder "runs/encoder_$sc/params" --merge "${sl[@]}" ${EVAL_ARGS:-} "$@" \
+    --out "runs/${sc}_eval/$sc.json"
+  local rc=$?
+  unmirror
+  cp -r "runs/${sc}_eval/." "$OUT/"
+  return $rc
 }
 
 for s in "$@"; do
@@ -410,6 +454,9 @@ for s in "$@"; do
             --scene "$sc" --hours 4 --resolution 64 --seed 0 --out "data/${sc}_play" ;;
     wm) train_wm ;;
     models) train_together prior encoder ;;
+    modelseval) [ "$sc" = push_cubes ] || { echo "modelseval: SCENE=$sc is not push_cubes"\
+                  "(eval/push_chain.py has no --wait-for-models)"; exit 2; }
+                train_together prior encoder -- scene_eval --wait-for-models 600 ;;
     distill) m=${DISTILL_MINUTES:-5} d=runs/wm_distill_push_t
              step distill $((m * 60 + 60)) python3 train/world_model.py --config \
                configs/world_model_push_t_distill.py --data data/push_t_play --out "$d" \
@@ -439,25 +486,7 @@ for s in "$@"; do
             --exclude=wm_lean_push_t/checkpoints wm_lean_push_t ;;
     prior) train_prior ;;
     encoder) train_encoder ;;
-    sceneeval) case $sc in push_cubes|push_chain) ;; *) echo "sceneeval: SCENE=$sc is not"\
-                 "push_cubes or push_chain"; exit 2 ;; esac
-               # every call on this machine merges into runs/<scene>_eval/<scene>.json; not
-               # the committed eval/results/<scene>.json, whose models are not kept (a
-               # machine trains its own, and --merge refuses results of other models)
-               mkdir -p "runs/${sc}_eval"
-               f=eval/starts/${sc}_seed$([ "$sc" = push_cubes ] && echo 11 || echo 13).npz
-               probs=(--data "data/${sc}_play"); [ -f "$f" ] && probs=(--starts "$f")
-               # slices of SCENE_BATCH runs, each written as it ends (and copied to OUT),
-               # starting none that cannot end in time; --merge continues it
-               tl=$(cut "${SCENE_LIMIT:-590}")
-               sl=(--batch "${SCENE_BATCH:-20}" --time-limit $((tl > 35 ? tl - 5 : 30)))
-               mirror "runs/${sc}_eval/$sc.json"
-               step sceneeval "$tl" python3 "eval/$sc.py" "${probs[@]}" \
-                 --world-model "runs/wm_$sc/params" --prior "runs/prior_$sc/params" \
-                 --encoder "runs/encoder_$sc/params" --merge "${sl[@]}" ${EVAL_ARGS:-} \
-                 --out "runs/${sc}_eval/$sc.json"
-               unmirror
-               cp -r "runs/${sc}_eval/." "$OUT/" ;;
+    sceneeval) scene_ok sceneeval || exit 2; scene_eval ;;
     priorev) step priorev 240 python3 eval/prior_play.py --run runs/prior_push_t \
                --out "$OUT/prior_push_t.json" ;;
     demos) seed_rounds; step demos 590 python3 -m wpjax.baselines.demos --num 100 --seed 200 \

@@ -256,6 +256,49 @@ def test_gymtrain_trains_the_world_model_and_the_prior_at_once_on_gym_pusht(tmp_
     assert not [n for n in names if "/params" in n]
 
 
+SCENE_EVAL = """
+if len(sys.argv) > 1 and sys.argv[1] == "eval/push_cubes.py":
+    a = sys.argv[2:]
+    out = a[a.index("--out") + 1]
+    env = os.environ.get
+    ran = dict(argv=a, start=time.time(), preallocate=env("XLA_PYTHON_CLIENT_PREALLOCATE"),
+               fraction=env("XLA_PYTHON_CLIENT_MEM_FRACTION"))
+    json.dump(ran, open(out, "w"))
+    sys.exit(0)
+"""
+
+
+def test_modelseval_starts_the_evaluation_with_the_trainers_to_wait_for_their_models(tmp_path):
+    """modelseval is the models step with eval/push_cubes.py started beside the prior and the
+    encoder (after the world model has logged), with --wait-for-models and its memory
+    allocated as it needs it; its results and the models' archive come back. Another scene
+    is refused before anything runs."""
+    import json
+    import tarfile
+
+    work, env = stand_in(tmp_path, TRAINERS + SCENE_EVAL)
+    env.update(SCENE="push_cubes", WM_MINUTES="6")
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), "300", "modelseval"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    ran = {k: json.loads((work / "runs" / f"{k}_push_cubes" / "ran.json").read_text())
+           for k in ("wm", "prior", "encoder")}  # fmt: skip
+    ev = json.loads((tmp_path / "out" / "push_cubes.json").read_text())
+    assert ev["start"] >= ran["wm"]["logged"] and ev["start"] < ran["prior"]["end"]
+    assert ev["preallocate"] == "false" and ev["fraction"] is None
+    a = ev["argv"]
+    assert a[a.index("--wait-for-models") + 1] == "600"
+    assert a[a.index("--starts") + 1] == "eval/starts/push_cubes_seed11.npz"
+    assert a[a.index("--time-limit") + 1] == str(int(a[a.index("--time-limit") + 1]))
+    with tarfile.open(tmp_path / "out" / "models_push_cubes.tgz") as t:
+        assert "prior_push_cubes/ran.json" in t.getnames()
+    env.update(SCENE="push_chain")
+    r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out2"), "300", "modelseval"],
+                       capture_output=True, text=True, cwd=work, env=env)  # fmt: skip
+    assert r.returncode == 2 and "modelseval: SCENE=push_chain is not push_cubes" in r.stdout
+    assert not (work / "runs" / "wm_push_chain").exists()
+
+
 PIPELINE = """
 if len(sys.argv) > 1 and sys.argv[1] == "train/push_t_pipeline.py":
     a = sys.argv[2:]
