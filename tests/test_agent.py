@@ -269,10 +269,9 @@ def test_the_mpc_can_track_in_a_cheaper_sampler_or_a_network_of_its_own(setup):
         Agent(wm, agent.prior, agent.value_fn, agent.config, tracking_model=short)
 
 
-def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():
-    """``tasks.run_method(compiled=...)``, as the scene evaluations' slices call it: a later
-    batch of the same size runs the program compiled for the first (no compile time) and
-    gives what that compile gave."""
+def method_problems():
+    """:func:`tiny_problems` as ``tasks.run_method`` takes them: ``(tiny_problems(), method,
+    starts, goal poses, goal frames)`` for two push-T starts."""
     from wpjax.agent import tasks
 
     s = tiny_problems()
@@ -286,6 +285,17 @@ def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():
                             step=np.zeros(2, np.int64), seed=0)  # fmt: skip
     goal_poses = np.broadcast_to(np.asarray(scene.goal), (2, *np.shape(scene.goal)))
     goal_frames = np.stack([np.asarray(s["goal_img"])] * 2)
+    return s, method, starts, goal_poses, goal_frames
+
+
+def test_run_method_reuses_the_agent_it_compiled_for_a_batch_of_the_same_size():
+    """``tasks.run_method(compiled=...)``, as the scene evaluations' slices call it: a later
+    batch of the same size runs the program compiled for the first (no compile time) and
+    gives what that compile gave."""
+    from wpjax.agent import tasks
+
+    s, method, starts, goal_poses, goal_frames = method_problems()
+    scene, agent = s["scene"], s["agent"]
     cache: dict = {}
     runs = [tasks.run_method(scene, agent.world_model, s["params"].world_model, agent.prior,
                              s["params"].prior, method, starts, goal_poses, goal_frames,
@@ -304,17 +314,8 @@ def test_run_method_compiled_with_other_parameters_of_the_same_config_runs_the_r
     program compiled with them does; without a ``compiled`` dict it is an error."""
     from wpjax.agent import tasks
 
-    s = tiny_problems()
+    s, method, starts, goal_poses, goal_frames = method_problems()
     scene, agent = s["scene"], s["agent"]
-    method = tasks.RewardMethod("latent", agent.value_fn, s["params"].reward,
-                                lambda p, f, g_frame, g_poses: g_frame)  # fmt: skip
-    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(5), 2))
-    frames = jax.vmap(lambda x: jnp.stack([scene.render(x)] * H))(sims)
-    starts = tasks.StartSet(sim=jax.tree.map(np.asarray, sims), frames=np.asarray(frames),
-                            actions=np.zeros((2, H, 2), np.float32), episode=np.arange(2),
-                            step=np.zeros(2, np.int64), seed=0)  # fmt: skip
-    goal_poses = np.broadcast_to(np.asarray(scene.goal), (2, *np.shape(scene.goal)))
-    goal_frames = np.stack([np.asarray(s["goal_img"])] * 2)
     key = jax.random.key(7, impl="unsafe_rbg")
     wm, wm_init = WorldModel.create(agent.world_model.config, key)
     prior, prior_init = ActionPrior.create(agent.prior.config, key)
