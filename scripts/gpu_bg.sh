@@ -27,6 +27,9 @@
 #     SCENE_LIMIT=1650 bash scripts/gpu_bg.sh start 1650 data models sceneeval
 #   bash scripts/gpu_bg.sh wait $OUT 580   # again until it exits with 0
 #
+# (for push-cubes, `data modelseval` instead of `data models sceneeval` compiles the agent while
+# the models train: 99 s on an H100, 145 s on an H200, that the chain then does not wait for)
+#
 # A chain's budget counts from `start`; the device session's time runs on regardless, so
 # budget the chain to end before the session's device time does.
 set -u
