@@ -185,6 +185,10 @@ def test_scene_priors_key_the_pusher_and_that_scenes_objects(scene, objects):
     keys = [tuple(cfg.model.net.colour_keys[i:i + 3])
             for i in range(0, len(cfg.model.net.colour_keys), 3)]  # fmt: skip
     assert keys == [PUSHER] + [OBJECT_COLOURS[o] for o in objects]
-    # everything else is push-T's prior
+    # everything else is push-T's prior, but push-cubes' stops at 8,000 steps (its held-out
+    # loss rose after 5,000-6,000 in three GPU runs)
+    assert cfg.train.steps == (8_000 if scene == "push_cubes" else push_t.train.steps)
     net = dataclasses.replace(cfg.model.net, colour_keys=push_t.model.net.colour_keys)
-    assert dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, net=net)) == push_t
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, net=net),
+                              train=dataclasses.replace(cfg.train, steps=push_t.train.steps))
+    assert cfg == push_t
