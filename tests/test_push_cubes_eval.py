@@ -248,6 +248,7 @@ def test_wait_for_models_compiles_ahead_then_runs_the_checkpoints_that_appear(
 
     monkeypatch.setattr(pc.agent_common, "pause", pause)
     monkeypatch.setattr(pc.tasks, "run_method", spy)
+    monkeypatch.setattr(pc, "T0", pc.agent_common.now())  # S counts from the script's start
     out = tmp_path / "push_cubes.json"
     assert pc.main(["--starts", str(starts), "--world-model", str(paths.world_model),
                     "--prior", str(paths.prior), "--encoder", str(paths.encoder), "--tiny",
