@@ -289,7 +289,7 @@ def test_modelseval_starts_the_evaluation_with_the_trainers_to_wait_for_their_mo
     a = ev["argv"]
     assert a[a.index("--wait-for-models") + 1] == "600"
     assert a[a.index("--starts") + 1] == "eval/starts/push_cubes_seed11.npz"
-    assert a[a.index("--time-limit") + 1] == str(int(a[a.index("--time-limit") + 1]))
+    assert 250 < int(a[a.index("--time-limit") + 1]) < 300  # the chain's budget (300 s) left
     with tarfile.open(tmp_path / "out" / "models_push_cubes.tgz") as t:
         assert "prior_push_cubes/ran.json" in t.getnames()
     env.update(SCENE="push_chain")
