@@ -216,22 +216,34 @@ def test_a_run_in_slices_writes_each_slice_stops_in_time_and_continues(scene, tm
 
 
 def test_wait_for_models_compiles_ahead_then_runs_the_checkpoints_that_appear(
-        tmp_path, monkeypatch, capsys):
+        scene, tmp_path, monkeypatch, capsys):
     """``--wait-for-models``, as scripts/gpu_jobs.sh's ``modelseval`` step runs it: the agent
     is compiled from the runs' ``config.json`` before any checkpoint exists, then runs the
     checkpoints that appear while it waits (other parameter values than those it compiled
     with; that such a program runs them as one compiled for them does is test_agent's
     ``test_run_method_compiled_with_other_parameters_of_the_same_config_runs_the_real_ones``),
-    and the results name those checkpoints and the compile ahead."""
+    and the results name those checkpoints and the compile ahead. The problems are two
+    16-px push-cubes starts of the scene's reset (the committed problem file's 64-px frames
+    would take the tiny agent a minute more to compile)."""
     import json
 
     import tiny_runs
 
     from wpjax import world_model as wm_lib
+    from wpjax.agent import tasks
     from wpjax.rewards import load_encoder
 
-    _, export, paths = tiny_runs.make(tmp_path, history=4, resolution=64)  # the problem file's
-    starts = pc.ROOT / "eval" / "starts" / "push_cubes_seed11.npz"
+    cfgs, export, paths = tiny_runs.make(tmp_path)
+    h = cfgs["world_model"].model.denoiser.history
+    sims = jax.vmap(scene.reset)(jax.random.split(jax.random.PRNGKey(2), 2))
+    frames = np.asarray(jax.vmap(scene.render)(sims))
+    problems = tasks.StartSet(sim=jax.tree.map(np.asarray, sims),
+                              frames=np.repeat(frames[:, None], h, axis=1),
+                              actions=np.zeros((2, h, 2), np.float32), episode=np.arange(2),
+                              step=np.zeros(2, np.int64), seed=11)  # fmt: skip
+    starts = tmp_path / "starts.npz"
+    starts.write_bytes(b"fixed problems")  # its digest is recorded; load_problems is replaced
+    monkeypatch.setattr(pc.agent_common, "load_problems", lambda *a, **k: (problems, {}))
     looks, calls = [], []
 
     def pause(s):  # the trainers end while it waits
