@@ -46,6 +46,15 @@ than S seconds after the script started (at the slowest episode of this process 
 before its first, the slowest first episode on record, which includes a compile), and
 ``--merge`` continues the run in ``--out`` from its first missing episode (same config, or
 it refuses): a GPU machine's calls of 10 minutes run the 50 episodes in turns.
+
+``--batch N`` runs N episodes at once, in N gym-pusht environments under one vmapped, jitted
+loop (:class:`wpjax.envs.ExternalBatch`, :func:`wpjax.agent.external_episodes`): each episode
+keeps its seed and key, the file is written after each batch, ``--time-limit`` goes by whole
+batches (a record's ``batch_wall_s``; ``wall_s`` is its share), and a short last batch fills its
+spare environments with its last episode again. One at a time, an episode's hundreds of MPC
+updates and its plans are calls of batch one, which leave a GPU mostly idle; a batch runs them
+for N episodes in the time of a few. On the CPU (tiny untrained models, 3 episodes) ``--batch
+2`` gave each episode the same steps, plans and coverage as one at a time.
 """
 
 from __future__ import annotations
@@ -125,51 +134,56 @@ def goal_image(ext, agent_xy) -> np.ndarray:
 
 def episode_time_short(limit: float | None, records: list[dict], ran_here: int, now: float,
                        start: float) -> str | None:
-    """Why the next episode would not end within ``limit`` s of ``start``, or None if it would
-    (or no episode is timed yet, or there is no limit). ``records[-ran_here:]`` ran in this
-    process, the first of them with its compile. The estimate, plus 5%, is the slowest of
-    this process's later episodes; while it has run only its first, the slowest episode on
-    record that was not a process's first (that first itself if there is none); before it has
-    run any, the slowest first episode on record (a compile included)."""
+    """Why the next call (one episode, or one batch of them) would not end within ``limit`` s
+    of ``start``, or None if it would (or none is timed yet, or there is no limit).
+    ``records[-ran_here:]`` ran in this process, the first call's (``first_in_process``) with
+    its compile. A record's call took ``batch_wall_s`` (``wall_s`` for one episode a call).
+    The estimate, plus 5%, is the slowest of this process's later calls; while it has run only
+    its first, the slowest call on record that was not a process's first (that first itself if
+    there is none); before it has run any, the slowest first call on record (a compile
+    included)."""
     if limit is None:
         return None
+    wall = lambda r: r.get("batch_wall_s", r["wall_s"])  # noqa: E731
     mine = records[len(records) - ran_here:] if ran_here else []
-    later = [r["wall_s"] for r in records if not r.get("first_in_process")]
-    if len(mine) > 1:
-        walls = [r["wall_s"] for r in mine[1:]]
+    later = [wall(r) for r in records if not r.get("first_in_process")]
+    if any(not r.get("first_in_process") for r in mine):
+        walls = [wall(r) for r in mine if not r.get("first_in_process")]
     elif mine:
-        walls = later or [mine[0]["wall_s"]]
+        walls = later or [wall(r) for r in mine]
     else:
-        walls = [r["wall_s"] for r in records if r.get("first_in_process")]
+        walls = [wall(r) for r in records if r.get("first_in_process")]
     if not walls:
         return None
     need, left = 1.05 * max(walls), limit - (now - start)
     if need <= left:
         return None
-    return (f"it needs about {need:.0f} s (the slowest episode"
+    return (f"it needs about {need:.0f} s (the slowest call"
             f"{'' if mine else ' with a compile'} on record, +5%), {max(left, 0.0):.0f} s are "
             f"left of --time-limit {limit:g}")
 
 
 def run_episodes(num: int, records: list[dict], run, write, time_limit: float | None,
-                 start: float, now=time.monotonic) -> int:
-    """Episodes ``0 .. num - 1`` that ``records`` (each with its ``episode``) lacks, in order:
-    ``run(i)`` returns episode ``i``'s record, which is marked ``first_in_process`` (or not),
-    added to ``records`` (kept in episode order) and written (``write()``), until one would not
-    end in time (:func:`episode_time_short`). Returns how many ran."""
+                 start: float, now=time.monotonic, batch: int = 1) -> int:
+    """Episodes ``0 .. num - 1`` that ``records`` (each with its ``episode``) lacks, in order,
+    ``batch`` per call: ``run([i, ...])`` returns those episodes' records, which are marked
+    ``first_in_process`` (those of this process's first call) or not, added to ``records``
+    (kept in episode order) and written (``write()``), until a call would not end in time
+    (:func:`episode_time_short`). Returns how many ran."""
     have = {r["episode"] for r in records}
+    todo = [i for i in range(num) if i not in have]
     ran = 0
-    for i in range(num):
-        if i in have:
-            continue
+    for c in range(0, len(todo), batch):
+        idx = todo[c:c + batch]
         short = episode_time_short(time_limit, records, ran, now(), start)
         if short:
-            print(f"stopping before episode {i}: {short}; the same command with --merge runs "
-                  f"the rest", flush=True)  # fmt: skip
+            print(f"stopping before episode {idx[0]}: {short}; the same command with --merge "
+                  f"runs the rest", flush=True)  # fmt: skip
             break
-        rec = dict(episode=i, **run(i), first_in_process=ran == 0)
-        records.append(rec)
-        ran += 1
+        recs = run(idx)
+        records.extend(dict(episode=i, **r, first_in_process=ran == 0)
+                       for i, r in zip(idx, recs, strict=True))  # fmt: skip
+        ran += len(idx)
         write()
     records.sort(key=lambda r: r["episode"])
     return ran
@@ -189,6 +203,7 @@ def evaluate(args) -> None:
     from wpjax import prior as prior_lib
     from wpjax import world_model as wm_lib
     from wpjax.agent import tasks
+    from wpjax.envs import ExternalBatch
     from wpjax.planning.oracle_settings import budgets_from_args, planner_configs
     from wpjax.results import files_digest, write_results
     from wpjax.rewards import latent_reward, pixel_encoder
@@ -198,6 +213,7 @@ def evaluate(args) -> None:
                   goal=dict(pose=list(GOAL_POSE), agent=list(args.goal_agent)),
                   budgets=dataclasses.asdict(budgets),
                   min_plan_return=json_number(args.min_plan_return),
+                  **(dict(batch=args.batch) if args.batch > 1 else {}),
                   models={k: files_digest(getattr(args, k), content=True)
                           for k in ("world_model", "prior")})  # fmt: skip
     old = merge_base(args, config)  # before any work
@@ -212,27 +228,60 @@ def evaluate(args) -> None:
     mcts, runner = planner_configs(budgets, ACTION_LIMIT)
     ext = make_external(args.resolution)
     goal = jnp.asarray(goal_image(ext, args.goal_agent))
-    h = agent.history
+    h, n = agent.history, args.batch
+    # --batch N: N environments at once under one vmapped loop (ExternalBatch)
+    batch = ExternalBatch([ext] + [make_external(args.resolution) for _ in range(n - 1)]
+                          ) if n > 1 else None  # fmt: skip
 
-    def run(i):
+    def check(first):
+        if first.shape[-3:] != tuple(goal.shape):
+            raise SystemExit(f"frames {first.shape[-3:]} do not match the world model's input "
+                             f"{tuple(goal.shape)}")  # fmt: skip
+
+    def record(i, e, log, wall, batch_wall):
+        seed = args.seed + i
+        cov = [float(info.get("coverage", 0.0)) for info in e.infos]
+        print(f"episode {i} (seed {seed}): success {e.success}, best coverage "
+              f"{max(cov):.2f}, {int(log.num_steps)} steps, {int(log.num_plans)} plans, "
+              f"{wall:.1f} s" + (f" (a batch of {n}: {batch_wall:.1f} s)" if n > 1 else ""),
+              flush=True)  # fmt: skip
+        rec = dict(seed=seed, success=e.success, best_coverage=max(cov),
+                   final_coverage=cov[-1], steps=int(log.num_steps), env_steps=e.steps,
+                   plans=int(log.num_plans), wall_s=wall)  # fmt: skip
+        return rec | (dict(batch_wall_s=batch_wall) if n > 1 else {})
+
+    def run_one(idx):
+        (i,) = idx
         seed = args.seed + i
         ext.reset(seed=seed)
         first = ext.observation()
-        if first.shape != tuple(goal.shape):
-            raise SystemExit(f"frames {first.shape} do not match the world model's input")
+        check(first)
         frames = jnp.asarray(np.stack([first] * h))
         t0 = time.perf_counter()
         log = jax.device_get(ag.external_episode(
             agent, ext, params, frames, jnp.zeros((h, 2)), goal, mcts, runner,
             jax.random.PRNGKey(seed), min_plan_return=args.min_plan_return))  # fmt: skip
         wall = time.perf_counter() - t0
-        cov = [float(info.get("coverage", 0.0)) for info in ext.infos]
-        print(f"episode {i} (seed {seed}): success {ext.success}, best coverage "
-              f"{max(cov):.2f}, {int(log.num_steps)} steps, {int(log.num_plans)} plans, "
-              f"{wall:.1f} s", flush=True)  # fmt: skip
-        return dict(seed=seed, success=ext.success, best_coverage=max(cov),
-                    final_coverage=cov[-1], steps=int(log.num_steps), env_steps=ext.steps,
-                    plans=int(log.num_plans), wall_s=wall)  # fmt: skip
+        return [record(i, ext, log, wall, wall)]
+
+    def run_batch(idx):
+        # a short last batch fills its spare environments with its last episode again
+        # (the same program; their records are dropped)
+        pad = list(idx) + [idx[-1]] * (n - len(idx))
+        seeds = [args.seed + i for i in pad]
+        batch.reset(seeds=seeds)
+        first = batch.observations()
+        check(first)
+        frames = jnp.asarray(np.repeat(first[:, None], h, axis=1))
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+        goals = jnp.broadcast_to(goal, (n, *goal.shape))
+        t0 = time.perf_counter()
+        log = jax.device_get(ag.external_episodes(
+            agent, batch, params, frames, jnp.zeros((n, h, 2)), goals, mcts, runner, keys,
+            min_plan_return=args.min_plan_return))  # fmt: skip
+        wall = time.perf_counter() - t0
+        return [record(i, batch.externals[b], jax.tree.map(lambda x, b=b: x[b], log),
+                       wall / len(idx), wall) for b, i in enumerate(idx)]  # fmt: skip
 
     def write():
         done = sorted(records, key=lambda r: r["episode"])
@@ -251,7 +300,8 @@ def evaluate(args) -> None:
             extra["merged"] = merged_provenance(old)
         write_results(args.out, [row], extra=extra)
 
-    ran = run_episodes(args.episodes, records, run, write, args.time_limit, T0)
+    ran = run_episodes(args.episodes, records, run_one if batch is None else run_batch, write,
+                       args.time_limit, T0, batch=n)  # fmt: skip
     complete = len(records) == args.episodes
     if not ran and old is not None and old["rows"][0].get("complete") != complete:
         write()  # none ran, but the row says how many of --episodes are there
@@ -293,6 +343,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="start no episode that would end more than S seconds after the script "
                    "started (from the episodes so far); --merge continues")
+    e.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="episodes at once: N environments under one vmapped, jitted loop "
+                   "(wpjax.envs.ExternalBatch), written after each batch; the batch is part of "
+                   "the config (a batch's numerics differ slightly from one episode's)")
     e.add_argument("--merge", action="store_true",
                    help="continue the run in --out (same config): its episodes are kept and "
                    "only the missing ones run")
@@ -314,7 +368,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                 p.error(f"--{name.replace('_', '-')}: {getattr(args, name)} does not exist")
         if args.time_limit is not None and not args.time_limit > 0:
             p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
-    for name in ("episodes", "steps", "resolution", "workers"):
+    for name in ("episodes", "steps", "resolution", "workers", "batch"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             p.error(f"--{name} must be >= 1, got {v}")

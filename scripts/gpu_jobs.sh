@@ -219,9 +219,10 @@
 #                 colours) on it at once, as the models step does, into runs/wm_gym_pusht,
 #                 runs/prior_gym_pusht (configs and metrics as OUT/models_gym_pusht.tgz)
 #   gymeval   10  eval/pusht_external.py evaluate, GYM_EPISODES (50) episodes from seed 1000,
-#                 written after each episode to runs/gym_pusht_eval/gym_pusht.json (mirrored
-#                 to OUT) with --merge and --time-limit (at most GYM_LIMIT, 590 s), so a
-#                 call starts no episode it cannot finish and the next call on the machine
+#                 GYM_BATCH (25) at once (as many gym-pusht environments under one vmapped
+#                 loop), written after each batch to runs/gym_pusht_eval/gym_pusht.json
+#                 (mirrored to OUT) with --merge and --time-limit (at most GYM_LIMIT, 590 s),
+#                 so a call starts no batch it cannot finish and the next call on the machine
 #                 continues
 #   pipeline  7   train/push_t_pipeline.py --root runs/pipeline --jobs PIPELINE_JOBS (3), the
 #                 stages PIPELINE_STAGES (every one but the table: play data, the models,
@@ -267,7 +268,7 @@ for v in COMMIT WHEELS SCENE METHODS TABLE_LIMIT TABLE_BATCH JAX_COMPILATION_CAC
          DEMO_REPLANS ACT_MINUTES ACT_STEPS ACT_VARIANT ACT_OVERRIDES DP_MINUTES DP_STEPS \
          DP_VARIANT DP_OVERRIDES WM_MINUTES DISTILL_MINUTES TEACHER WM_NUM_STEPS MPC_WM_NUM_STEPS \
          MPC_ITERATIONS MPC_WINDOW MPC_FAST_VARIANCE REPLANS \
-         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES SCENE_LIMIT GYM_LIMIT GPU_BG \
+         TUNE_SEED TUNE_STARTS TUNE_BATCH GYM_EPISODES GYM_BATCH SCENE_LIMIT GYM_LIMIT GPU_BG \
          MPC_WM TUNE_LIMIT LEAN_MINUTES \
          PIPELINE_JOBS PIPELINE_STAGES PIPELINE_LIMIT XLA_FLAGS; do
   [ -n "${!v:-}" ] || continue
@@ -630,7 +631,7 @@ for s in "$@"; do
              mirror runs/gym_pusht_eval/gym_pusht.json
              step gymeval "$tl" python3 eval/pusht_external.py evaluate \
                --world-model runs/wm_gym_pusht/params --prior runs/prior_gym_pusht/params \
-               --episodes "${GYM_EPISODES:-50}" --merge \
+               --episodes "${GYM_EPISODES:-50}" --batch "${GYM_BATCH:-25}" --merge \
                --time-limit $((tl > 35 ? tl - 5 : 30)) \
                --out runs/gym_pusht_eval/gym_pusht.json
              unmirror

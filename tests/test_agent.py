@@ -216,6 +216,66 @@ def test_external_environment_reproduces_the_sim_episode(setup):
         External(env).render(None)
 
 
+def test_a_batch_of_external_environments_reproduces_the_batched_sim_episodes(setup):
+    """Both starts at once through ``ExternalBatch`` (two Gymnasium views of the scene) under
+    one vmapped loop: each environment executes exactly its problem's logged steps, in order,
+    and nothing more (no step of a plan past the step budget), and each episode is the one
+    ``run_agent`` ran on the scene with the same key."""
+    import gymnasium as gym
+
+    from wpjax.agent import external_episodes
+    from wpjax.envs import External, ExternalBatch, SceneEnv
+
+    class Recorder(gym.Wrapper):
+        def reset(self, **kw):
+            self.actions, self.frames = [], []
+            return self.env.reset(**kw)
+
+        def step(self, action):
+            out = self.env.step(action)
+            self.actions.append(np.asarray(action))
+            self.frames.append(np.asarray(out[0]))
+            return out
+
+    ep, starts = setup["ep"], setup["starts"]
+    envs = [Recorder(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
+            for _ in range(2)]  # fmt: skip
+    batch = ExternalBatch([External(e, observe=lambda env, last: np.asarray(last[0]))
+                           for e in envs])  # fmt: skip
+    sims = jax.tree.map(np.asarray, starts.sim)
+    batch.reset(options=[{"qpos": sims.qpos[b], "qvel": sims.qvel[b]} for b in range(2)])
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)  # run_agent's keys
+    a = starts.agent
+    log = jax.device_get(external_episodes(
+        setup["agent"], batch, setup["params"], a.model.frames, a.model.actions, a.goal,
+        setup["mcts"], setup["runner"], keys, min_plan_return=None))  # fmt: skip
+    n = [int(k) for k in log.num_steps]
+    assert n == [int(k) for k in ep.log.num_steps]
+    assert list(log.num_plans) == list(ep.log.num_plans)
+    for b in range(2):
+        assert batch.externals[b].steps == n[b] == len(envs[b].actions)
+        np.testing.assert_allclose(np.stack(envs[b].actions), log.actions[b, :n[b]], atol=1e-6)
+        np.testing.assert_array_equal(np.stack(envs[b].frames), log.observations.image[b, :n[b]])
+        np.testing.assert_allclose(log.actions[b, :n[b]], ep.log.actions[b, :n[b]], atol=1e-4)
+    # no re-planning on drift: 4-step plans, the third cut at the budget's 10 steps; the
+    # environments execute no step past it (the log would drop it)
+    cut = dataclasses.replace(setup["runner"], max_steps=10, replan_threshold=float("inf"))
+    batch.reset(options=[{"qpos": sims.qpos[b], "qvel": sims.qvel[b]} for b in range(2)])
+    log = jax.device_get(external_episodes(
+        setup["agent"], batch, setup["params"], a.model.frames, a.model.actions, a.goal,
+        setup["mcts"], cut, keys, min_plan_return=None))  # fmt: skip
+    assert log.plan_steps.tolist() == [[4, 4, 2]] * 2 and log.num_steps.tolist() == [10, 10]
+    assert [len(e.actions) for e in envs] == [10, 10]
+    assert [e.steps for e in batch.externals] == [10, 10]
+    with pytest.raises(ValueError, match="2 environments, but frames"):
+        external_episodes(setup["agent"], batch, setup["params"], a.model.frames[:1],
+                          a.model.actions, a.goal, setup["mcts"], setup["runner"], keys)
+    with pytest.raises(ValueError, match="1 seeds for 2 environments"):
+        batch.reset(seeds=[0])
+    with pytest.raises(RuntimeError, match="call reset"):
+        ExternalBatch([External(envs[0])]).render(None)
+
+
 def test_the_mpc_can_track_in_a_cheaper_sampler_or_a_network_of_its_own(setup):
     from wpjax.world_model import with_sampler
 

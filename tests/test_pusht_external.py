@@ -24,10 +24,11 @@ class Clock:
 def runner(clock, walls):
     ran = []
 
-    def run(i):
+    def run(idx):
+        (i,) = idx
         clock.t += walls[i]
         ran.append(i)
-        return dict(seed=1000 + i, success=False, wall_s=walls[i])
+        return [dict(seed=1000 + i, success=False, wall_s=walls[i])]
 
     return run, ran
 
@@ -83,15 +84,46 @@ def test_episode_time_short_says_why():
     assert pe.episode_time_short(None, recs, 0, 1e9, 0.0) is None  # no limit
     assert pe.episode_time_short(100.0, [], 0, 0.0, 0.0) is None  # nothing timed yet
     why = pe.episode_time_short(50.0, recs, 0, 10.0, 0.0)  # a new process: 42 s, 40 left
-    assert why.startswith("it needs about 42 s (the slowest episode with a compile")
+    assert why.startswith("it needs about 42 s (the slowest call with a compile")
     assert why.endswith("40 s are left of --time-limit 50")
     assert pe.episode_time_short(50.0, recs, 0, 8.0, 0.0) is None
     assert pe.episode_time_short(50.0, recs, 2, 39.0, 0.0) is None  # 10.5 s of 11 left
     why = pe.episode_time_short(50.0, recs, 2, 40.0, 0.0)
-    assert why.startswith("it needs about 10 s (the slowest episode on record")
+    assert why.startswith("it needs about 10 s (the slowest call on record")
     # only this process's first has run: the later episode on record (10 s) is the estimate
     assert pe.episode_time_short(50.0, recs[:1], 1, 0.0, 0.0) is None  # alone: 42 of 50
     assert pe.episode_time_short(50.0, recs[:1], 1, 9.0, 0.0) is not None
+
+
+def test_batches_run_the_missing_episodes_and_are_timed_as_a_whole():
+    """``--batch``: the missing episodes in calls of ``batch`` (the last one short), the first
+    call's records all ``first_in_process``, and the next call estimated by the slowest
+    call's ``batch_wall_s`` (not by an episode's share of it)."""
+    clock, calls = Clock(), []
+
+    def run(idx):
+        wall = 60.0 if not calls else 20.0  # the first call compiles
+        calls.append(list(idx))
+        clock.t += wall
+        return [dict(wall_s=wall / len(idx), batch_wall_s=wall) for _ in idx]
+
+    records = [dict(episode=1, wall_s=5.0, first_in_process=True)]
+    assert pe.run_episodes(6, records, run, lambda: None, None, 0.0, clock, batch=2) == 5
+    assert calls == [[0, 2], [3, 4], [5]]
+    assert [r["episode"] for r in records] == [0, 1, 2, 3, 4, 5]
+    assert [r["first_in_process"] for r in records] == [True, True, True, False, False, False]
+    # a new process: the first call on record took 60 s, so 63 are needed
+    calls.clear()
+    clock.t = 0.0
+    records = [r for r in records if r["episode"] < 4]
+    assert pe.run_episodes(6, records, run, lambda: None, 62.0, 0.0, clock, batch=2) == 0
+    assert pe.run_episodes(6, records, run, lambda: None, 90.0, 0.0, clock, batch=2) == 2
+    assert calls == [[4, 5]]
+    # after its first call, a process goes by its later calls (20 s a batch, +5%)
+    recs = [dict(episode=i, wall_s=10.0, batch_wall_s=20.0, first_in_process=i < 2)
+            for i in range(4)]  # fmt: skip
+    assert pe.episode_time_short(100.0, recs, 4, 79.0, 0.0) is None  # 21 of 21 left
+    assert "about 21 s" in pe.episode_time_short(100.0, recs, 4, 80.0, 0.0)
 
 
 @pytest.mark.parametrize("x, stored", [(0.0, 0.0), (None, None), (float("-inf"), "-inf")])

@@ -17,6 +17,7 @@ from wpjax.agent.episode import (
     AgentEpisode,
     agent_episode,
     external_episode,
+    external_episodes,
     plan_spec,
     run_agent,
 )
@@ -31,6 +32,7 @@ __all__ = [
     "EnvState",
     "agent_episode",
     "external_episode",
+    "external_episodes",
     "image_distance",
     "image_drift",
     "plan_spec",

@@ -333,8 +333,7 @@ class Agent:
     def _env_fns(self, world: World) -> dict[str, Callable]:
         value_fn = self.value_fn
 
-        def env_step(params: AgentParams, state: EnvState, action: Array) -> EnvState:
-            sim = world.step(state.sim, action)
+        def pushed(params: AgentParams, state: EnvState, sim, action: Array) -> EnvState:
             image = world.render(sim)
             a = state.agent
             model = WorldModelState(
@@ -343,6 +342,16 @@ class Agent:
             )
             value = value_fn(params.reward, image[None], a.goal)[0]
             return EnvState(sim=sim, agent=AgentState(model=model, value=value, goal=a.goal))
+
+        def env_step(params: AgentParams, state: EnvState, action: Array) -> EnvState:
+            return pushed(params, state, world.step(state.sim, action), action)
+
+        def env_step_if(params: AgentParams, state: EnvState, action: Array,
+                        on: Array) -> EnvState:
+            # the world commits the step only where `on`, its render sees that (a batch of
+            # external environments, which must not execute a step not taken)
+            new = pushed(params, state, world.step_if(state.sim, action, on), action)
+            return jax.tree.map(lambda n, o: jnp.where(on, n, o), new, state)
 
         def observe_fn(params: AgentParams, state: EnvState) -> AgentFrame:
             del params
@@ -353,7 +362,10 @@ class Agent:
             del params
             return state.agent
 
-        return dict(env_step=env_step, observe_fn=observe_fn, model_state_fn=model_state_fn)
+        fns = dict(env_step=env_step, observe_fn=observe_fn, model_state_fn=model_state_fn)
+        if hasattr(world, "step_if"):
+            fns["env_step_if"] = env_step_if
+        return fns
 
     def environment(self, world: World, params: AgentParams) -> Environment:
         """The runner's environment: ``world`` stepped, rendered and pushed into the history;
@@ -362,7 +374,10 @@ class Agent:
         ``world`` is a :class:`~wpjax.sim.Scene` (pure, batchable) or any object with pure
         ``step(state, action) -> state`` and ``render(state) -> uint8 [H, W, C]``, e.g. a
         :class:`wpjax.envs.External` around another package's environment (its ``render`` is
-        an ordered host callback that executes the committed action)."""
+        an ordered host callback that executes the committed action). A world with
+        ``step_if(state, action, on)`` (:class:`wpjax.envs.ExternalBatch`) is stepped through
+        it (:attr:`~wpjax.planning.Environment.step_if_fn`), so that under ``vmap`` a problem
+        commits only the steps it takes."""
         f = self._env_fns(world)
         return Environment(
             step_fn=f["env_step"],
@@ -370,6 +385,7 @@ class Agent:
             model_state_fn=f["model_state_fn"],
             drift_fn=image_drift,
             params=params,
+            step_if_fn=f.get("env_step_if"),
         )
 
     def env_state(

@@ -291,6 +291,53 @@ def external_episode(
                               min_plan_return)  # fmt: skip
 
 
+def external_episodes(
+    agent: Agent,
+    batch,
+    params: AgentParams,
+    frames: Array,
+    actions: Array,
+    goals,
+    mcts_config: MCTSConfig,
+    runner_config: RunnerConfig,
+    keys: Array,
+    min_plan_return: float | None = 0.0,
+) -> SegmentedEpisode:
+    """A batch of :func:`external_episode` as one jitted, ``vmap``-ped call: problem ``b`` in
+    ``batch.externals[b]`` (a :class:`wpjax.envs.ExternalBatch` just
+    :meth:`~wpjax.envs.ExternalBatch.reset`), every environment stepped once per step of the
+    batch (one host call), each executing exactly the steps its problem's log holds.
+
+    Args:
+        agent: the agent.
+        batch: the environments, reset.
+        params: the agent's parameters (shared).
+        frames: ``uint8 [B, h, H, W, C]`` each problem's history (as :func:`external_episode`).
+        actions: ``[B, h, A]``.
+        goals: the reward's goal with a leading ``[B]`` axis.
+        mcts_config, runner_config, min_plan_return: as for :func:`agent_episode`.
+        keys: ``[B]`` PRNG keys, one per problem (problem ``b`` then runs as
+            :func:`external_episode` with ``keys[b]`` would, up to the numerics of a batch).
+
+    Returns:
+        The :class:`~wpjax.planning.segments.SegmentedEpisode` with a leading ``[B]`` axis.
+    """
+    from wpjax.envs.external import ExternalState
+
+    n = len(batch)
+    if jnp.shape(frames)[0] != n or jnp.shape(actions)[0] != n or jnp.shape(keys)[0] != n:
+        raise ValueError(f"external_episodes: {n} environments, but frames, actions and keys "
+                         f"hold {jnp.shape(frames)[0]}, {jnp.shape(actions)[0]} and "
+                         f"{jnp.shape(keys)[0]} problems")  # fmt: skip
+    world = ExternalState(t=jnp.asarray([e.steps for e in batch.externals], jnp.int32),
+                          action=jnp.zeros((n, batch.action_dim), jnp.float32),
+                          env=jnp.arange(n, dtype=jnp.int32))  # fmt: skip
+    starts = jax.vmap(lambda w, f, a, g: agent.env_state(batch, params, w, f, a, g))(
+        world, frames, actions, goals)
+    return _external_batch_segments(agent, batch, params, starts, mcts_config, runner_config,
+                                    keys, min_plan_return)  # fmt: skip
+
+
 # one compilation per (agent, external, settings): the episodes of one External reuse it
 _external_segments = jax.jit(
     lambda agent, ext, params, start, mcts, runner, key, min_ret: _segments(
@@ -299,4 +346,13 @@ _external_segments = jax.jit(
 )  # fmt: skip
 
 
-__all__ = ["AgentEpisode", "agent_episode", "external_episode", "plan_spec", "run_agent"]
+_external_batch_segments = jax.jit(
+    lambda agent, batch, params, starts, mcts, runner, keys, min_ret: jax.vmap(
+        lambda s, k: _segments(agent, batch, params, s, mcts, runner, k, min_ret, None))(
+        starts, keys),
+    static_argnums=(0, 1, 4, 5, 7),
+)  # fmt: skip
+
+
+__all__ = ["AgentEpisode", "agent_episode", "external_episode", "external_episodes",
+           "plan_spec", "run_agent"]

@@ -9,6 +9,7 @@ render into the runner's :class:`~wpjax.planning.Environment` and records play d
 
 from wpjax.envs.external import (
     External,
+    ExternalBatch,
     ExternalState,
     collect_play,
     position_actions,
@@ -18,5 +19,5 @@ from wpjax.envs.gym import SCENE_IDS, SceneEnv, register_all
 
 register_all()
 
-__all__ = ["SCENE_IDS", "External", "ExternalState", "SceneEnv", "collect_play",
+__all__ = ["SCENE_IDS", "External", "ExternalBatch", "ExternalState", "SceneEnv", "collect_play",
            "position_actions", "register_all", "render_frames"]

@@ -69,10 +69,13 @@ class ExternalState:
         t: ``[] int32`` actions committed so far (the environment has executed them all once
             an observation of this state was taken).
         action: ``[A] float32`` the last committed action.
+        env: ``[] int32`` which environment of an :class:`ExternalBatch` (0 for an
+            :class:`External`).
     """
 
     t: jax.Array
     action: jax.Array
+    env: jax.Array = dataclasses.field(default_factory=lambda: jnp.int32(0))
 
 
 def render_frames(resolution: int | None = None) -> Callable[[Any, tuple], np.ndarray]:
@@ -217,6 +220,127 @@ class External:
 
         return Environment(step_fn=step_fn, observe_fn=observe_fn,
                            model_state_fn=model_state_fn, drift_fn=drift_fn or rms_distance)
+
+
+class ExternalBatch:
+    """Several :class:`External` environments stepped as one batch: the world of a ``vmap``-ped
+    closed loop (:func:`wpjax.agent.external_episodes`), problem ``b`` in ``externals[b]``.
+
+    An ``External``'s callbacks are ordered host effects, which JAX cannot ``vmap`` inside the
+    runner's loops. Here they are ``jax.pure_callback`` calls (one host call for the whole
+    batch per step); nothing about them needs ordering or uniqueness, since a call only
+    executes an action once the state it sees has committed it (a repeated call of the same
+    state executes nothing), and the runner steps through :meth:`step_if`, so that a problem's
+    state commits an action only where the step is taken
+    (:attr:`wpjax.planning.Environment.step_if_fn`). Each environment then executes exactly
+    the steps its problem's log holds, in order, as an ``External`` alone does.
+
+        batch = ExternalBatch([External(make_env(), observe=...) for _ in range(8)])
+        states = batch.reset(seeds=[0, 1, ..., 7])
+        episodes = external_episodes(agent, batch, params, frames, actions, goals, ...)
+        [ext.success for ext in batch.externals]
+    """
+
+    def __init__(self, externals):
+        self.externals = list(externals)
+        if not self.externals:
+            raise ValueError("ExternalBatch needs at least one External")
+        dims = {e.action_dim for e in self.externals}
+        if len(dims) != 1:
+            raise ValueError(f"ExternalBatch: the environments' action sizes differ: {dims}")
+        self.action_dim = dims.pop()
+        self._spec = None
+
+    def __len__(self) -> int:
+        return len(self.externals)
+
+    def reset(self, seeds=None, options=None) -> ExternalState:
+        """Resets every environment (``seeds[b]``, ``options[b]``: one per environment, or
+        None); returns the batch's start states (``[B]`` leaves, ``env = arange(B)``)."""
+        n = len(self.externals)
+        for name, v in (("seeds", seeds), ("options", options)):
+            if v is not None and len(v) != n:
+                raise ValueError(f"ExternalBatch.reset: {len(v)} {name} for {n} environments")
+        for b, ext in enumerate(self.externals):
+            ext.reset(seed=None if seeds is None else int(seeds[b]),
+                      options=None if options is None else options[b])  # fmt: skip
+        specs = [ext._specs[0] for ext in self.externals]
+        if any(sp != specs[0] for sp in specs[1:]):
+            raise ValueError("ExternalBatch: the environments' observations differ in shape "
+                             f"or type: {specs}")
+        self._spec = specs[0]
+        return ExternalState(t=jnp.asarray([e.steps for e in self.externals], jnp.int32),
+                             action=jnp.zeros((n, self.action_dim), jnp.float32),
+                             env=jnp.arange(n, dtype=jnp.int32))  # fmt: skip
+
+    def observations(self):
+        """Every environment's current observation, stacked (``[B, ...]``)."""
+        return jax.tree.map(lambda *x: np.stack(x), *[e.observation() for e in self.externals])
+
+    @property
+    def success(self) -> list[bool]:
+        """Each environment's own success signal (:attr:`External.success`)."""
+        return [e.success for e in self.externals]
+
+    # ---------------------------------------------------------------- runner side
+    def step(self, state: ExternalState, action) -> ExternalState:
+        """Pure: commits ``action`` (as :meth:`External.step`)."""
+        return dataclasses.replace(state, t=state.t + 1,
+                                   action=jnp.asarray(action, jnp.float32))  # fmt: skip
+
+    def step_if(self, state: ExternalState, action, on) -> ExternalState:
+        """Pure: commits ``action`` where ``on``; elsewhere the state is unchanged."""
+        action = jnp.asarray(action, jnp.float32)
+        return dataclasses.replace(state, t=state.t + jnp.asarray(on, jnp.int32),
+                                   action=jnp.where(on, action, state.action))  # fmt: skip
+
+    def _observe_cb(self, env, t, action):
+        env, t = np.broadcast_arrays(np.asarray(env), np.asarray(t))
+        action = np.asarray(action)
+        if env.ndim == 0:  # not batched
+            return self._observe_one(int(env), t, action)
+        action = np.broadcast_to(action, env.shape + action.shape[-1:])
+        flat = [self._observe_one(int(e), tt, a) for e, tt, a in
+                zip(env.reshape(-1), t.reshape(-1), action.reshape(-1, action.shape[-1]),
+                    strict=True)]  # fmt: skip
+        return jax.tree.map(lambda *x: np.stack(x).reshape(env.shape + x[0].shape), *flat)
+
+    def _observe_one(self, env: int, t, action):
+        if not 0 <= env < len(self.externals):
+            raise RuntimeError(f"ExternalBatch: a state of environment {env}, the batch has "
+                               f"{len(self.externals)}")
+        return self.externals[env]._observe_cb(t, action)
+
+    def render(self, state: ExternalState):
+        """The observation of ``state`` (``observe``'s output; a host call that first executes
+        the action ``state`` committed, if its environment has not). Call :meth:`reset`
+        first."""
+        if self._spec is None:
+            raise RuntimeError("ExternalBatch.render(): call reset() first")
+        return jax.pure_callback(self._observe_cb, self._spec, state.env, state.t,
+                                 state.action, vmap_method="expand_dims")  # fmt: skip
+
+    def environment(self, drift_fn: Callable | None = None) -> Environment:
+        """The runner's :class:`~wpjax.planning.Environment` for one problem of the batch
+        (``vmap`` the runner over the states of :meth:`reset`); the observation is the model
+        state."""
+        if self._spec is None:
+            raise RuntimeError("ExternalBatch.environment(): call reset() first")
+
+        def step_fn(params, state, action):
+            del params
+            return self.step(state, action)
+
+        def step_if_fn(params, state, action, on):
+            del params
+            return self.step_if(state, action, on)
+
+        def observe_fn(params, state):
+            del params
+            return self.render(state)
+
+        return Environment(step_fn=step_fn, observe_fn=observe_fn, model_state_fn=observe_fn,
+                           drift_fn=drift_fn or rms_distance, step_if_fn=step_if_fn)
 
 
 def _play_episode(external: External, e: int, steps: int, action_limit: float, seed: int,

@@ -63,6 +63,12 @@ class Environment:
             world model, keep the frame/action history inside ``env_state``).
         drift_fn: ``drift_fn(obs, expected) -> []`` distance compared with ``d_max``.
         params: parameters of the functions.
+        step_if_fn: ``step_if_fn(params, env_state, action, on []) -> env_state``, the step
+            where ``on`` and the state unchanged elsewhere, or ``None``. Without it the runner
+            steps under ``lax.cond(on, step_fn, ...)``, which under ``vmap`` computes the step
+            for every problem (a select) and cannot hold a host effect; with it the runner
+            calls it unconditionally, so an environment that acts on the world (a batch of
+            external environments, :class:`wpjax.envs.ExternalBatch`) sees ``on`` itself.
     """
 
     step_fn: Callable[[PyTree, PyTree, Array], PyTree] = _static()
@@ -70,6 +76,7 @@ class Environment:
     model_state_fn: Callable[[PyTree, PyTree], PyTree] = _static(default=_identity_state)
     drift_fn: Callable[[PyTree, PyTree], Array] = _static(default=rms_distance)
     params: PyTree = None
+    step_if_fn: Callable[[PyTree, PyTree, Array, Array], PyTree] | None = _static(default=None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,10 +251,13 @@ def run_episode(
         def execute(carry: tuple, j: Array) -> tuple[tuple, None]:
             state, lg = carry
             on = j < n_exec
-            # a step not taken is not computed (unbatched): an external environment's step may
-            # act on the world (wpjax.envs.External); under vmap this is a select, as before
-            state = lax.cond(on, lambda s: env.step_fn(env.params, s, actions[j]),
-                             lambda s: s, state)  # fmt: skip
+            if env.step_if_fn is not None:  # the environment takes `on` itself
+                state = env.step_if_fn(env.params, state, actions[j], on)
+            else:
+                # a step not taken is not computed (unbatched): an external environment's step
+                # may act on the world (wpjax.envs.External); under vmap this is a select
+                state = lax.cond(on, lambda s: env.step_fn(env.params, s, actions[j]),
+                                 lambda s: s, state)  # fmt: skip
             i = jnp.minimum(c["steps"] + j, s_max - 1)
             lg = dict(
                 lg,

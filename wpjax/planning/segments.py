@@ -129,7 +129,7 @@ def segmented_episode(
        next one searches again from the same state with a fresh key.
     3. :func:`~wpjax.planning.run_episode` tracks the plan with CEM-MPC, ``h_exec`` steps per
        update, until its end or a drift above ``d_max``.
-    4. Its steps are appended to the log (cut at ``max_steps``).
+    4. Its steps are appended to the log (a segment stops at the step budget ``max_steps``).
 
     The loop ends after ``max_steps`` steps, after ``max_replans + 1`` plans, or when
     ``stop_fn(observations [L], valid [L])`` says so for a segment's log.
@@ -185,7 +185,12 @@ def segmented_episode(
         k_plan, k_track = jax.random.split(jax.random.fold_in(key, c["seg"]))
         searched = plan_fn(k_plan, env.model_state_fn(env.params, c["state"]))
         use = jnp.ones((), bool) if accept_fn is None else accept_fn(searched)
-        pl = refuse_unless(searched, use)
+        # Under vmap the loop runs its body for every problem until all are done: a problem
+        # whose episode has ended (cond false) gets an empty plan, and no segment runs past
+        # the step budget, so that no step is taken that the log drops (an environment that
+        # acts on the world, wpjax.envs.ExternalBatch, would execute it).
+        pl = refuse_unless(searched, use & cond(c))
+        pl = dataclasses.replace(pl, length=jnp.minimum(pl.length, s_max - c["steps"]))
         ep = run_episode(env, tracker, stop_plan, pl, c["state"], seg_cfg, k_track)
         n = ep.num_steps
         idx = c["steps"] + jnp.arange(seg_len)
