@@ -19,8 +19,12 @@ dropped from the MuJoCo and MJX wheels (and from their ``RECORD``), so that ``pi
 The gym steps (gym-pusht, which imports no MuJoCo) carry their own folder instead:
 
     for p in gym-pusht "pymunk<7" pygame shapely gymnasium cffi pycparser farama-notifications \
-             mctx; do python3 -m pip download ... -d .whl_gym "$p"; done  # flags as above
+             mctx chex toolz tqdm imageio; do
+        python3 -m pip download ... -d .whl_gym "$p"; done  # flags as above
     python scripts/slim_wheels.py .whl_gym .whl_gym_min  # 18 MB -> 12 MB; carry .whl_gym_min
+
+(chex, toolz, tqdm and imageio are the GPU image's other gaps, as in the MuJoCo folder; a
+``.whl_gym_min`` made before December 26, 2026 lacks them: copy them in from ``.whl_min``.)
 
 (pygame's docs, examples and tests dropped; gym-pusht asks for opencv-python, and the image's
 opencv-python-headless gives it ``cv2``.)
