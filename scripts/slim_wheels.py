@@ -24,7 +24,7 @@ The gym steps (gym-pusht, which imports no MuJoCo) carry their own folder instea
     python scripts/slim_wheels.py .whl_gym .whl_gym_min  # 18 MB -> 12 MB; carry .whl_gym_min
 
 (chex, toolz, tqdm and imageio are the GPU image's other gaps, as in the MuJoCo folder; a
-``.whl_gym_min`` made before December 26, 2026 lacks them: copy them in from ``.whl_min``.)
+``.whl_gym_min`` made from the list without them lacks them: copy them in from ``.whl_min``.)
 
 (pygame's docs, examples and tests dropped; gym-pusht asks for opencv-python, and the image's
 opencv-python-headless gives it ``cv2``.)
