@@ -175,15 +175,10 @@ def test_distances_and_bad_histories(setup):
                             jnp.zeros((H + 1, 2)), setup["goal_img"])  # fmt: skip
 
 
-def test_external_environment_reproduces_the_sim_episode(setup):
-    """The same agent executed through ``External`` around the Gymnasium view of the same
-    scene: every committed action reaches the environment once, in order, the logged frames
-    are the environment's observations, and the episode is the one ``run_agent`` ran on the
-    scene from the same start with the same key."""
+def recording(env):
+    """``env`` (a Gymnasium env) recording the actions it executes and the frames it returns
+    since its last reset (``.actions``, ``.frames``)."""
     import gymnasium as gym
-
-    from wpjax.agent import external_episode
-    from wpjax.envs import External, SceneEnv
 
     class Recorder(gym.Wrapper):
         def reset(self, **kw):
@@ -196,8 +191,19 @@ def test_external_environment_reproduces_the_sim_episode(setup):
             self.frames.append(np.asarray(out[0]))
             return out
 
+    return Recorder(env)
+
+
+def test_external_environment_reproduces_the_sim_episode(setup):
+    """The same agent executed through ``External`` around the Gymnasium view of the same
+    scene: every committed action reaches the environment once, in order, the logged frames
+    are the environment's observations, and the episode is the one ``run_agent`` ran on the
+    scene from the same start with the same key."""
+    from wpjax.agent import external_episode
+    from wpjax.envs import External, SceneEnv
+
     ep, starts = setup["ep"], setup["starts"]
-    env = Recorder(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
+    env = recording(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
     ext = External(env, observe=lambda env, last: np.asarray(last[0]))
     sim0 = jax.tree.map(lambda x: np.asarray(x[0]), starts.sim)
     ext.reset(options={"qpos": sim0.qpos, "qvel": sim0.qvel})
@@ -221,24 +227,11 @@ def test_a_batch_of_external_environments_reproduces_the_batched_sim_episodes(se
     one vmapped loop: each environment executes exactly its problem's logged steps, in order,
     and nothing more (no step of a plan past the step budget), and each episode is the one
     ``run_agent`` ran on the scene with the same key."""
-    import gymnasium as gym
-
     from wpjax.agent import external_episodes
     from wpjax.envs import External, ExternalBatch, SceneEnv
 
-    class Recorder(gym.Wrapper):
-        def reset(self, **kw):
-            self.actions, self.frames = [], []
-            return self.env.reset(**kw)
-
-        def step(self, action):
-            out = self.env.step(action)
-            self.actions.append(np.asarray(action))
-            self.frames.append(np.asarray(out[0]))
-            return out
-
     ep, starts = setup["ep"], setup["starts"]
-    envs = [Recorder(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
+    envs = [recording(SceneEnv("push_t", resolution=RES, terminate_on_success=False))
             for _ in range(2)]  # fmt: skip
     batch = ExternalBatch([External(e, observe=lambda env, last: np.asarray(last[0]))
                            for e in envs])  # fmt: skip
