@@ -204,6 +204,44 @@ def test_runner_executes_in_an_external_gymnasium_env():
     np.testing.assert_allclose(ep.actions, want.actions, atol=1e-4)
 
 
+def test_a_batch_of_externals_runs_under_one_vmapped_runner():
+    """ExternalBatch: two PointTargets, one kicked (it re-plans and runs longer), under one
+    vmapped runner: each env executes exactly its episode's steps, once, in order (the
+    shorter episode's env takes no step while the loop runs on for the other), and each
+    episode is the one a single External gives."""
+    from wpjax.envs import ExternalBatch
+
+    def make(kick):
+        return External(PointTarget(kick=kick), observe=lambda e, last: last[0],
+                        action=position_actions(PositionToVelocity(dt=0.1),
+                                                lambda e, last: last[0]))  # fmt: skip
+
+    kicks = [(0.0, -0.35), (0.0, 0.0)]
+    batch = ExternalBatch([make(k) for k in kicks])
+    starts = batch.reset(seeds=[0, 1])
+    keys = jax.random.split(jax.random.key(1), 2)
+    env = batch.environment()
+    ep = jax.device_get(jax.jit(jax.vmap(lambda s, k: run_episode(
+        env, TrackingProblem(step_fn=model_step), line_plan, None, s, RUNNER, k)))(
+        starts, keys))  # fmt: skip
+    n = [int(k) for k in ep.num_steps]
+    assert n == [30, 20] and [int(r) for r in ep.num_replans] == [1, 0]
+    for b, ext in enumerate(batch.externals):
+        assert ext.steps == len(ext.env.trace) == n[b]
+        np.testing.assert_allclose(ep.observations[b, :n[b]], np.stack(ext.env.trace),
+                                   atol=1e-6)  # fmt: skip
+        one = make(kicks[b])
+        start = one.reset(seed=b)
+        want = jax.device_get(run_episode(one.environment(), TrackingProblem(step_fn=model_step),
+                                          line_plan, None, start, RUNNER, keys[b]))
+        np.testing.assert_allclose(ep.actions[b], want.actions, atol=1e-5)
+    assert batch.success == [True, True]
+    np.testing.assert_allclose(batch.observations(), np.stack([e.env.trace[-1] for e in
+                                                               batch.externals]), atol=1e-6)
+    with pytest.raises(ValueError, match="action sizes differ"):
+        ExternalBatch([make(kicks[0]), External(PointTarget(), action_dim=3)])
+
+
 def test_external_ignores_actions_after_the_end_and_rejects_reuse():
     class Short(PointTarget):
         def step(self, target):

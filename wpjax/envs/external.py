@@ -230,8 +230,8 @@ class ExternalBatch:
     runner's loops. Here they are ``jax.pure_callback`` calls (one host call for the whole
     batch per step); nothing about them needs ordering or uniqueness, since a call only
     executes an action once the state it sees has committed it (a repeated call of the same
-    state executes nothing), and the runner steps through :meth:`step_if`, so that a problem's
-    state commits an action only where the step is taken
+    state executes nothing), and a problem's state commits an action only where the step is
+    taken: the agent, whose step renders, steps it through :meth:`step_if`
     (:attr:`wpjax.planning.Environment.step_if_fn`). Each environment then executes exactly
     the steps its problem's log holds, in order, as an ``External`` alone does.
 
@@ -323,7 +323,9 @@ class ExternalBatch:
     def environment(self, drift_fn: Callable | None = None) -> Environment:
         """The runner's :class:`~wpjax.planning.Environment` for one problem of the batch
         (``vmap`` the runner over the states of :meth:`reset`); the observation is the model
-        state."""
+        state. Its step only commits, so the runner's ``lax.cond`` around it may become a
+        select under ``vmap``: the observation that executes the step sees the state
+        selected."""
         if self._spec is None:
             raise RuntimeError("ExternalBatch.environment(): call reset() first")
 
@@ -331,16 +333,12 @@ class ExternalBatch:
             del params
             return self.step(state, action)
 
-        def step_if_fn(params, state, action, on):
-            del params
-            return self.step_if(state, action, on)
-
         def observe_fn(params, state):
             del params
             return self.render(state)
 
         return Environment(step_fn=step_fn, observe_fn=observe_fn, model_state_fn=observe_fn,
-                           drift_fn=drift_fn or rms_distance, step_if_fn=step_if_fn)
+                           drift_fn=drift_fn or rms_distance)
 
 
 def _play_episode(external: External, e: int, steps: int, action_limit: float, seed: int,
