@@ -52,9 +52,10 @@ loop (:class:`wpjax.envs.ExternalBatch`, :func:`wpjax.agent.external_episodes`):
 keeps its seed and key, the file is written after each batch, ``--time-limit`` goes by whole
 batches (a record's ``batch_wall_s``; ``wall_s`` is its share), and a short last batch fills its
 spare environments with its last episode again. One at a time, an episode's hundreds of MPC
-updates and its plans are calls of batch one, which leave a GPU mostly idle; a batch runs them
-for N episodes in the time of a few. On the CPU (tiny untrained models, 3 episodes) ``--batch
-2`` gave each episode the same steps, plans and coverage as one at a time.
+updates and its plans are calls of batch one, which leave a GPU mostly idle; a batch makes them
+calls of batch N (how much faster that is on a GPU has not been measured yet).
+``tests/test_agent.py`` checks that a batch of external environments runs the episodes the
+simulator runs one by one in a batch, and each environment executes exactly its logged steps.
 """
 
 from __future__ import annotations
